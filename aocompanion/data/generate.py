@@ -340,11 +340,11 @@ def _run_on_dask(path, campaign, cfg, missing, simulator, device, torch_threads,
             else:
                 n = workers if workers is not None else min(default_workers(), len(missing))
                 cluster = LocalCluster(n_workers=max(1, n), threads_per_worker=1, processes=True,
-                                       dashboard_address=None)
+                                       dashboard_address=":0")  # any free port: never clash
                 own_client = client = Client(cluster)
         report.n_workers = len(client.scheduler_info().get("workers", {}))
-        log.info("running %d chunks on %d Dask workers (%s)", len(missing), report.n_workers,
-                 client.scheduler.address)
+        log.info("running %d chunks on %d Dask workers (scheduler %s, dashboard %s)", len(missing),
+                 report.n_workers, client.scheduler.address, client.dashboard_link)
         token = uuid.uuid4().hex[:8]  # unique task keys: another run may share the cluster
         futures = {client.submit(run_chunk, path, campaign, cfg, k, simulator, device, torch_threads,
                                  key=f"aoc-chunk-{k}-{token}", pure=False, retries=0): k for k in missing}

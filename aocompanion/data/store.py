@@ -235,7 +235,8 @@ def open_store(path: str | os.PathLike) -> CampaignStore:
                          f"or its creation was interrupted — remove it and generate again")
     try:
         with _quiet_zarr():
-            group = zarr.open_group(str(path), mode="r")
+            # Not the consolidated listing: check what is really there.
+            group = zarr.open_group(str(path), mode="r", use_consolidated=False)
         attrs = dict(group.attrs)
     except Exception as err:  # corrupt metadata
         raise StoreError(f"{path}: cannot read the zarr metadata ({err}); the store is broken") from err
