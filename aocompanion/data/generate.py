@@ -10,7 +10,9 @@ worker process per core (torch is also limited to one thread per worker, so the 
 not oversubscribe the cores and every chunk runs with the same floating-point reduction order
 whatever the number of workers); ``scheduler=ADDRESS`` sends the same tasks to an existing
 cluster (whose workers must see ``path``, e.g. on a shared file system); ``workers=0`` runs the
-chunks in this process, one after the other.
+chunks in this process, one after the other. Like any code that starts a LocalCluster (worker
+processes are spawned and re-import the main module), a script calling :func:`generate` must
+guard its entry point with ``if __name__ == "__main__":``; ``aoc dataset`` does.
 
 In lock (SPEC §1 faint end). A window is flagged in lock when its mean residual RMS is below
 ``campaign.lock_ratio`` (default 0.5) times its mean open-loop RMS. Why this bound: a working
@@ -268,7 +270,8 @@ def generate(path: str | os.PathLike, campaign: Campaign, cfg: Any, *, simulator
     from tqdm.auto import tqdm
 
     simulator = simulator or AOSimulator()
-    path = str(Path(path))
+    # Absolute: the workers of an existing cluster do not share this process's working directory.
+    path = str(Path(path).resolve())
     store = prepare(path, campaign, cfg, simulator)
     missing = store.missing_chunks
     done_before = int(store.written.sum())
