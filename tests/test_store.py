@@ -268,3 +268,12 @@ def test_dataset_info_json(reference, tmp_path, capsys):
     info = json.loads(capsys.readouterr().out)
     assert info["complete"] is False and info["missing"] == [3, 4, 5] and info["missing_chunks"] == [1]
     assert main(["dataset-info", str(tmp_path / "nothing"), "--json"]) == 2
+
+
+def test_bench_dataset_reports_rates():
+    from aocompanion.data.bench import bench_dataset
+
+    out = bench_dataset(quick=True, device="cpu", simulator=SIM)
+    assert out["sims_per_minute"] > 0 and out["projected_paper_hours_cpu"] > 0
+    assert out["frames_measured"] < out["frames_per_sim"] == 500
+    json.dumps(out)
