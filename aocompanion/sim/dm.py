@@ -1,0 +1,67 @@
+"""Deformable mirror: Fried geometry, Gaussian influence functions, controlled actuators."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..config import SystemConfig
+
+
+class DeformableMirror:
+    """A continuous-facesheet DM whose actuators sit on the subaperture corners.
+
+    Influence function of actuator k: exp(ln(coupling) · |r - r_k|² / pitch²), i.e. the
+    value ``coupling`` at the neighbouring actuator; separable in x and y, so a surface is
+    ``G @ C @ G.T`` with G [n_px, n_act_axis] and C the actuator grid — no per-actuator loop.
+    Commands are in nm of optical path difference removed from the wavefront (the mirror's
+    factor 2 on reflection is folded into this unit).
+
+    Controlled actuators are the corners of valid subapertures (Fried geometry).
+    """
+
+    def __init__(self, cfg: SystemConfig, valid_subapertures: torch.Tensor,
+                 device: torch.device | str = "cpu") -> None:
+        self.cfg = cfg
+        self.device = torch.device(device)
+        na = cfg.dm.n_actuators
+        self.n_axis = na
+        pitch = cfg.subaperture_m
+        xa = (torch.arange(na, dtype=torch.float64) - (na - 1) / 2) * pitch
+        xp = (torch.arange(cfg.n_pupil_px, dtype=torch.float64) + 0.5) * cfg.pixel_scale_m - cfg.telescope.diameter_m / 2
+        self.G = torch.exp(math.log(cfg.dm.coupling) * ((xp[:, None] - xa[None, :]) / pitch) ** 2).to(
+            torch.float32).to(self.device)  # [n_px, na]
+        v = valid_subapertures.cpu()
+        ctrl = torch.zeros(na, na, dtype=torch.bool)
+        ctrl[:-1, :-1] |= v
+        ctrl[1:, :-1] |= v
+        ctrl[:-1, 1:] |= v
+        ctrl[1:, 1:] |= v
+        self.controlled = ctrl.to(self.device)  # [na(y), na(x)]
+        self.index = ctrl.reshape(-1).nonzero().squeeze(-1).to(self.device)
+        self.n_act = int(self.index.numel())
+        # one-hot scatter matrix so commands -> grid stays a differentiable matmul
+        sel = torch.zeros(self.n_act, na * na)
+        sel[torch.arange(self.n_act), self.index.cpu()] = 1.0
+        self.scatter = sel.to(self.device)
+        self.positions_m = torch.stack(torch.meshgrid(xa, xa, indexing="ij"), -1).reshape(-1, 2)[
+            self.index.cpu()].to(torch.float32)  # (y, x)
+
+    def grid(self, command_nm: torch.Tensor) -> torch.Tensor:
+        """[B, n_act] -> [B, na, na] actuator grid (zeros on uncontrolled actuators)."""
+        return (command_nm @ self.scatter).reshape(-1, self.n_axis, self.n_axis)
+
+    def surface_nm(self, command_nm: torch.Tensor) -> torch.Tensor:
+        """[B, n_act] commands (nm) -> [B, n_px, n_px] OPD the mirror removes (nm)."""
+        return self.G @ self.grid(command_nm) @ self.G.T
+
+    def project(self, field: torch.Tensor) -> torch.Tensor:
+        """Adjoint of ``surface_nm``: [B, n_px, n_px] -> [B, n_act] (= F^T x)."""
+        g = self.G.T @ field @ self.G
+        return g.reshape(g.shape[0], -1)[:, self.index]
+
+    def influence_matrix(self) -> torch.Tensor:
+        """F: [n_px*n_px, n_act] (pixels × actuators), nm of OPD per nm of command."""
+        eye = torch.eye(self.n_act, device=self.device)
+        return self.surface_nm(eye).reshape(self.n_act, -1).T

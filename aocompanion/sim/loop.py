@@ -1,0 +1,281 @@
+"""The AO loop timeline (SPEC §2), batched over simulations, with a recorder to xarray.
+
+At frame t, with Phi(t) the atmosphere and c(t) the command on the mirror:
+1. residual phi(t) = Phi(t) - DM(c(t)), piston removed over the pupil
+2. the WFS measures residual slopes s_res(t) with photon noise
+3. POL slopes s(t) = s_res(t) + D c(t)
+4. the controller turns s(t) into u(t), on the mirror from t + delay: c(t + delay) = u(t)
+5. science metrics accumulate from phi(t) at K band
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import xarray as xr
+from tqdm.auto import tqdm
+
+from .. import __version__
+from ..config import SystemConfig
+from ..control.base import ControlContext, Controller, Observation
+from ..control.switch import Switched
+from .atmosphere import LayeredAtmosphere
+from .calibration import Calibration, best_fit_command, calibrate
+from .dm import DeformableMirror
+from .params import SimParams
+from .pupil import pupil_transmission
+from .science import PSDAccumulator, ScienceCamera
+from .wfs import ShackHartmann, photons_per_subaperture
+
+log = logging.getLogger(__name__)
+
+_SYSTEMS: dict[tuple[str, str], "AOSystem"] = {}
+
+
+@dataclass
+class WindChange:
+    """At ``frame``, set the winds of all simulations to speed [B, L] m/s, dir [B, L] deg."""
+
+    frame: int
+    wind_speed_mps: torch.Tensor
+    wind_dir_deg: torch.Tensor
+
+
+class AOSystem:
+    """A calibrated AO system: pupil, WFS, DM, calibration and science camera.
+
+    ``AOSystem.cached(cfg, device)`` reuses a system built for the same configuration.
+    """
+
+    def __init__(self, cfg: SystemConfig, device: torch.device | str = "cpu") -> None:
+        self.cfg = cfg
+        self.device = torch.device(device)
+        t0 = time.perf_counter()
+        self.pupil = pupil_transmission(cfg).to(self.device)
+        self.wfs = ShackHartmann(cfg, self.pupil, self.device)
+        self.dm = DeformableMirror(cfg, self.wfs.valid, self.device)
+        self.calibration: Calibration = calibrate(cfg, self.wfs, self.dm, self.pupil)
+        self.science = ScienceCamera(cfg, self.pupil, self.device)
+        self.context = ControlContext(
+            interaction_matrix=self.calibration.interaction_matrix,
+            command_matrix=self.calibration.command_matrix,
+            valid_subapertures=self.wfs.valid,
+            loop_delay=cfg.loop.delay_frames,
+            frame_rate_hz=cfg.loop.frame_rate_hz,
+            device=self.device,
+        )
+        log.info("built AO system in %.2f s: %d valid subapertures, %d actuators (%d slaved), %d modes",
+                 time.perf_counter() - t0, self.wfs.n_valid, self.dm.n_act,
+                 int(self.calibration.weak.sum()), self.calibration.n_modes_kept)
+
+    @classmethod
+    def cached(cls, cfg: SystemConfig, device: torch.device | str = "cpu") -> "AOSystem":
+        key = (cfg.to_json(), str(torch.device(device)))
+        if key not in _SYSTEMS:
+            _SYSTEMS[key] = cls(cfg, device)
+        return _SYSTEMS[key]
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def n_slopes(self) -> int:
+        return 2 * self.wfs.n_valid
+
+    def photons_per_subaperture(self, magnitude) -> torch.Tensor:
+        """Photons per full subaperture per frame at the WFS for R magnitude(s)."""
+        return photons_per_subaperture(self.cfg, magnitude)
+
+    def best_fit_slopes(self, opd_nm: torch.Tensor) -> torch.Tensor:
+        """s* = D F+ Phi for OPD maps [B, n, n] -> [B, n_slopes] arcsec."""
+        return best_fit_command(self.calibration, self.dm, self.pupil, opd_nm) @ self.calibration.interaction_matrix.T
+
+    def atmosphere(self, params: SimParams) -> LayeredAtmosphere:
+        a = self.cfg.atmosphere
+        if params.n_layers != a.n_layers:
+            raise ValueError(f"params have {params.n_layers} layers but the configuration has {a.n_layers}")
+        return LayeredAtmosphere(
+            n_px=self.cfg.n_pupil_px, dx_m=self.cfg.pixel_scale_m, margin_px=a.screen_margin_px,
+            r0_wavelength_m=a.r0_wavelength_m, seeds=params.seed, r0_m=params.r0_m, L0_m=params.L0_m,
+            cn2_fractions=torch.tensor(a.cn2_fractions), wind_speed_mps=params.wind_speed_mps,
+            wind_dir_deg=params.wind_dir_deg, device=self.device)
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, params: SimParams, controller: Controller, steps: int | None = None, *,
+            burn_in: int | None = None, record_frames=None, warmup: Controller | None = None,
+            switch_frame: int | None = None, psd: bool = False, wind_changes: list[WindChange] | None = None,
+            progress: bool = False, noise: bool = True) -> xr.Dataset:
+        """Run B closed loops for ``steps`` frames and return the record as an xarray Dataset.
+
+        Parameters
+        ----------
+        params : per-simulation parameters (B simulations).
+        controller : the controller (see ``aocompanion.control.base``).
+        steps, burn_in : frames to run and frames excluded from long-exposure metrics
+            (defaults from ``cfg.loop``).
+        record_frames : frame indices at which POL, residual and best-fit slopes are kept
+            (default: all frames; pass ``[]`` to keep none).
+        warmup, switch_frame : run ``warmup`` until ``switch_frame``, then ``controller``.
+        psd : accumulate the residual-phase PSD after burn-in.
+        wind_changes : wind updates during the run.
+        """
+        cfg = self.cfg
+        steps = cfg.loop.steps if steps is None else int(steps)
+        burn_in = cfg.loop.burn_in_frames if burn_in is None else int(burn_in)
+        if steps < 1:
+            raise ValueError(f"steps = {steps} must be >= 1")
+        if not 0 <= burn_in < steps:
+            raise ValueError(f"burn_in = {burn_in} must be in [0, steps) = [0, {steps})")
+        if warmup is not None:
+            if switch_frame is None:
+                switch_frame = burn_in
+            controller = Switched(warmup, controller, switch_frame)
+        record = np.arange(steps) if record_frames is None else np.asarray(sorted(set(int(f) for f in record_frames)), dtype=int)
+        if record.size and (record.min() < 0 or record.max() >= steps):
+            raise ValueError(f"record_frames must lie in [0, {steps})")
+        rec_pos = {int(f): i for i, f in enumerate(record)}
+        B, dev = params.batch, self.device
+        delay = controller.latency if controller.latency is not None else cfg.loop.delay_frames
+        if delay == 0 and controller.latency != 0:
+            raise ValueError("loop.delay_frames = 0 leaves no time to measure before the command; "
+                             "only zero-latency reference controllers (the oracle) run without delay")
+        controller.reset(self.context, B)
+        atm = self.atmosphere(params)
+        seeds = params.seed.to(dev)
+        photons = self.photons_per_subaperture(params.magnitude).to(dev, torch.float32)
+        D = self.calibration.interaction_matrix
+        zero_cmd = torch.zeros(B, self.dm.n_act, device=dev)
+        queue = collections.deque([zero_cmd] * delay)
+        changes = {int(w.frame): w for w in (wind_changes or [])}
+
+        n_rec = len(record)
+        pol_rec = torch.zeros(B, n_rec, self.n_slopes)
+        res_rec = torch.zeros(B, n_rec, self.n_slopes)
+        fit_rec = torch.zeros(B, n_rec, self.n_slopes)
+        rms = torch.zeros(B, steps)
+        ol_rms = torch.zeros(B, steps)
+        cmd_rms = torch.zeros(B, steps)
+        strehl_frame = torch.zeros(B, steps)
+        psf_sum = None
+        var_sum = torch.zeros(B, dtype=torch.float64, device=dev)
+        psd_acc = PSDAccumulator(cfg, self.pupil, dev) if psd else None
+        sc = self.science
+        t0 = time.perf_counter()
+        bar = tqdm(range(steps), desc=f"AO loop ({controller.name}, B={B})", disable=not progress, leave=False)
+        with torch.no_grad():
+            for t in bar:
+                if t in changes:
+                    atm.set_wind(changes[t].wind_speed_mps, changes[t].wind_dir_deg)
+                if t > 0:
+                    atm.advance(cfg.loop.dt_s)
+                phi = sc.remove_piston(atm.phase_nm())
+                s_star = self.best_fit_slopes(phi)
+                if delay == 0:
+                    c = controller.step(Observation(t, None, None, zero_cmd, s_star))
+                else:
+                    c = queue.popleft()
+                resid = sc.remove_piston(phi - self.dm.surface_nm(c))
+                s_res = self.wfs.measure(resid, photons, seeds, t, noise=noise)
+                s_pol = s_res + c @ D.T
+                if delay > 0:
+                    queue.append(controller.step(Observation(t, s_pol, s_res, c, s_star)))
+                rms[:, t] = sc.rms_nm(resid).cpu()
+                ol_rms[:, t] = sc.rms_nm(phi).cpu()
+                cmd_rms[:, t] = c.pow(2).mean(-1).sqrt().cpu()
+                if t in rec_pos:
+                    i = rec_pos[t]
+                    pol_rec[:, i], res_rec[:, i], fit_rec[:, i] = s_pol.cpu(), s_res.cpu(), s_star.cpu()
+                psf = sc.psf_core(resid)
+                h = cfg.science.psf_half_width
+                strehl_frame[:, t] = psf[:, h, h].cpu()
+                if t >= burn_in:
+                    psf_sum = psf if psf_sum is None else psf_sum + psf
+                    var_sum += ((resid * sc.rad_per_nm) ** 2 * sc.weight).sum((-2, -1)).double()
+                    if psd_acc is not None:
+                        psd_acc.add(resid)
+        seconds = time.perf_counter() - t0
+        n_acc = steps - burn_in
+        psf_long = (psf_sum / n_acc).cpu()
+        strehl = psf_long.amax(dim=(-2, -1))
+        marechal = torch.exp(-(var_sum / n_acc)).float().cpu()
+        return self._dataset(params, controller, record, pol_rec, res_rec, fit_rec, rms, ol_rms, cmd_rms,
+                             strehl_frame, psf_long, strehl, marechal, photons.cpu(), burn_in, seconds,
+                             psd_acc, delay)
+
+    # ------------------------------------------------------------------ recorder
+    def _dataset(self, params, controller, record, pol, res, fit, rms, ol_rms, cmd_rms, strehl_frame,
+                 psf_long, strehl, marechal, photons, burn_in, seconds, psd_acc, delay) -> xr.Dataset:
+        cfg = self.cfg
+        B, steps = rms.shape
+        h = cfg.science.psf_half_width
+        psf_ax = (np.arange(2 * h) - h) * self.science.psf_pixel_arcsec
+        slope_axis = np.array(["x"] * self.wfs.n_valid + ["y"] * self.wfs.n_valid)
+        sub = self.wfs.valid_index.cpu().numpy()
+        data = {
+            "pol_slopes": (("sim", "record_frame", "slope"), pol.numpy(),
+                           {"units": "arcsec", "long_name": "pseudo-open-loop slopes s(t) = s_res(t) + D c(t)"}),
+            "residual_slopes": (("sim", "record_frame", "slope"), res.numpy(),
+                                {"units": "arcsec", "long_name": "measured residual slopes"}),
+            "best_fit_slopes": (("sim", "record_frame", "slope"), fit.numpy(),
+                                {"units": "arcsec", "long_name": "best-fit slopes s*(t) = D F+ Phi(t)"}),
+            "rms_nm": (("sim", "frame"), rms.numpy(),
+                       {"units": "nm", "long_name": "residual RMS wavefront error over the pupil"}),
+            "open_loop_rms_nm": (("sim", "frame"), ol_rms.numpy(),
+                                 {"units": "nm", "long_name": "RMS of the uncorrected atmosphere (piston removed)"}),
+            "command_rms_nm": (("sim", "frame"), cmd_rms.numpy(),
+                               {"units": "nm", "long_name": "RMS over actuators of the command on the mirror"}),
+            "strehl_k_frame": (("sim", "frame"), strehl_frame.numpy(),
+                               {"units": "1", "long_name": "instantaneous on-axis K-band Strehl"}),
+            "psf_k": (("sim", "psf_y", "psf_x"), psf_long.numpy(),
+                      {"units": "1", "long_name": "long-exposure K-band PSF core (diffraction peak = 1)"}),
+            "strehl_k": (("sim",), strehl.numpy(),
+                         {"units": "1", "long_name": "long-exposure K-band Strehl (PSF peak ratio)"}),
+            "strehl_marechal": (("sim",), marechal.numpy(),
+                                {"units": "1", "long_name": "Marechal estimate exp(-sigma^2) at K band"}),
+        }
+        if psd_acc is not None:
+            data["psd"] = (("sim", "fy", "fx"), psd_acc.mean().cpu().numpy(),
+                           {"units": "rad^2 (arbitrary FFT normalisation)",
+                            "long_name": "residual phase PSD at K band, Hamming window"})
+        coords = {
+            "sim": np.arange(B),
+            "frame": ("frame", np.arange(steps), {"long_name": "loop frame", "units": "1"}),
+            "record_frame": ("record_frame", record, {"long_name": "frame of recorded slopes"}),
+            "slope": ("slope", np.arange(2 * self.wfs.n_valid)),
+            "slope_axis": ("slope", slope_axis),
+            "slope_subaperture": ("slope", np.concatenate([sub, sub])),
+            "psf_y": ("psf_y", psf_ax, {"units": "arcsec"}),
+            "psf_x": ("psf_x", psf_ax, {"units": "arcsec"}),
+            "time_s": ("frame", np.arange(steps) * cfg.loop.dt_s, {"units": "s"}),
+            "r0_m": ("sim", params.r0_m.numpy(), {"units": "m", "long_name": "r0 at 500 nm"}),
+            "L0_m": ("sim", params.L0_m.numpy(), {"units": "m", "long_name": "outer scale"}),
+            "magnitude": ("sim", params.magnitude.numpy(), {"units": "mag", "long_name": "NGS R magnitude"}),
+            "photons_per_subap": ("sim", photons.numpy().astype(np.float64),
+                                  {"units": "photons/subaperture/frame", "long_name": "WFS photons per full subaperture per frame"}),
+            "seed": ("sim", params.seed.numpy()),
+            "wind_speed_mps": (("sim", "layer"), params.wind_speed_mps.numpy(), {"units": "m/s"}),
+            "wind_dir_deg": (("sim", "layer"), params.wind_dir_deg.numpy(), {"units": "deg"}),
+        }
+        if psd_acc is not None:
+            coords["fx"] = ("fx", psd_acc.freq.numpy(), {"units": "1/m"})
+            coords["fy"] = ("fy", psd_acc.freq.numpy(), {"units": "1/m"})
+        ds = xr.Dataset(data, coords=coords)
+        ds.attrs.update({
+            "controller": controller.name,
+            "config_json": cfg.to_json(),
+            "aocompanion_version": __version__,
+            "burn_in_frames": int(burn_in),
+            "delay_frames": int(delay),
+            "frame_rate_hz": float(cfg.loop.frame_rate_hz),
+            "seconds": float(seconds),
+            "frames_per_s": float(B * steps / max(seconds, 1e-9)),
+            "n_valid_subapertures": int(self.wfs.n_valid),
+            "n_actuators": int(self.dm.n_act),
+            "n_slaved_actuators": int(self.calibration.weak.sum()),
+        })
+        return ds

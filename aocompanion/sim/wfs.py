@@ -1,0 +1,171 @@
+"""Shack–Hartmann wavefront sensor: diffractive spots, photon and read noise, CoG slopes.
+
+Slopes are in arcsec of wavefront tilt, x block then y block over the valid subapertures
+(row-major order); a positive slope means the optical path grows towards +x (or +y).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..config import SystemConfig
+from . import rng
+from .pupil import subaperture_illumination
+
+ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
+_TAG_PHOTON = 21
+_TAG_READ = 22
+_TAG_GEOM = 23
+
+
+def photons_per_subaperture(cfg: SystemConfig, magnitude: torch.Tensor | float) -> torch.Tensor:
+    """Photons per (full, unobscured) subaperture per frame at the WFS for an R magnitude."""
+    gs = cfg.guide_star
+    m = torch.as_tensor(magnitude, dtype=torch.float64)
+    flux = gs.zero_point_photons_per_s_m2 * gs.throughput * 10.0 ** (-0.4 * m)
+    return flux * cfg.subaperture_m ** 2 * cfg.loop.dt_s
+
+
+class ShackHartmann:
+    """Batched SH sensor over valid subapertures.
+
+    Diffractive model: each subaperture's field (p×p pupil pixels) is Fourier transformed
+    onto ``detector_pixels``² Nyquist pixels (lambda/2d) by two small DFT matrices — the
+    central window of a 2×-zero-padded FFT, computed only where the detector is. The DFT
+    frequencies are offset by half a pixel so that a flat wavefront centres the spot on the
+    corner of the four central pixels, as on a real quad-cell-centred SH.
+    """
+
+    def __init__(self, cfg: SystemConfig, pupil: torch.Tensor, device: torch.device | str = "cpu") -> None:
+        self.cfg = cfg
+        self.device = torch.device(device)
+        w = cfg.wfs
+        self.n_sub = w.n_subapertures
+        self.p = cfg.pixels_per_subaperture
+        self.det = w.detector_pixels
+        illum = subaperture_illumination(pupil, self.n_sub)
+        self.valid = (illum >= w.valid_fraction).to(self.device)
+        self.valid_index = self.valid.reshape(-1).nonzero().squeeze(-1)
+        self.n_valid = int(self.valid_index.numel())
+        self.pupil = pupil.to(self.device)
+        sub = self._subapertures(self.pupil[None])[0]  # [n_valid, p, p]
+        self.amplitude = sub.sqrt()
+        self.weight = sub  # pupil transmission per pixel of each valid subaperture
+        self.pixel_scale_rad = w.wavelength_m / (2 * cfg.subaperture_m)
+        self.pixel_scale_arcsec = self.pixel_scale_rad * ARCSEC_PER_RAD
+        xs = torch.arange(self.p, dtype=torch.float64) - (self.p - 1) / 2
+        us = torch.arange(self.det, dtype=torch.float64) - (self.det - 1) / 2  # half-pixel offset
+        ang = -2 * math.pi * us[:, None] * xs[None, :] / (2 * self.p)
+        self.dft = torch.polar(torch.ones_like(ang), ang).to(torch.complex64).to(self.device)  # [det, p]
+        self.pixel_x = us.to(torch.float32).to(self.device)
+        self.rad_per_nm = 2 * math.pi / (w.wavelength_m * 1e9)
+        # CoG of a truncated, thresholded diffraction spot under-reads a tilt; the factor is
+        # calibrated once on a fully illuminated subaperture (what a real SH calibration
+        # does), so slopes read true tilt for small signals.
+        self.cog_gain = 1.0
+        self.cog_gain = self._calibrate_cog_gain()
+        self.spot_variance_px2 = self._spot_variance()
+
+    # ------------------------------------------------------------------ geometry
+    def _subapertures(self, field: torch.Tensor) -> torch.Tensor:
+        """[B, n, n] -> [B, n_valid, p, p] (y, x inside each subaperture)."""
+        B = field.shape[0]
+        s = field.reshape(B, self.n_sub, self.p, self.n_sub, self.p).permute(0, 1, 3, 2, 4)
+        return s.reshape(B, self.n_sub * self.n_sub, self.p, self.p)[:, self.valid_index]
+
+    # ------------------------------------------------------------------ optics
+    def spots(self, opd_nm: torch.Tensor) -> torch.Tensor:
+        """[B, n, n] OPD (nm) -> [B, n_valid, det(x), det(y)] intensity, photons per photon
+        incident on a full subaperture (a flat wavefront puts ~0.8 of it on the detector)."""
+        ph = self._subapertures(opd_nm) * self.rad_per_nm
+        e = torch.polar(self.amplitude.expand_as(ph), ph)  # [B, nv, y, x]
+        B, nv = e.shape[:2]
+        wt = self.dft.T  # [p, det]
+        g = (e.reshape(-1, self.p) @ wt).reshape(B, nv, self.p, self.det)  # [.., y, u]
+        h = (g.transpose(-1, -2).reshape(-1, self.p) @ wt).reshape(B, nv, self.det, self.det)  # [.., u, v]
+        return (h.real ** 2 + h.imag ** 2) / float((2 * self.p) ** 2 * self.p ** 2)
+
+    def centroid(self, image: torch.Tensor) -> torch.Tensor:
+        """Thresholded centre of gravity. [B, nv, u, v] -> slopes [B, 2*nv] arcsec.
+
+        A subaperture with no signal above threshold reads 0 (a defined slope, no NaN)."""
+        peak = image.amax(dim=(-2, -1), keepdim=True)
+        img = (image - self.cfg.wfs.cog_threshold * peak).clamp_min(0)
+        tot = img.sum(dim=(-2, -1))
+        cx = (img.sum(dim=-1) * self.pixel_x).sum(-1)
+        cy = (img.sum(dim=-2) * self.pixel_x).sum(-1)
+        ok = tot > 0
+        safe = torch.where(ok, tot, torch.ones_like(tot))
+        cx = torch.where(ok, cx / safe, torch.zeros_like(cx))
+        cy = torch.where(ok, cy / safe, torch.zeros_like(cy))
+        scale = self.pixel_scale_arcsec / self.cog_gain
+        return torch.cat([cx, cy], dim=-1) * scale
+
+    def geometric_slopes(self, opd_nm: torch.Tensor) -> torch.Tensor:
+        """Mean OPD gradient over each valid subaperture, arcsec, [B, 2*nv]."""
+        sub = self._subapertures(opd_nm)  # [B, nv, y, x]
+        w = self.weight
+        wx = torch.minimum(w[..., :, 1:], w[..., :, :-1])
+        wy = torch.minimum(w[..., 1:, :], w[..., :-1, :])
+        dx = self.cfg.pixel_scale_m
+        gx = ((sub[..., :, 1:] - sub[..., :, :-1]) * wx).sum((-2, -1)) / wx.sum((-2, -1)).clamp_min(1e-9)
+        gy = ((sub[..., 1:, :] - sub[..., :-1, :]) * wy).sum((-2, -1)) / wy.sum((-2, -1)).clamp_min(1e-9)
+        return torch.cat([gx, gy], dim=-1) * (1e-9 / dx * ARCSEC_PER_RAD)
+
+    # ------------------------------------------------------------------ measurement
+    def measure(self, opd_nm: torch.Tensor, photons: torch.Tensor, seeds: torch.Tensor | None,
+                frame: int, noise: bool = True) -> torch.Tensor:
+        """Slopes [B, 2*nv] (arcsec) of the OPD [B, n, n] seen with ``photons`` [B] per full
+        subaperture per frame; the noise of simulation b at ``frame`` is a function of
+        (seeds[b], frame) only."""
+        w = self.cfg.wfs
+        if w.mode == "geometric":
+            s = self.geometric_slopes(opd_nm)
+            if noise and w.photon_noise != "none" and seeds is not None:
+                # photon-noise centroid variance of the diffraction spot: var_spot / N
+                sig = (self.spot_variance_px2 / photons.to(s.dtype).clamp_min(1e-9)).sqrt()
+                sig = sig * self.pixel_scale_arcsec / self.cog_gain
+                z = rng.normal(rng.stream_key(seeds, _TAG_GEOM, frame), s.shape[-1])
+                s = s + sig[:, None] * z
+            return s
+        img = self.spots(opd_nm) * photons.to(torch.float32)[:, None, None, None]
+        if noise and seeds is not None:
+            if w.photon_noise == "poisson":
+                img = rng.poisson(img, rng.stream_key(seeds, _TAG_PHOTON, frame))
+            elif w.photon_noise == "gaussian":
+                z = rng.normal(rng.stream_key(seeds, _TAG_PHOTON, frame), img[0].numel()).reshape(img.shape)
+                img = img + img.clamp_min(0).sqrt() * z
+            if w.read_noise_e > 0:
+                z = rng.normal(rng.stream_key(seeds, _TAG_READ, frame), img[0].numel()).reshape(img.shape)
+                img = img + w.read_noise_e * z
+        return self.centroid(img)
+
+    # ------------------------------------------------------------------ calibration helpers
+    def _full_subaperture_spot(self, tilt_px: float = 0.0) -> torch.Tensor:
+        """Noise-free spot of a fully illuminated subaperture with a tilt in detector px."""
+        x = (torch.arange(self.p, dtype=torch.float64) - (self.p - 1) / 2) * self.cfg.pixel_scale_m
+        opd = (tilt_px * self.pixel_scale_rad * x * 1e9).to(torch.float32)  # nm, along x
+        ph = (opd[None, :].expand(self.p, self.p) * self.rad_per_nm).to(self.device)
+        e = torch.polar(torch.ones_like(ph), ph)
+        h = self.dft @ e.T.to(torch.complex64) @ self.dft.T  # [u, v]
+        return (h.real ** 2 + h.imag ** 2) / float((2 * self.p) ** 2 * self.p ** 2)
+
+    def _calibrate_cog_gain(self) -> float:
+        t = 0.05
+        img = torch.stack([self._full_subaperture_spot(t), self._full_subaperture_spot(-t)])[:, None]
+        s = self.centroid(img)[:, 0] / self.pixel_scale_arcsec  # px, with gain 1
+        return float((s[0] - s[1]) / (2 * t))
+
+    def _spot_variance(self) -> float:
+        """Variance (px², per axis) of the noise-free thresholded spot: the photon-noise
+        centroid variance is this divided by the number of detected photons."""
+        img = self._full_subaperture_spot(0.0)
+        img = (img - self.cfg.wfs.cog_threshold * img.max()).clamp_min(0)
+        px = img.sum(dim=-1) / img.sum()
+        return float((px * self.pixel_x ** 2).sum() - (px * self.pixel_x).sum() ** 2)
+
+    def detected_fraction(self) -> float:
+        """Fraction of a full subaperture's photons that land on its detector pixels."""
+        return float(self._full_subaperture_spot(0.0).sum())
