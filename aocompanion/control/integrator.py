@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from ..batching import matmul_right
 from .base import ControlContext, Observation
 
 
@@ -30,5 +31,5 @@ class POLIntegrator:
 
     def step(self, obs: Observation) -> torch.Tensor:
         g = self.gain
-        self.u = (1 - g) * self.u + g * (obs.pol_slopes @ self.M.T)
+        self.u = (1 - g) * self.u + g * matmul_right(obs.pol_slopes, self.M.T)
         return self.u

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from ..batching import matmul_right
 from .base import ControlContext, Observation
 
 
@@ -20,7 +21,7 @@ class Oracle:
     def step(self, obs: Observation) -> torch.Tensor:
         if obs.best_fit_slopes is None:
             raise RuntimeError("the oracle needs best_fit_slopes in its observation")
-        return obs.best_fit_slopes @ self.M.T
+        return matmul_right(obs.best_fit_slopes, self.M.T)
 
 
 class OpenLoop:

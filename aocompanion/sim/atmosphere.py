@@ -28,6 +28,7 @@ import scipy.special
 import torch
 
 from . import rng
+from ..batching import matmul_right
 
 # stream tags for the counter-based RNG
 _TAG_INIT = 11
@@ -252,7 +253,8 @@ class LayeredAtmosphere:
                 continue
             op = extrusion_operator(n, self.dx, L0v, str(self.device))
             z = sub[grp].reshape(grp.numel(), -1)[:, op.stencil[side]]
-            new[grp] = z @ op.A.T + w[grp] @ op.B.T
+            # per-entry products keep each screen independent of which others extrude now
+            new[grp] = (matmul_right(z[:, None, :], op.A.T) + matmul_right(w[grp][:, None, :], op.B.T))[:, 0]
         if side == "right":
             sub = torch.cat([sub[:, :, 1:], new[:, :, None]], dim=2)
         elif side == "left":

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import torch
 
 from ..config import SystemConfig
+from ..batching import matmul_right
 from .dm import DeformableMirror
 from .wfs import ShackHartmann
 
@@ -114,4 +115,4 @@ def calibrate(cfg: SystemConfig, wfs: ShackHartmann, dm: DeformableMirror,
 def best_fit_command(calib: Calibration, dm: DeformableMirror, pupil: torch.Tensor,
                      opd_nm: torch.Tensor) -> torch.Tensor:
     """[B, n, n] OPD -> [B, n_act] least-squares DM fit over the pupil (F+ Phi), nm."""
-    return dm.project(opd_nm * pupil) @ calib.fit_normal_inverse.T
+    return matmul_right(dm.project(opd_nm * pupil), calib.fit_normal_inverse.T)

@@ -7,6 +7,7 @@ import math
 import torch
 
 from ..config import SystemConfig
+from ..batching import matmul_left, matmul_right
 
 
 class DeformableMirror:
@@ -50,15 +51,15 @@ class DeformableMirror:
 
     def grid(self, command_nm: torch.Tensor) -> torch.Tensor:
         """[B, n_act] -> [B, na, na] actuator grid (zeros on uncontrolled actuators)."""
-        return (command_nm @ self.scatter).reshape(-1, self.n_axis, self.n_axis)
+        return matmul_right(command_nm, self.scatter).reshape(-1, self.n_axis, self.n_axis)
 
     def surface_nm(self, command_nm: torch.Tensor) -> torch.Tensor:
         """[B, n_act] commands (nm) -> [B, n_px, n_px] OPD the mirror removes (nm)."""
-        return self.G @ self.grid(command_nm) @ self.G.T
+        return matmul_right(matmul_left(self.G, self.grid(command_nm)), self.G.T)
 
     def project(self, field: torch.Tensor) -> torch.Tensor:
         """Adjoint of ``surface_nm``: [B, n_px, n_px] -> [B, n_act] (= F^T x)."""
-        g = self.G.T @ field @ self.G
+        g = matmul_right(matmul_left(self.G.T, field), self.G)
         return g.reshape(g.shape[0], -1)[:, self.index]
 
     def influence_matrix(self) -> torch.Tensor:

@@ -27,6 +27,7 @@ from ..config import SystemConfig
 from ..control.base import ControlContext, Controller, Observation
 from ..control.switch import Switched
 from .atmosphere import LayeredAtmosphere
+from ..batching import matmul_right
 from .calibration import Calibration, best_fit_command, calibrate
 from .dm import DeformableMirror
 from .params import SimParams
@@ -93,7 +94,8 @@ class AOSystem:
 
     def best_fit_slopes(self, opd_nm: torch.Tensor) -> torch.Tensor:
         """s* = D F+ Phi for OPD maps [B, n, n] -> [B, n_slopes] arcsec."""
-        return best_fit_command(self.calibration, self.dm, self.pupil, opd_nm) @ self.calibration.interaction_matrix.T
+        return matmul_right(best_fit_command(self.calibration, self.dm, self.pupil, opd_nm),
+                            self.calibration.interaction_matrix.T)
 
     def atmosphere(self, params: SimParams) -> LayeredAtmosphere:
         a = self.cfg.atmosphere
@@ -181,7 +183,7 @@ class AOSystem:
                     c = queue.popleft()
                 resid = sc.remove_piston(phi - self.dm.surface_nm(c))
                 s_res = self.wfs.measure(resid, photons, seeds, t, noise=noise)
-                s_pol = s_res + c @ D.T
+                s_pol = s_res + matmul_right(c, D.T)
                 if delay > 0:
                     queue.append(controller.step(Observation(t, s_pol, s_res, c, s_star)))
                 rms[:, t] = sc.rms_nm(resid).cpu()

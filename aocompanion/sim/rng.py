@@ -89,30 +89,36 @@ def poisson_from_uniform(lam: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     lam = lam.clamp_min(0)
     out = torch.zeros_like(lam)
     big = lam >= POISSON_EXACT_BELOW
-    if bool(big.any()):
-        lb = lam[big]
-        z = torch.special.ndtri(u[big].to(torch.float64)).to(lam.dtype)
+    flat = out.view(-1)
+    big_idx = big.reshape(-1).nonzero().squeeze(-1)
+    if big_idx.numel():
+        lb = lam.reshape(-1)[big_idx]
+        z = torch.special.ndtri(u.reshape(-1)[big_idx].to(torch.float32).clamp(1e-7, 1 - 1e-7)).to(lam.dtype)
         sq = lb.sqrt()
         cf = lb + sq * z + (z * z - 1) / 6 + (z - z ** 3) / (72 * sq)
-        out[big] = torch.floor(cf + 0.5).clamp_min(0)
-    # Exact inversion for small means, shrinking the working set as elements settle: at
-    # the faint end almost every pixel settles at 0 after the first comparison.
+        flat[big_idx] = torch.floor(cf + 0.5).clamp_min(0)
+    # Exact inversion for small means. The working set is compacted at iterations 1, 2, 4,
+    # 8, ...: at the faint end almost every pixel settles at 0 after the first comparison,
+    # and compacting at every iteration would cost more in indexing than it saves.
     idx = (~big).reshape(-1).nonzero().squeeze(-1)
     ls = lam.reshape(-1)[idx].to(torch.float64)
     us = u.reshape(-1)[idx].to(torch.float64)
     p = torch.exp(-ls)
     cdf = p
-    k = 0
-    flat = out.view(-1)
+    k = torch.zeros_like(ls)
     for j in range(1, _POISSON_MAX_ITER):
         more = us > cdf
-        if not bool(more.any()):
-            break
-        sel = more.nonzero().squeeze(-1)
-        idx, ls, us, p, cdf = idx[sel], ls[sel], us[sel], p[sel], cdf[sel]
-        flat.index_fill_(0, idx, float(j))
+        if j & (j - 1) == 0:  # j is a power of two: settle what is done, shrink the set
+            flat.index_copy_(0, idx, (k + more).to(flat.dtype))
+            sel = more.nonzero().squeeze(-1)
+            if not sel.numel():
+                break
+            idx, ls, us, p, cdf, k, more = idx[sel], ls[sel], us[sel], p[sel], cdf[sel], k[sel], more[sel]
+        k = k + more
         p = p * ls / j
         cdf = cdf + p
+    else:
+        flat.index_copy_(0, idx, k.to(flat.dtype))
     return out
 
 

@@ -7,6 +7,7 @@ import math
 import torch
 
 from ..config import SystemConfig
+from ..batching import matmul_left, matmul_right
 
 
 class ScienceCamera:
@@ -39,7 +40,7 @@ class ScienceCamera:
     def psf_core(self, opd_nm: torch.Tensor) -> torch.Tensor:
         """[B, n, n] residual OPD -> [B, 2h, 2h] PSF core (y, x), diffraction peak = 1."""
         e = torch.polar(self.amplitude.expand_as(opd_nm), opd_nm * self.rad_per_nm)
-        f = self.mft @ e @ self.mft.T
+        f = matmul_right(matmul_left(self.mft, e), self.mft.T)
         return (f.real ** 2 + f.imag ** 2) / self._norm
 
     def remove_piston(self, opd_nm: torch.Tensor) -> torch.Tensor:

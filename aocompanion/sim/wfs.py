@@ -12,6 +12,7 @@ import torch
 
 from ..config import SystemConfig
 from . import rng
+from ..batching import matmul_right
 from .pupil import subaperture_illumination
 
 ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
@@ -83,8 +84,8 @@ class ShackHartmann:
         e = torch.polar(self.amplitude.expand_as(ph), ph)  # [B, nv, y, x]
         B, nv = e.shape[:2]
         wt = self.dft.T  # [p, det]
-        g = (e.reshape(-1, self.p) @ wt).reshape(B, nv, self.p, self.det)  # [.., y, u]
-        h = (g.transpose(-1, -2).reshape(-1, self.p) @ wt).reshape(B, nv, self.det, self.det)  # [.., u, v]
+        g = matmul_right(e, wt)  # [B, nv, y, u]
+        h = matmul_right(g.transpose(-1, -2), wt)  # [B, nv, u, v]
         return (h.real ** 2 + h.imag ** 2) / float((2 * self.p) ** 2 * self.p ** 2)
 
     def centroid(self, image: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,24 @@
+"""Matrix products computed per simulation, so that results do not depend on the batch.
+
+A plain ``x @ W`` folds the batch into the rows of one GEMM, and BLAS picks different
+kernels (and summation orders) for different row counts: a simulation run alone would
+then differ in the last bits from the same simulation inside a batch, and photon counting
+turns such bits into different photons. ``torch.bmm`` with the weight broadcast runs the
+same-shaped product for every simulation, which keeps each result batch-independent.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def matmul_right(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """x [B, ..., K] @ w [K, N] -> [B, ..., N], computed per leading index."""
+    B = x.shape[0]
+    xs = x.reshape(B, -1, x.shape[-1])
+    return torch.bmm(xs, w.expand(B, *w.shape)).reshape(*x.shape[:-1], w.shape[-1])
+
+
+def matmul_left(w: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """w [N, K] @ x [B, K, M] -> [B, N, M], computed per leading index."""
+    return torch.bmm(w.expand(x.shape[0], *w.shape), x)
