@@ -110,6 +110,7 @@ class WFSConfig:
     n_subapertures: int = 16
     wavelength_m: float = 640e-9
     detector_pixels: int = 8  # per subaperture and axis; field = detector_pixels * lambda/(2d)
+    pixel_subsampling: int = 2  # field samples per detector pixel and axis, summed: pixel integration
     valid_fraction: float = 0.5  # minimum illuminated fraction of a valid subaperture
     cog_threshold: float = 0.01  # fraction of each subaperture's peak subtracted before CoG
     read_noise_e: float = 0.0
@@ -120,6 +121,7 @@ class WFSConfig:
         _check_int("wfs.n_subapertures", self.n_subapertures, 2, 256)
         _check("wfs.wavelength_m", self.wavelength_m, 1e-7, 1e-5)
         _check_int("wfs.detector_pixels", self.detector_pixels, 2, 64)
+        _check_int("wfs.pixel_subsampling", self.pixel_subsampling, 1, 8)
         _check("wfs.valid_fraction", self.valid_fraction, 0, 1, lo_open=True)
         _check("wfs.cog_threshold", self.cog_threshold, 0, 1, hi_open=True)
         _check("wfs.read_noise_e", self.read_noise_e, 0, 1e3)
@@ -158,13 +160,15 @@ class DMConfig:
     ``slave`` (default) ties each to the mean of its well-seen neighbours, so the command
     space holds no direction that photon noise can drive away unseen; ``none`` leaves them
     free (for contrast). ``weak_threshold`` is the fraction of the median interaction-matrix
-    column norm below which an actuator counts as weakly seen.
+    column norm below which an actuator counts as weakly seen; the default 0.6 lies in the
+    gap between the 20 outermost actuators of the Gemini pupil (0.50–0.53 of the median)
+    and the next ring (0.68).
     """
 
     n_actuators: int = 17
     coupling: float = 0.35
     weak_actuators: str = "slave"
-    weak_threshold: float = 0.5
+    weak_threshold: float = 0.6
 
     def __post_init__(self) -> None:
         _check_int("dm.n_actuators", self.n_actuators, 3, 257)

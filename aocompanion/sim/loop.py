@@ -162,6 +162,7 @@ class AOSystem:
         rms = torch.zeros(B, steps)
         ol_rms = torch.zeros(B, steps)
         cmd_rms = torch.zeros(B, steps)
+        cmd_max = torch.zeros(B, steps)
         strehl_frame = torch.zeros(B, steps)
         psf_sum = None
         var_sum = torch.zeros(B, dtype=torch.float64, device=dev)
@@ -189,6 +190,7 @@ class AOSystem:
                 rms[:, t] = sc.rms_nm(resid).cpu()
                 ol_rms[:, t] = sc.rms_nm(phi).cpu()
                 cmd_rms[:, t] = c.pow(2).mean(-1).sqrt().cpu()
+                cmd_max[:, t] = c.abs().amax(-1).cpu()
                 if t in rec_pos:
                     i = rec_pos[t]
                     pol_rec[:, i], res_rec[:, i], fit_rec[:, i] = s_pol.cpu(), s_res.cpu(), s_star.cpu()
@@ -205,12 +207,12 @@ class AOSystem:
         psf_long = (psf_sum / n_acc).cpu()
         strehl = psf_long.amax(dim=(-2, -1))
         marechal = torch.exp(-(var_sum / n_acc)).float().cpu()
-        return self._dataset(params, controller, record, pol_rec, res_rec, fit_rec, rms, ol_rms, cmd_rms,
+        return self._dataset(params, controller, record, pol_rec, res_rec, fit_rec, rms, ol_rms, cmd_rms, cmd_max,
                              strehl_frame, psf_long, strehl, marechal, photons.cpu(), burn_in, seconds,
                              psd_acc, delay)
 
     # ------------------------------------------------------------------ recorder
-    def _dataset(self, params, controller, record, pol, res, fit, rms, ol_rms, cmd_rms, strehl_frame,
+    def _dataset(self, params, controller, record, pol, res, fit, rms, ol_rms, cmd_rms, cmd_max, strehl_frame,
                  psf_long, strehl, marechal, photons, burn_in, seconds, psd_acc, delay) -> xr.Dataset:
         cfg = self.cfg
         B, steps = rms.shape
@@ -231,6 +233,8 @@ class AOSystem:
                                  {"units": "nm", "long_name": "RMS of the uncorrected atmosphere (piston removed)"}),
             "command_rms_nm": (("sim", "frame"), cmd_rms.numpy(),
                                {"units": "nm", "long_name": "RMS over actuators of the command on the mirror"}),
+            "command_max_nm": (("sim", "frame"), cmd_max.numpy(),
+                               {"units": "nm", "long_name": "largest absolute actuator command on the mirror"}),
             "strehl_k_frame": (("sim", "frame"), strehl_frame.numpy(),
                                {"units": "1", "long_name": "instantaneous on-axis K-band Strehl"}),
             "psf_k": (("sim", "psf_y", "psf_x"), psf_long.numpy(),

@@ -34,9 +34,11 @@ class ShackHartmann:
 
     Diffractive model: each subaperture's field (p×p pupil pixels) is Fourier transformed
     onto ``detector_pixels``² Nyquist pixels (lambda/2d) by two small DFT matrices — the
-    central window of a 2×-zero-padded FFT, computed only where the detector is. The DFT
-    frequencies are offset by half a pixel so that a flat wavefront centres the spot on the
-    corner of the four central pixels, as on a real quad-cell-centred SH.
+    central window of a zero-padded FFT, computed only where the detector is. Each detector
+    pixel integrates ``pixel_subsampling``² samples of the intensity, as a real pixel
+    integrates over its area (point sampling would make the CoG response ~3 % less linear
+    over ±0.5 lambda/d, measured). The sample grid is offset by half a pixel so that a flat
+    wavefront centres the spot on the corner of the four central pixels.
     """
 
     def __init__(self, cfg: SystemConfig, pupil: torch.Tensor, device: torch.device | str = "cpu") -> None:
@@ -57,10 +59,13 @@ class ShackHartmann:
         self.pixel_scale_rad = w.wavelength_m / (2 * cfg.subaperture_m)
         self.pixel_scale_arcsec = self.pixel_scale_rad * ARCSEC_PER_RAD
         xs = torch.arange(self.p, dtype=torch.float64) - (self.p - 1) / 2
-        us = torch.arange(self.det, dtype=torch.float64) - (self.det - 1) / 2  # half-pixel offset
-        ang = -2 * math.pi * us[:, None] * xs[None, :] / (2 * self.p)
-        self.dft = torch.polar(torch.ones_like(ang), ang).to(torch.complex64).to(self.device)  # [det, p]
-        self.pixel_x = us.to(torch.float32).to(self.device)
+        self.sub = w.pixel_subsampling
+        nf = self.det * self.sub
+        uf = (torch.arange(nf, dtype=torch.float64) - (nf - 1) / 2) / self.sub  # detector px
+        ang = -2 * math.pi * uf[:, None] * xs[None, :] / (2 * self.p)
+        self.dft = torch.polar(torch.ones_like(ang), ang).to(torch.complex64).to(self.device)  # [det*sub, p]
+        self.pixel_x = (torch.arange(self.det) - (self.det - 1) / 2).to(torch.float32).to(self.device)
+        self._norm = float((2 * self.p) ** 2 * self.p ** 2 * self.sub ** 2)
         self.rad_per_nm = 2 * math.pi / (w.wavelength_m * 1e9)
         # CoG of a truncated, thresholded diffraction spot under-reads a tilt; the factor is
         # calibrated once on a fully illuminated subaperture (what a real SH calibration
@@ -86,7 +91,14 @@ class ShackHartmann:
         wt = self.dft.T  # [p, det]
         g = matmul_right(e, wt)  # [B, nv, y, u]
         h = matmul_right(g.transpose(-1, -2), wt)  # [B, nv, u, v]
-        return (h.real ** 2 + h.imag ** 2) / float((2 * self.p) ** 2 * self.p ** 2)
+        return self._bin(h.real ** 2 + h.imag ** 2)
+
+    def _bin(self, fine: torch.Tensor) -> torch.Tensor:
+        """Sum sub×sub intensity samples into each detector pixel, normalised to photons."""
+        s, d = self.sub, self.det
+        if s > 1:
+            fine = fine.reshape(*fine.shape[:-2], d, s, d, s).sum((-3, -1))
+        return fine / self._norm
 
     def centroid(self, image: torch.Tensor) -> torch.Tensor:
         """Thresholded centre of gravity. [B, nv, u, v] -> slopes [B, 2*nv] arcsec.
@@ -151,7 +163,7 @@ class ShackHartmann:
         ph = (opd[None, :].expand(self.p, self.p) * self.rad_per_nm).to(self.device)
         e = torch.polar(torch.ones_like(ph), ph)
         h = self.dft @ e.T.to(torch.complex64) @ self.dft.T  # [u, v]
-        return (h.real ** 2 + h.imag ** 2) / float((2 * self.p) ** 2 * self.p ** 2)
+        return self._bin(h.real ** 2 + h.imag ** 2)
 
     def _calibrate_cog_gain(self) -> float:
         t = 0.05
