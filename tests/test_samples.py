@@ -101,3 +101,29 @@ def test_dataloader_and_argument_checks(store):
         TrainingSamples(store, history=49)
     with pytest.raises(ValueError, match="split"):
         TrainingSamples(store, split="training")
+
+
+def test_real_simulator_samples(tmp_path):
+    """A tiny real campaign: targets are the stored s* two frames after the last input, the
+    slopes are finite, zero off the mask and in lock for a bright star."""
+    pytest.importorskip("aocompanion.sim.loop")
+    from aocompanion.data.campaign import ParameterDistributions
+
+    c = Campaign(n_sims=3, seed=1, sims_per_chunk=3, steps=45, burn_in=10, n_windows=1, window_frames=30,
+                 distributions=ParameterDistributions(magnitude_low=8.0, magnitude_high=10.0))
+    path = tmp_path / "real.zarr"
+    generate(path, c, CFG, workers=0, progress=False)
+    a = stored(path)
+    mask = a["valid_mask"]
+    assert np.isfinite(a["pol_slopes"]).all() and np.isfinite(a["best_fit_slopes"]).all()
+    assert (a["pol_slopes"][..., ~mask] == 0).all() and (a["best_fit_slopes"][..., ~mask] != 0).sum() == 0
+    assert np.abs(a["best_fit_slopes"][..., mask]).max() > 0
+    assert a["in_lock"].all()
+    ds = TrainingSamples(path, split="train", in_lock_only=False)
+    assert ds.samples_per_window == 30 - 20 - 2 + 1
+    s = np.float32(ds.scale_arcsec)
+    for i in range(len(ds)):
+        x, y = ds[i]
+        sim, w, t0 = ds.sample_index(i)
+        np.testing.assert_array_equal(y.numpy(), a["best_fit_slopes"][sim, w, t0 + 21] / s)
+        np.testing.assert_array_equal(x.numpy()[-2:], a["pol_slopes"][sim, w, t0 + 19] / s)

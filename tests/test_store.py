@@ -277,3 +277,40 @@ def test_bench_dataset_reports_rates():
     assert out["sims_per_minute"] > 0 and out["projected_paper_hours_cpu"] > 0
     assert out["frames_measured"] < out["frames_per_sim"] == 500
     json.dumps(out)
+
+
+# --- the real simulator ------------------------------------------------------------------
+
+REAL = Campaign(n_sims=4, seed=3, sims_per_chunk=2, steps=40, burn_in=8, n_windows=1, window_frames=30)
+
+
+def test_real_simulator_one_vs_two_workers(client, tmp_path):
+    """The real simulator through the same path: one process and two Dask workers agree bitwise,
+    and the stored slopes are the simulator's own output for the drawn parameters."""
+    pytest.importorskip("aocompanion.sim.loop")
+    import torch
+
+    from aocompanion.control.integrator import POLIntegrator
+    from aocompanion.sim.loop import AOSystem
+
+    one, two = tmp_path / "one.zarr", tmp_path / "two.zarr"
+    generate(one, REAL, CFG, workers=0, progress=False)
+    generate(two, REAL, CFG, client=client, progress=False)
+    g1, g2 = zarr.open_group(str(one), mode="r"), zarr.open_group(str(two), mode="r")
+    for name in CHUNK_ARRAYS + (FLAG, "valid_mask"):
+        np.testing.assert_array_equal(g1[name][:], g2[name][:], err_msg=name)
+    # chunk 1 re-simulated directly: the store holds exactly what the simulator returns
+    system = AOSystem.cached(CFG)
+    params = REAL.draw(range(2, 4)).to_sim_params()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        ds = system.run(params, POLIntegrator(gain=0.35), steps=REAL.steps, burn_in=REAL.burn_in,
+                        record_frames=REAL.record_frames)
+    finally:
+        torch.set_num_threads(threads)
+    maps = system.context.slopes_to_maps(torch.as_tensor(ds["best_fit_slopes"].values)).numpy()
+    np.testing.assert_array_equal(g1["best_fit_slopes"][2:4, 0], maps)
+    np.testing.assert_array_equal(g1["valid_mask"][:], system.context.valid_subapertures.numpy())
+    np.testing.assert_array_equal(g1["photons_per_subap"][2:4], ds["photons_per_subap"].values)
+    assert int(g1["valid_mask"][:].sum()) == system.wfs.n_valid

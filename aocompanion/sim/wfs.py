@@ -72,7 +72,10 @@ class ShackHartmann:
         # does), so slopes read true tilt for small signals.
         self.cog_gain = 1.0
         self.cog_gain = self._calibrate_cog_gain()
-        self.spot_variance_px2 = self._spot_variance()
+        # Photon-noise centroid variance = spot variance / detected photons. At the faint end,
+        # where it matters, a 1 % threshold of a noisy peak of a few photons removes nothing,
+        # so the geometric mode uses the variance of the unthresholded spot.
+        self.spot_variance_px2 = self.spot_variance(threshold=0.0)
 
     # ------------------------------------------------------------------ geometry
     def _subapertures(self, field: torch.Tensor) -> torch.Tensor:
@@ -171,11 +174,12 @@ class ShackHartmann:
         s = self.centroid(img)[:, 0] / self.pixel_scale_arcsec  # px, with gain 1
         return float((s[0] - s[1]) / (2 * t))
 
-    def _spot_variance(self) -> float:
-        """Variance (px², per axis) of the noise-free thresholded spot: the photon-noise
-        centroid variance is this divided by the number of detected photons."""
+    def spot_variance(self, threshold: float | None = None) -> float:
+        """Variance (px², per axis) of the noise-free spot of a full subaperture on the
+        detector, after subtracting ``threshold`` × peak (default: the CoG threshold)."""
+        thr = self.cfg.wfs.cog_threshold if threshold is None else threshold
         img = self._full_subaperture_spot(0.0)
-        img = (img - self.cfg.wfs.cog_threshold * img.max()).clamp_min(0)
+        img = (img - thr * img.max()).clamp_min(0)
         px = img.sum(dim=-1) / img.sum()
         return float((px * self.pixel_x ** 2).sum() - (px * self.pixel_x).sum() ** 2)
 
