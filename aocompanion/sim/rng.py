@@ -97,28 +97,31 @@ def poisson_from_uniform(lam: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         sq = lb.sqrt()
         cf = lb + sq * z + (z * z - 1) / 6 + (z - z ** 3) / (72 * sq)
         flat[big_idx] = torch.floor(cf + 0.5).clamp_min(0)
-    # Exact inversion for small means. The working set is compacted at iterations 1, 2, 4,
-    # 8, ...: at the faint end almost every pixel settles at 0 after the first comparison,
-    # and compacting at every iteration would cost more in indexing than it saves.
+    # Exact inversion for small means, in float32 and in place (allocation dominates
+    # otherwise). The working set is compacted after the first comparison (at the faint end
+    # almost every pixel settles at 0 there) and twice more as the counts grow.
     idx = (~big).reshape(-1).nonzero().squeeze(-1)
-    ls = lam.reshape(-1)[idx].to(torch.float64)
-    us = u.reshape(-1)[idx].to(torch.float64)
+    ls = lam.reshape(-1)[idx].to(torch.float32)
+    us = u.reshape(-1)[idx].to(torch.float32)
     p = torch.exp(-ls)
-    cdf = p
+    cdf = p.clone()
     k = torch.zeros_like(ls)
+    more = torch.empty_like(ls, dtype=torch.bool)
     for j in range(1, _POISSON_MAX_ITER):
-        more = us > cdf
-        if j & (j - 1) == 0:  # j is a power of two: settle what is done, shrink the set
-            flat.index_copy_(0, idx, (k + more).to(flat.dtype))
+        torch.gt(us, cdf, out=more)
+        if j in (1, 6, 14):
+            flat.index_copy_(0, idx, k + more)
             sel = more.nonzero().squeeze(-1)
             if not sel.numel():
                 break
-            idx, ls, us, p, cdf, k, more = idx[sel], ls[sel], us[sel], p[sel], cdf[sel], k[sel], more[sel]
-        k = k + more
-        p = p * ls / j
-        cdf = cdf + p
-    else:
-        flat.index_copy_(0, idx, k.to(flat.dtype))
+            idx, ls, us, p, cdf, k = idx[sel], ls[sel], us[sel], p[sel], cdf[sel], k[sel]
+            more = torch.ones_like(ls, dtype=torch.bool)
+        elif not bool(more.any()):
+            break
+        k.add_(more)
+        p.mul_(ls).div_(j)
+        cdf.add_(p)
+    flat.index_copy_(0, idx, k)
     return out
 
 

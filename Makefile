@@ -1,0 +1,40 @@
+# aocompanion: `make reproduce` regenerates every figure (quick preset); `make test` runs
+# the whole suite, notebooks included (smoke preset). Both build .venv from
+# environment.lock first when it is missing or older than the lock.
+
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.aoc-installed
+
+export MPLBACKEND := Agg
+# torch's two intra-op threads spin against each other when the machine is shared
+# (notebook kernels beside pytest); the suite's tensors are small enough for one.
+export OMP_NUM_THREADS ?= 1
+
+.PHONY: test test-unit test-notebooks reproduce bench clean-venv
+
+$(STAMP): environment.lock pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -r environment.lock
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps -e .
+	@touch $(STAMP)
+
+test: test-unit test-notebooks
+
+test-unit: $(STAMP)
+	$(BIN)/python -m pytest -p no:nbval tests
+
+test-notebooks: $(STAMP)
+	@if ls notebooks/*.ipynb >/dev/null 2>&1; then \
+		AOC_PRESET=smoke $(BIN)/python -m pytest --nbval-lax -p no:cacheprovider notebooks; \
+	else echo "no notebooks yet"; fi
+
+reproduce: $(STAMP)
+	$(BIN)/aoc reproduce --preset quick
+
+bench: $(STAMP)
+	$(BIN)/aoc bench sim --json
+
+clean-venv:
+	rm -rf $(VENV)
