@@ -19,6 +19,13 @@ def matmul_right(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     return torch.bmm(xs, w.expand(B, *w.shape)).reshape(*x.shape[:-1], w.shape[-1])
 
 
+def complex_dft_block(w: torch.Tensor) -> torch.Tensor:
+    """Real [2K, 2N] matrix R such that [Re x | Im x] @ R = [Re(x @ w) | Im(x @ w)] for a
+    complex w [K, N]: complex products as one real GEMM (faster on CPU than complex bmm)."""
+    wr, wi = w.real, w.imag
+    return torch.cat([torch.cat([wr, wi], 1), torch.cat([-wi, wr], 1)], 0).contiguous()
+
+
 def matmul_left(w: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """w [N, K] @ x [B, K, M] -> [B, N, M], computed per leading index."""
     return torch.bmm(w.expand(x.shape[0], *w.shape), x)

@@ -278,10 +278,15 @@ class LayeredAtmosphere:
         # The phase at pupil pixel x is the screen at x - r: between x-1 (t=0) and x (t=1).
         wx = _catmull_rom(1.0 - r[..., 0])  # [B, L, 4] for x-2, x-1, x, x+1
         wy = _catmull_rom(1.0 - r[..., 1])
+        wx = wx * self.scale[..., None]  # fold the r0 scaling into the weights
         s = self.screens[..., m - 2:m + p + 1, :]
-        cols = sum(wx[..., k, None, None] * s[..., m - 2 + k:m - 2 + k + p] for k in range(4))
-        ph = sum(wy[..., k, None, None] * cols[..., k:k + p, :] for k in range(4))
-        return ph * self.scale[..., None, None]
+        cols = s[..., m - 2:m - 2 + p] * wx[..., 0, None, None]
+        for k in range(1, 4):
+            cols = torch.addcmul(cols, s[..., m - 2 + k:m - 2 + k + p], wx[..., k, None, None])
+        ph = cols[..., 0:p, :] * wy[..., 0, None, None]
+        for k in range(1, 4):
+            ph = torch.addcmul(ph, cols[..., k:k + p, :], wy[..., k, None, None])
+        return ph
 
     def phase_nm(self) -> torch.Tensor:
         """[B, n_px, n_px] total optical path difference over the pupil, nm."""

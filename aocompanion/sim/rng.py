@@ -92,11 +92,13 @@ def poisson_from_uniform(lam: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     flat = out.view(-1)
     big_idx = big.reshape(-1).nonzero().squeeze(-1)
     if big_idx.numel():
-        lb = lam.reshape(-1)[big_idx]
-        z = torch.special.ndtri(u.reshape(-1)[big_idx].to(torch.float32).clamp(1e-7, 1 - 1e-7)).to(lam.dtype)
+        lb = lam.reshape(-1)[big_idx].to(torch.float32)
+        z = torch.special.ndtri(u.reshape(-1)[big_idx].to(torch.float32).clamp_(1e-7, 1 - 1e-7))
         sq = lb.sqrt()
-        cf = lb + sq * z + (z * z - 1) / 6 + (z - z ** 3) / (72 * sq)
-        flat[big_idx] = torch.floor(cf + 0.5).clamp_min(0)
+        z2 = z * z
+        # lam + sqrt(lam) z + (z² - 1)/6 + (z - z³)/(72 sqrt(lam)), rounded
+        cf = torch.addcmul(lb, sq, z).add_(z2.sub(1.0).div_(6.0)).add_(z.sub(z2.mul_(z)).div_(sq.mul_(72.0)))
+        flat[big_idx] = cf.add_(0.5).floor_().clamp_min_(0).to(flat.dtype)
     # Exact inversion for small means, in float32 and in place (allocation dominates
     # otherwise). The working set is compacted after the first comparison (at the faint end
     # almost every pixel settles at 0 there) and twice more as the counts grow.

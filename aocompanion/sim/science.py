@@ -7,7 +7,7 @@ import math
 import torch
 
 from ..config import SystemConfig
-from ..batching import matmul_left, matmul_right
+from ..batching import complex_dft_block, matmul_right
 
 
 class ScienceCamera:
@@ -32,6 +32,7 @@ class ScienceCamera:
         ks = torch.arange(2 * h, dtype=torch.float64) - h
         ang = -2 * math.pi * ks[:, None] * xs[None, :] / (sc.padding * n)
         self.mft = torch.polar(torch.ones_like(ang), ang).to(torch.complex64).to(self.device)  # [2h, n]
+        self._mft_block = complex_dft_block(self.mft.T)  # [2n, 4h], real
         self.rad_per_nm = 2 * math.pi / (sc.wavelength_m * 1e9)
         self.psf_pixel_arcsec = sc.wavelength_m / (sc.padding * cfg.telescope.diameter_m) * 206264.806
         self._norm = 1.0
@@ -39,9 +40,16 @@ class ScienceCamera:
 
     def psf_core(self, opd_nm: torch.Tensor) -> torch.Tensor:
         """[B, n, n] residual OPD -> [B, 2h, 2h] PSF core (y, x), diffraction peak = 1."""
-        e = torch.polar(self.amplitude.expand_as(opd_nm), opd_nm * self.rad_per_nm)
-        f = matmul_right(matmul_left(self.mft, e), self.mft.T)
-        return (f.real ** 2 + f.imag ** 2) / self._norm
+        ph = opd_nm * self.rad_per_nm
+        a = self.amplitude
+        e = torch.cat([a * torch.cos(ph), a * torch.sin(ph)], dim=-1)  # [B, y, (re x | im x)]
+        m = self.mft.shape[0]
+        g = matmul_right(e, self._mft_block)  # [B, y, (re kx | im kx)]
+        n = g.shape[1]
+        g = g.reshape(-1, n, 2, m).permute(0, 3, 2, 1).reshape(-1, m, 2 * n)  # [B, kx, (re y | im y)]
+        f = matmul_right(g, self._mft_block)  # [B, kx, (re ky | im ky)]
+        fr, fi = f[..., :m], f[..., m:]
+        return ((fr * fr + fi * fi) / self._norm).transpose(-1, -2)  # [B, ky, kx]
 
     def remove_piston(self, opd_nm: torch.Tensor) -> torch.Tensor:
         """Subtract the pupil-weighted mean (piston) of each [B, n, n] OPD map."""

@@ -12,7 +12,7 @@ import torch
 
 from ..config import SystemConfig
 from . import rng
-from ..batching import matmul_right
+from ..batching import complex_dft_block, matmul_right
 from .pupil import subaperture_illumination
 
 ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
@@ -64,6 +64,7 @@ class ShackHartmann:
         uf = (torch.arange(nf, dtype=torch.float64) - (nf - 1) / 2) / self.sub  # detector px
         ang = -2 * math.pi * uf[:, None] * xs[None, :] / (2 * self.p)
         self.dft = torch.polar(torch.ones_like(ang), ang).to(torch.complex64).to(self.device)  # [det*sub, p]
+        self._dft_block = complex_dft_block(self.dft.T)  # [2p, 2*det*sub], real
         self.pixel_x = (torch.arange(self.det) - (self.det - 1) / 2).to(torch.float32).to(self.device)
         self._norm = float((2 * self.p) ** 2 * self.p ** 2 * self.sub ** 2)
         self.rad_per_nm = 2 * math.pi / (w.wavelength_m * 1e9)
@@ -89,12 +90,14 @@ class ShackHartmann:
         """[B, n, n] OPD (nm) -> [B, n_valid, det(x), det(y)] intensity, photons per photon
         incident on a full subaperture (a flat wavefront puts ~0.8 of it on the detector)."""
         ph = self._subapertures(opd_nm) * self.rad_per_nm
-        e = torch.polar(self.amplitude.expand_as(ph), ph)  # [B, nv, y, x]
-        B, nv = e.shape[:2]
-        wt = self.dft.T  # [p, det]
-        g = matmul_right(e, wt)  # [B, nv, y, u]
-        h = matmul_right(g.transpose(-1, -2), wt)  # [B, nv, u, v]
-        return self._bin(h.real ** 2 + h.imag ** 2)
+        a = self.amplitude
+        e = torch.cat([a * torch.cos(ph), a * torch.sin(ph)], dim=-1)  # [B, nv, y, (re x | im x)]
+        nf = self.det * self.sub
+        g = matmul_right(e, self._dft_block)  # [B, nv, y, (re u | im u)]
+        g = g.reshape(*g.shape[:-1], 2, nf).permute(0, 1, 4, 3, 2).reshape(*g.shape[:2], nf, 2 * self.p)
+        h = matmul_right(g, self._dft_block)  # [B, nv, u, (re v | im v)]
+        hr, hi = h[..., :nf], h[..., nf:]
+        return self._bin(hr * hr + hi * hi)
 
     def _bin(self, fine: torch.Tensor) -> torch.Tensor:
         """Sum sub×sub intensity samples into each detector pixel, normalised to photons."""
