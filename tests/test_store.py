@@ -285,20 +285,25 @@ REAL = Campaign(n_sims=4, seed=3, sims_per_chunk=2, steps=40, burn_in=8, n_windo
 
 
 def test_real_simulator_one_vs_two_workers(client, tmp_path):
-    """The real simulator through the same path: one process and two Dask workers agree bitwise,
-    and the stored slopes are the simulator's own output for the drawn parameters."""
+    """The real simulator through the same path: a 1-worker and a 2-worker cluster agree bitwise,
+    the in-process run agrees to float32 rounding, and the stored slopes are the simulator's
+    own output for the drawn parameters."""
     pytest.importorskip("aocompanion.sim.loop")
     import torch
 
     from aocompanion.control.integrator import POLIntegrator
     from aocompanion.sim.loop import AOSystem
 
-    one, two = tmp_path / "one.zarr", tmp_path / "two.zarr"
-    generate(one, REAL, CFG, workers=0, progress=False)
+    one, two, here = tmp_path / "one.zarr", tmp_path / "two.zarr", tmp_path / "here.zarr"
+    generate(one, REAL, CFG, workers=1, progress=False)
     generate(two, REAL, CFG, client=client, progress=False)
-    g1, g2 = zarr.open_group(str(one), mode="r"), zarr.open_group(str(two), mode="r")
+    generate(here, REAL, CFG, workers=0, progress=False)
+    g1, g2, g0 = (zarr.open_group(str(p), mode="r") for p in (one, two, here))
     for name in CHUNK_ARRAYS + (FLAG, "valid_mask"):
         np.testing.assert_array_equal(g1[name][:], g2[name][:], err_msg=name)
+        # In this process the atmosphere's extrusion matrices may come from a multi-threaded
+        # BLAS (Dask workers run single-threaded BLAS): equal to float32 rounding, not bitwise.
+        np.testing.assert_allclose(g0[name][:], g1[name][:], rtol=1e-4, atol=1e-4, err_msg=name)
     # chunk 1 re-simulated directly: the store holds exactly what the simulator returns
     system = AOSystem.cached(CFG)
     params = REAL.draw(range(2, 4)).to_sim_params()
@@ -310,7 +315,7 @@ def test_real_simulator_one_vs_two_workers(client, tmp_path):
     finally:
         torch.set_num_threads(threads)
     maps = system.context.slopes_to_maps(torch.as_tensor(ds["best_fit_slopes"].values)).numpy()
-    np.testing.assert_array_equal(g1["best_fit_slopes"][2:4, 0], maps)
-    np.testing.assert_array_equal(g1["valid_mask"][:], system.context.valid_subapertures.numpy())
-    np.testing.assert_array_equal(g1["photons_per_subap"][2:4], ds["photons_per_subap"].values)
-    assert int(g1["valid_mask"][:].sum()) == system.wfs.n_valid
+    np.testing.assert_array_equal(g0["best_fit_slopes"][2:4, 0], maps)
+    np.testing.assert_array_equal(g0["valid_mask"][:], system.context.valid_subapertures.numpy())
+    np.testing.assert_array_equal(g0["photons_per_subap"][2:4], ds["photons_per_subap"].values)
+    assert int(g0["valid_mask"][:].sum()) == system.wfs.n_valid

@@ -118,16 +118,16 @@ class DrawnParameters:
     def __len__(self) -> int:
         return int(self.index.shape[0])
 
-    def to_sim_params(self, device: Any = "cpu"):
-        """The simulator's batched ``SimParams`` (float32 tensors, int64 seeds) on ``device``."""
+    def to_sim_params(self):
+        """The simulator's batched ``SimParams`` (float64 tensors as drawn, int64 seeds)."""
         import torch
 
         from aocompanion.sim.params import SimParams
 
-        f = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)  # noqa: E731
+        f = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
         return SimParams(r0_m=f(self.r0_m), L0_m=f(self.L0_m), wind_speed_mps=f(self.wind_speed_mps),
                          wind_dir_deg=f(self.wind_dir_deg), magnitude=f(self.magnitude),
-                         seed=torch.as_tensor(self.seed, dtype=torch.int64, device=device))
+                         seed=torch.as_tensor(self.seed, dtype=torch.int64))
 
 
 def _positive_normal(rng: np.random.Generator, mean: float, std: float, name: str) -> float:

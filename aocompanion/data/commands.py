@@ -62,7 +62,9 @@ def run(args: argparse.Namespace) -> int:
     state = "complete" if info["complete"] else f"{len(info['missing'])} simulations missing"
     print(f"campaign {args.out} ({args.preset}): {info['n_written']}/{info['n_sims']} simulations, "
           f"{info['n_windows']} windows of {info['frames_per_window']} frames, {state}")
-    if run_:
+    if run_ and not run_["sims"]:
+        print("this run: nothing to do, the store was already complete")
+    elif run_:
         rate = f", {run_['sims_per_minute']} sims/min" if run_["sims_per_minute"] else ""
         print(f"this run: {run_['sims']} simulations in {run_['seconds']} s on {run_['workers']} workers{rate}")
     lock = info["in_lock"]

@@ -8,20 +8,27 @@ writes the chunk to the store (data first, done flag last; see :mod:`aocompanion
 Tasks run on a ``dask.distributed`` cluster: by default a ``LocalCluster`` of one single-threaded
 worker process per core (torch is also limited to one thread per worker, so the workers do
 not oversubscribe the cores and every chunk runs with the same floating-point reduction order
-whatever the number of workers); ``scheduler=ADDRESS`` sends the same tasks to an existing
+whatever the number of workers; Dask's nanny also starts workers with single-threaded BLAS); ``scheduler=ADDRESS`` sends the same tasks to an existing
 cluster (whose workers must see ``path``, e.g. on a shared file system); ``workers=0`` runs the
-chunks in this process, one after the other. Like any code that starts a LocalCluster (worker
+chunks in this process, one after the other.
+
+Reproducibility: chunks computed by Dask workers are bitwise identical whatever the number of
+workers, the order or an interruption. ``workers=0`` agrees with them to float32 rounding only
+(~1e-6 relative): the simulator's atmosphere builds its extrusion matrices with numpy/scipy
+LAPACK, whose results depend on the BLAS thread count of the process (multi-threaded here,
+single-threaded in workers). Resume a campaign the way it was started for bitwise identity. Like any code that starts a LocalCluster (worker
 processes are spawned and re-import the main module), a script calling :func:`generate` must
 guard its entry point with ``if __name__ == "__main__":``; ``aoc dataset`` does.
 
 In lock (SPEC §1 faint end). A window is flagged in lock when its mean residual RMS is below
-``campaign.lock_ratio`` (default 0.5) times its mean open-loop RMS. Why this bound: a working
-loop removes most of the turbulence — on the Gemini configuration the residual is ~10-15 % of
-the open-loop RMS at the bright end and still well below 30 % near magnitude 14 where the loop
-is noisy but locked — while a loop that has run away (SPEC §1: from mag ~14.5 through the weakly
-seen actuators) leaves a residual comparable to or larger than the open-loop RMS. At 0.5 the
-residual *variance* is a quarter of the open-loop variance: far from both regimes, so the flag
-does not depend on where exactly the threshold sits. Non-finite RMS counts as out of lock.
+``campaign.lock_ratio`` (default 0.5) times its mean open-loop RMS, both finite. Why this bound,
+measured on the Gemini preset (500 frames, gain 0.35): a working loop leaves a window ratio of
+0.07-0.13 at magnitudes 8-12 and 0.10-0.36 at magnitudes 13-16 (12 simulations; with the weak
+actuators slaved, and also with them left free, 4 simulations at mag 14-16), while a loop that
+runs away diverges by orders of magnitude (gain 1.2 at mag 16: ratio 8e5 in the first window
+after 50 frames). At 0.5 the residual *variance* is a quarter of the open-loop variance — above
+every locked window seen and far below any divergence — so the flag does not hinge on where
+exactly the threshold sits. Non-finite RMS counts as out of lock.
 """
 
 from __future__ import annotations
@@ -32,7 +39,6 @@ import os
 import time
 import uuid
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -65,13 +71,12 @@ class Simulator(Protocol):
 
 # --- the real simulator ------------------------------------------------------------------
 
-@lru_cache(maxsize=4)
-def _ao_system(cfg_json: str, device: str):
-    """One AOSystem per configuration and device per process (calibration is the costly part)."""
-    from aocompanion.config import SystemConfig
+def _ao_system(cfg: Any, device: str):
+    """The process's AOSystem for this configuration and device (calibration is the costly
+    part: each worker builds it once, on its first chunk)."""
     from aocompanion.sim.loop import AOSystem
 
-    return AOSystem(SystemConfig.from_json(cfg_json), device=device)
+    return AOSystem.cached(cfg, device)
 
 
 @dataclass(frozen=True)
@@ -79,30 +84,28 @@ class AOSimulator:
     """The batched AO simulator (:class:`aocompanion.sim.loop.AOSystem`) under the POL integrator."""
 
     def valid_mask(self, cfg: Any) -> np.ndarray:
-        system = _ao_system(cfg.to_json(), "cpu")
-        return system.context.valid_subapertures.cpu().numpy().astype(bool)
+        return _ao_system(cfg, "cpu").context.valid_subapertures.cpu().numpy().astype(bool)
 
     def __call__(self, cfg: Any, campaign: Campaign, params: DrawnParameters, device: str) -> dict[str, np.ndarray]:
         import torch
 
         from aocompanion.control.integrator import POLIntegrator
 
-        system = _ao_system(cfg.to_json(), device)
-        p = params.to_sim_params(device)
+        system = _ao_system(cfg, device)
+        ds = system.run(params.to_sim_params(), POLIntegrator(gain=campaign.gain), steps=campaign.steps,
+                        burn_in=campaign.burn_in, record_frames=campaign.record_frames, progress=False)
+        if not np.array_equal(ds["record_frame"].values, campaign.record_frames):
+            raise RuntimeError("the simulator recorded other frames than the campaign asked for")
+        to_maps = system.context.slopes_to_maps
         with torch.no_grad():
-            ds = system.run(p, POLIntegrator(gain=campaign.gain), steps=campaign.steps,
-                            record_frames=campaign.record_frames, progress=False)
-            to_maps = system.context.slopes_to_maps
-            pol = to_maps(torch.as_tensor(np.asarray(ds["pol_slopes"].values), device=device))
-            best = to_maps(torch.as_tensor(np.asarray(ds["best_fit_slopes"].values), device=device))
-            photons = system.photons_per_subaperture(torch.as_tensor(params.magnitude, dtype=torch.float64,
-                                                                     device=device))
+            pol = to_maps(torch.as_tensor(ds["pol_slopes"].values, device=system.device))
+            best = to_maps(torch.as_tensor(ds["best_fit_slopes"].values, device=system.device))
         return {
             "pol_slopes": pol.cpu().numpy().astype(np.float32),
             "best_fit_slopes": best.cpu().numpy().astype(np.float32),
             "rms_nm": np.asarray(ds["rms_nm"].values, dtype=np.float32),
             "open_loop_rms_nm": np.asarray(ds["open_loop_rms_nm"].values, dtype=np.float32),
-            "photons_per_subap": np.asarray(torch.as_tensor(photons).cpu().numpy(), dtype=np.float64).reshape(-1),
+            "photons_per_subap": np.asarray(ds["photons_per_subap"].values, dtype=np.float64),
         }
 
 
@@ -249,7 +252,8 @@ def prepare(path: str | os.PathLike, campaign: Campaign, cfg: Any,
     """Create the store (or open it to resume) without simulating anything."""
     simulator = simulator or AOSimulator()
     _check_layers(campaign, cfg)
-    return create_or_resume(path, campaign, cfg.to_json(), simulator.valid_mask(cfg))
+    # The mask needs a calibrated system: only build one when the store is new.
+    return create_or_resume(path, campaign, cfg.to_json(), lambda: simulator.valid_mask(cfg))
 
 
 def generate(path: str | os.PathLike, campaign: Campaign, cfg: Any, *, simulator: Simulator | None = None,
@@ -342,8 +346,13 @@ def _run_on_dask(path, campaign, cfg, missing, simulator, device, torch_threads,
                 own_client = client = Client(scheduler)
             else:
                 n = workers if workers is not None else min(default_workers(), len(missing))
+                if not log.isEnabledFor(logging.INFO):
+                    # distributed logs its start-up and shutdown at INFO through its own config;
+                    # keep a quiet run quiet.
+                    logging.getLogger("distributed").setLevel(logging.WARNING)
                 cluster = LocalCluster(n_workers=max(1, n), threads_per_worker=1, processes=True,
-                                       dashboard_address=":0")  # any free port: never clash
+                                       dashboard_address=":0",  # any free port: never clash
+                                       silence_logs=logging.WARNING)
                 own_client = client = Client(cluster)
         report.n_workers = len(client.scheduler_info().get("workers", {}))
         log.info("running %d chunks on %d Dask workers (scheduler %s, dashboard %s)", len(missing),

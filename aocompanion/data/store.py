@@ -41,7 +41,7 @@ import uuid
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -284,8 +284,11 @@ def open_store(path: str | os.PathLike) -> CampaignStore:
 
 
 def create_or_resume(path: str | os.PathLike, campaign: Campaign, system_config_json: str,
-                     valid_mask: np.ndarray) -> CampaignStore:
+                     valid_mask: np.ndarray | Callable[[], np.ndarray]) -> CampaignStore:
     """Create the store for ``campaign`` at ``path``, or open the one there to resume it.
+
+    ``valid_mask`` ([n_sub, n_sub] bool, or a function returning it) is only needed, and a
+    function only called, when the store is created.
 
     An existing store must have been made with the same campaign and system configuration
     (compared field by field; the error lists the differences). A different package version
@@ -306,6 +309,8 @@ def create_or_resume(path: str | os.PathLike, campaign: Campaign, system_config_
             log.warning("%s was started by aocompanion %s, resuming with %s", path, store.version,
                         package_version())
         return store
+    if callable(valid_mask):
+        valid_mask = valid_mask()
     ds, encoding = _template(campaign, system_config_json, valid_mask)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.creating-{uuid.uuid4().hex[:8]}")
