@@ -274,24 +274,27 @@ class SystemConfig:
         """A copy with fields replaced by dotted name, e.g. ``{"atmosphere.r0_m": 0.1}``."""
         items = dict(overrides or {})
         items.update({k.replace("__", "."): v for k, v in kw.items()})
-        cfg: SystemConfig = self
+        names = {f.name for f in dataclasses.fields(self)}
+        top: dict[str, Any] = {}
+        sections: dict[str, dict[str, Any]] = {}
         for key, value in items.items():
             parts = key.split(".")
-            if len(parts) == 1:
-                if parts[0] not in {f.name for f in dataclasses.fields(self)}:
-                    raise ValueError(f"unknown configuration field {key!r}")
-                cfg = dataclasses.replace(cfg, **{parts[0]: value})
-                continue
-            if len(parts) != 2 or parts[0] not in {f.name for f in dataclasses.fields(self)}:
+            if parts[0] not in names or len(parts) > 2:
                 raise ValueError(f"unknown configuration field {key!r}")
-            section = getattr(cfg, parts[0])
+            if isinstance(value, list):
+                value = tuple(value)
+            if len(parts) == 1:
+                top[parts[0]] = value
+                continue
+            section = getattr(self, parts[0])
             if parts[1] not in {f.name for f in dataclasses.fields(section)}:
                 raise ValueError(f"unknown configuration field {key!r}; {parts[0]} has "
                                  f"{', '.join(f.name for f in dataclasses.fields(section))}")
-            if isinstance(value, list):
-                value = tuple(value)
-            cfg = dataclasses.replace(cfg, **{parts[0]: dataclasses.replace(section, **{parts[1]: value})})
-        return cfg
+            sections.setdefault(parts[0], {})[parts[1]] = value
+        # fields of one section change together (e.g. all per-layer tuples of a new atmosphere)
+        for name, changes in sections.items():
+            top[name] = dataclasses.replace(getattr(self, name), **changes)
+        return dataclasses.replace(self, **top)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

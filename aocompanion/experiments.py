@@ -1,0 +1,361 @@
+"""One function per paper figure (SPEC §6), each returning a labelled ``xarray.Dataset``.
+
+Every experiment is a *paired* comparison: all controllers run on the same simulations —
+same seeds, hence the same atmosphere and the same photon-noise draws (the simulator's
+noise is a function of seed and frame only). Learned and predictive controllers run the
+POL integrator until ``switch_frame`` and take over from there (SPEC §2); Strehl is the
+long-exposure value over the frames after the switch.
+
+Controllers are passed as ``{name: factory}``; ``standard_controllers`` builds the usual set
+(paper-gain integrator, oracle, and the trained models it finds).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Mapping
+
+import numpy as np
+import torch
+import xarray as xr
+from tqdm.auto import tqdm
+
+from . import __version__
+from .config import SystemConfig, preset as system_preset
+from .control.base import Controller
+from .control.integrator import POLIntegrator
+from .control.reference import Oracle
+from .sim.loop import AOSystem, WindChange
+from .sim.params import SimParams
+
+log = logging.getLogger(__name__)
+
+ControllerFactory = Callable[[], Controller]
+
+# Controllers that run from frame 0 (they are what the others are compared with).
+REFERENCE_CONTROLLERS = ("integrator", "oracle")
+
+# Paper reference values (SPEC §6), reported beside ours.
+PAPER = {
+    "single_runs": {"mag8": {"integrator": 0.857, "dense": 0.858, "lstm": 0.861},
+                    "faint": {"integrator": 0.424, "dense": 0.655, "lstm": 0.630}},
+    "headline_relative_gain_mag16": 0.55,
+    "dense_rate_hz": 200.0,
+}
+
+
+@dataclass(frozen=True)
+class ExperimentPreset:
+    """Sizes of the figure experiments. ``n_sims``: paired simulations per point."""
+
+    name: str
+    n_sims: int
+    steps: int
+    switch_frame: int = 100
+    magnitudes: tuple[float, ...] = (6.0, 8.0, 10.0, 12.0, 14.0, 15.0, 16.0, 17.0, 18.0)
+    sweep_magnitudes: tuple[float, ...] = (8.0, 16.0)
+    wind_multipliers: tuple[float, ...] = (1.0, 2.5, 5.0, 10.0)
+    r0_values_m: tuple[float, ...] = (0.05, 0.075, 0.10, 0.125, 0.15, 0.175, 0.20)
+    L0_values_m: tuple[float, ...] = (10.0, 20.0, 30.0, 50.0, 100.0)
+    L0_sims: int = 5
+    psd_length_factor: int = 20
+    wind_change_every: int = 50
+    batch: int = 64
+    seed: int = 10_000  # test simulations; training campaigns use other seeds
+
+    def __post_init__(self) -> None:
+        if self.n_sims < 1:
+            raise ValueError(f"n_sims = {self.n_sims} must be >= 1")
+        if not 0 <= self.switch_frame < self.steps:
+            raise ValueError(f"switch_frame = {self.switch_frame} must be in [0, steps = {self.steps})")
+        if self.psd_length_factor < 1:
+            raise ValueError(f"psd_length_factor = {self.psd_length_factor} must be >= 1")
+
+
+EXPERIMENT_PRESETS = {
+    # seconds per notebook: for tests and nbval only
+    "smoke": ExperimentPreset("smoke", n_sims=1, steps=130, magnitudes=(8.0, 16.0),
+                              wind_multipliers=(1.0, 5.0), r0_values_m=(0.1, 0.15), L0_values_m=(20.0, 30.0),
+                              L0_sims=1, psd_length_factor=1),
+    # the default of `make reproduce`: ~an hour for everything on 2 CPU cores
+    "quick": ExperimentPreset("quick", n_sims=10, steps=500, L0_sims=5, psd_length_factor=4),
+    # the paper's sizes (25 simulations per magnitude, 20x longer PSD runs)
+    "paper": ExperimentPreset("paper", n_sims=25, steps=500, L0_sims=5, psd_length_factor=20),
+}
+
+
+def experiment_preset(name: str, **overrides) -> ExperimentPreset:
+    if name not in EXPERIMENT_PRESETS:
+        raise ValueError(f"unknown experiment preset {name!r}; known: {', '.join(EXPERIMENT_PRESETS)}")
+    p = EXPERIMENT_PRESETS[name]
+    return ExperimentPreset(**{**asdict(p), **overrides}) if overrides else p
+
+
+# ---------------------------------------------------------------------------- controllers
+def standard_controllers(model_dirs: Mapping[str, str] | None = None, gain: float = 0.35,
+                         oracle: bool = True) -> dict[str, ControllerFactory]:
+    """The paper-gain integrator, the oracle and one learned controller per existing model
+    directory (``{"dense": path, "lstm": path, ...}``; missing directories are skipped with a
+    warning, so a figure can be made before every model is trained)."""
+    ctrls: dict[str, ControllerFactory] = {"integrator": lambda: POLIntegrator(gain)}
+    for name, path in (model_dirs or {}).items():
+        from pathlib import Path
+
+        from .control.learned import load_controller
+
+        p = Path(path)
+        ckpt = p / "best.pt" if p.is_dir() else p
+        if not ckpt.exists():
+            log.warning("no trained model for %r at %s: skipped", name, ckpt)
+            continue
+        ctrls[name] = (lambda c=str(ckpt), n=name: _named(load_controller(c), n))
+    if oracle:
+        ctrls["oracle"] = Oracle
+    return ctrls
+
+
+def _named(ctrl, name):
+    ctrl.name = name
+    return ctrl
+
+
+# ---------------------------------------------------------------------------- core
+def run_paired(cfg: SystemConfig, params: SimParams, controllers: Mapping[str, ControllerFactory], *,
+               steps: int, switch_frame: int = 100, gain: float = 0.35, psd: bool = False,
+               wind_changes: list[WindChange] | None = None, batch: int = 64, device: str = "cpu",
+               progress: bool = True, desc: str = "") -> xr.Dataset:
+    """Run every controller on the same simulations; dims (controller, sim, frame).
+
+    Non-reference controllers run a POL integrator of ``gain`` until ``switch_frame``.
+    """
+    system = AOSystem.cached(cfg, device)
+    B = params.batch
+    out = []
+    bar = tqdm(total=len(controllers) * B, desc=desc or "paired runs", unit="sim", disable=not progress)
+    for name, factory in controllers.items():
+        parts = []
+        for start in range(0, B, batch):
+            sel = params.select(list(range(start, min(B, start + batch))))
+            ctrl = factory()
+            kw = {}
+            if name not in REFERENCE_CONTROLLERS and getattr(ctrl, "latency", None) != 0:
+                kw = {"warmup": POLIntegrator(gain), "switch_frame": switch_frame}
+            changes = None
+            if wind_changes:
+                changes = [WindChange(w.frame, w.wind_speed_mps[start:start + sel.batch],
+                                      w.wind_dir_deg[start:start + sel.batch]) for w in wind_changes]
+            ds = system.run(sel, ctrl, steps=steps, burn_in=switch_frame, record_frames=[], psd=psd,
+                            wind_changes=changes, **kw)
+            keep = ["strehl_k", "strehl_marechal", "rms_nm", "open_loop_rms_nm", "command_max_nm"]
+            if psd:
+                keep.append("psd")
+            parts.append(ds[keep].assign_coords(sim=np.arange(start, start + sel.batch)))
+            bar.update(sel.batch)
+        merged = xr.concat(parts, dim="sim")
+        merged.attrs = {}
+        out.append(merged.expand_dims(controller=[name]))
+    bar.close()
+    res = xr.concat(out, dim="controller", coords="minimal", compat="override")
+    res.attrs.update({
+        "config_json": cfg.to_json(),
+        "aocompanion_version": __version__,
+        "switch_frame": int(switch_frame),
+        "strehl_frames": f"{switch_frame}..{steps - 1}",
+        "integrator_gain": float(gain),
+        "controllers_json": json.dumps({k: _identity(f) for k, f in controllers.items()}),
+    })
+    return res
+
+
+def _identity(factory) -> str:
+    ctrl = factory()
+    ident = getattr(ctrl, "identity", None)
+    return str(ident() if callable(ident) else ident or ctrl.name)
+
+
+def _draw_test_params(cfg: SystemConfig, n: int, seed: int, **fixed) -> SimParams:
+    """``n`` test simulations drawn from the training distributions (SPEC §1), with some
+    fields held fixed (e.g. magnitude)."""
+    from .data.campaign import ParameterDistributions, draw_parameters
+
+    dist = ParameterDistributions()
+    p = draw_parameters(dist, seed, range(n)).to_sim_params()
+    kw = {f: getattr(p, f) for f in ("r0_m", "L0_m", "wind_speed_mps", "wind_dir_deg", "magnitude", "seed")}
+    for k, v in fixed.items():
+        v = torch.as_tensor(v, dtype=kw[k].dtype)
+        kw[k] = v.expand_as(kw[k]).clone()
+    return SimParams(**kw)
+
+
+def _grid(cfg, base: SimParams, values, field_name: str):
+    """Repeat ``base`` once per value of ``field_name``: returns params and the value per sim."""
+    parts, per_sim = [], []
+    for v in values:
+        kw = {f: getattr(base, f) for f in ("r0_m", "L0_m", "wind_speed_mps", "wind_dir_deg", "magnitude", "seed")}
+        kw[field_name] = torch.as_tensor(v, dtype=torch.float64).expand_as(kw[field_name]).clone()
+        parts.append(SimParams(**kw))
+        per_sim += [v] * base.batch
+    return SimParams.concat(parts), per_sim
+
+
+def _unstack(ds: xr.Dataset, dim: str, values, per_point: int) -> xr.Dataset:
+    """(controller, sim=point*per_point) -> (controller, dim, sim)."""
+    n = len(values)
+    # per-simulation coordinates that the new dimension replaces would clash with it
+    clash = [c for c in ("magnitude", "r0_m", "L0_m", "wind_speed_mps") if c in ds.coords and
+             (c == dim or dim == "point")]
+    ds = ds.drop_vars(clash).assign_coords(sim=np.arange(ds.sizes["sim"]))
+    pieces = [ds.isel(sim=slice(i * per_point, (i + 1) * per_point)).assign_coords(sim=np.arange(per_point))
+              for i in range(n)]
+    return xr.concat(pieces, dim=xr.DataArray(list(values), dims=dim, name=dim), coords="minimal", compat="override")
+
+
+# ---------------------------------------------------------------------------- figures
+def strehl_vs_magnitude(controllers, preset: str | ExperimentPreset = "quick", cfg: SystemConfig | None = None,
+                        magnitudes=None, **kw) -> xr.Dataset:
+    """K Strehl per controller and magnitude over ``n_sims`` random Table-1 simulations (the same
+    atmospheres at every magnitude). Magnitudes outside 8–16 lie outside the training range."""
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    mags = tuple(magnitudes or p.magnitudes)
+    base = _draw_test_params(cfg, p.n_sims, p.seed)
+    params, _ = _grid(cfg, base, mags, "magnitude")
+    ds = run_paired(cfg, params, controllers, steps=p.steps, switch_frame=p.switch_frame, batch=p.batch,
+                    desc="Strehl vs magnitude", **kw)
+    ds = _unstack(ds, "magnitude", mags, p.n_sims)
+    ds["photons_per_subap"] = ("magnitude", AOSystem.cached(cfg).photons_per_subaperture(
+        torch.tensor(mags)).numpy(), {"units": "photons/subaperture/frame"})
+    ds["magnitude"].attrs.update({"units": "mag", "long_name": "NGS R magnitude", "training_range": "8-16"})
+    return ds.drop_vars([v for v in ("rms_nm", "open_loop_rms_nm", "command_max_nm") if v in ds])
+
+
+def single_runs(controllers, preset="quick", cfg=None, magnitudes=(8.0, 16.0), seed: int | None = None, **kw):
+    """RMS WFE vs frame at Table-1 means for one simulation per magnitude (SPEC §6)."""
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    s = p.seed + 1 if seed is None else seed
+    params = SimParams.concat([SimParams.from_config(cfg, batch=1, seed=s, magnitude=m) for m in magnitudes])
+    ds = run_paired(cfg, params, controllers, steps=p.steps, switch_frame=p.switch_frame, desc="single runs", **kw)
+    return _unstack(ds, "magnitude", magnitudes, 1).isel(sim=0)
+
+
+def prior_effect(controllers, preset="quick", cfg=None, magnitude: float = 12.0, **kw):
+    """LSTM with and without the adversarial prior vs the integrator: RMS WFE vs frame over
+    ``n_sims`` random simulations at one magnitude."""
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    params = _draw_test_params(cfg, p.n_sims, p.seed + 2, magnitude=magnitude)
+    return run_paired(cfg, params, controllers, steps=p.steps, switch_frame=p.switch_frame, desc="prior effect", **kw)
+
+
+def wind_speed(controllers, preset="quick", cfg=None, **kw):
+    """Base winds [5, 10, 25] m/s × multipliers, r0 and directions at Table-1 values, mags 8/16."""
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    base_w = torch.tensor(cfg.atmosphere.wind_speed_mps, dtype=torch.float64)
+    parts = []
+    for m in p.sweep_magnitudes:
+        for f in p.wind_multipliers:
+            parts.append(SimParams.from_config(cfg, batch=p.n_sims, seed=p.seed + 3, magnitude=m,
+                                               wind_speed_mps=(base_w * f).expand(p.n_sims, -1)))
+    ds = run_paired(cfg, SimParams.concat(parts), controllers, steps=p.steps, switch_frame=p.switch_frame,
+                    batch=p.batch, desc="wind speed", **kw)
+    keys = [(m, f) for m in p.sweep_magnitudes for f in p.wind_multipliers]
+    ds = _unstack(ds, "point", range(len(keys)), p.n_sims)
+    ds = ds.assign_coords(magnitude=("point", [k[0] for k in keys]), wind_multiplier=("point", [k[1] for k in keys]))
+    ds = ds.set_index(point=["magnitude", "wind_multiplier"]).unstack("point")
+    ds["wind_multiplier"].attrs.update({"long_name": "factor on the base winds [5, 10, 25] m/s"})
+    return ds.drop_vars(["rms_nm", "open_loop_rms_nm", "command_max_nm"])
+
+
+def r0_sweep(controllers, preset="quick", cfg=None, **kw):
+    """Strehl vs r0 (0.05–0.20 m), other parameters at Table-1 values, mags 8 and 16. Training
+    r0 range: N(0.15, 0.02) m, i.e. ~0.11–0.19 m (±2 sigma)."""
+    return _sweep(controllers, preset, cfg, "r0_m", "r0_values_m", "r0", seed_offset=4, **kw)
+
+
+def outer_scale(controllers, preset="quick", cfg=None, **kw):
+    """Strehl vs L0 (models trained at 30 m), ``L0_sims`` simulations per value, mags 8 and 16."""
+    return _sweep(controllers, preset, cfg, "L0_m", "L0_values_m", "L0", seed_offset=5, n_attr="L0_sims", **kw)
+
+
+def _sweep(controllers, preset, cfg, field_name, values_attr, desc, seed_offset, n_attr="n_sims", **kw):
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    n = getattr(p, n_attr)
+    values = getattr(p, values_attr)
+    parts, keys = [], []
+    for m in p.sweep_magnitudes:
+        base = SimParams.from_config(cfg, batch=n, seed=p.seed + seed_offset, magnitude=m)
+        grid, _ = _grid(cfg, base, values, field_name)
+        parts.append(grid)
+        keys += [(m, v) for v in values]
+    ds = run_paired(cfg, SimParams.concat(parts), controllers, steps=p.steps, switch_frame=p.switch_frame,
+                    batch=p.batch, desc=desc, **kw)
+    ds = _unstack(ds, "point", range(len(keys)), n)
+    ds = ds.assign_coords(magnitude=("point", [k[0] for k in keys]), **{field_name: ("point", [k[1] for k in keys])})
+    ds = ds.set_index(point=["magnitude", field_name]).unstack("point")
+    ds[field_name].attrs.update({"units": "m"})
+    return ds.drop_vars(["rms_nm", "open_loop_rms_nm", "command_max_nm"])
+
+
+def changing_wind(controllers, preset="quick", cfg=None, magnitudes=(8.0, 16.0), **kw):
+    """Wind speeds and directions redrawn from the training distributions every
+    ``wind_change_every`` frames (one simulation per magnitude, Table-1 start)."""
+    from .data.campaign import ParameterDistributions, draw_parameters
+
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    params = SimParams.concat([SimParams.from_config(cfg, batch=1, seed=p.seed + 6, magnitude=m) for m in magnitudes])
+    changes = []
+    dist = ParameterDistributions()
+    for i, frame in enumerate(range(p.wind_change_every, p.steps, p.wind_change_every)):
+        d = draw_parameters(dist, p.seed + 600 + i, range(len(magnitudes)))
+        changes.append(WindChange(frame, torch.as_tensor(d.wind_speed_mps), torch.as_tensor(d.wind_dir_deg)))
+    ds = run_paired(cfg, params, controllers, steps=p.steps, switch_frame=p.switch_frame, wind_changes=changes,
+                    desc="changing wind", **kw)
+    ds = _unstack(ds, "magnitude", magnitudes, 1).isel(sim=0)
+    ds.attrs["wind_change_frames"] = json.dumps([c.frame for c in changes])
+    return ds
+
+
+SIX_LAYERS = {
+    "atmosphere.altitudes_m": (0.0, 1000.0, 3000.0, 6000.0, 10000.0, 15000.0),
+    "atmosphere.cn2_fractions": (0.45, 0.15, 0.15, 0.1, 0.1, 0.05),
+    "atmosphere.wind_speed_mps": (5.0, 7.5, 10.0, 15.0, 25.0, 30.0),
+    "atmosphere.wind_dir_deg": (0.0, 45.0, 90.0, 150.0, 200.0, 300.0),
+}
+
+
+def more_layers(controllers, preset="quick", magnitudes=(8.0, 16.0), **kw):
+    """A 6-layer atmosphere (models trained on 3): RMS WFE vs frame, one simulation per magnitude."""
+    cfg = system_preset("gemini", SIX_LAYERS)
+    return single_runs(controllers, preset, cfg, magnitudes, **kw).assign_attrs(layers=6)
+
+
+def psd(controllers, preset="quick", cfg=None, magnitudes=(8.0, 16.0), directions_deg=(0.0, 45.0), **kw):
+    """Residual-phase PSD with every layer's wind along one direction; runs
+    ``psd_length_factor`` × ``steps`` frames. Dims (controller, direction, magnitude, fy, fx)."""
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    L = cfg.atmosphere.n_layers
+    parts, keys = [], []
+    for d in directions_deg:
+        for m in magnitudes:
+            parts.append(SimParams.from_config(cfg, batch=1, seed=p.seed + 7, magnitude=m,
+                                               wind_dir_deg=torch.full((1, L), d, dtype=torch.float64)))
+            keys.append((d, m))
+    steps = p.steps * p.psd_length_factor
+    ds = run_paired(cfg, SimParams.concat(parts), controllers, steps=steps, switch_frame=p.switch_frame,
+                    psd=True, desc="PSD", **kw)
+    ds = ds.drop_vars(["rms_nm", "open_loop_rms_nm", "command_max_nm"])
+    ds = _unstack(ds, "point", range(len(keys)), 1).isel(sim=0)
+    ds = ds.assign_coords(direction_deg=("point", [k[0] for k in keys]), magnitude=("point", [k[1] for k in keys]))
+    return ds.set_index(point=["direction_deg", "magnitude"]).unstack("point")
+
+
+def save(ds: xr.Dataset, path) -> None:
+    """Write results as netCDF4 (h5netcdf; the scipy engine would mangle ints and bools)."""
+    ds.to_netcdf(path, engine="h5netcdf")

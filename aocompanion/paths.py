@@ -1,0 +1,66 @@
+"""Where files go. Every path is resolved from the repository root (or ``AOC_HOME``), so
+notebooks run the same whatever papermill's or Jupyter's working directory is.
+
+Results of the ``smoke`` preset (tests, nbval) go under ``results/smoke`` and
+``figures/smoke`` so a test run never overwrites the committed figures.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+PRESETS = ("smoke", "quick", "paper")
+
+
+def root() -> Path:
+    env = os.environ.get("AOC_HOME")
+    if env:
+        return Path(env).resolve()
+    here = Path(__file__).resolve().parent.parent
+    return here
+
+
+def check_preset(preset: str) -> str:
+    if preset not in PRESETS:
+        raise ValueError(f"preset = {preset!r} is not one of {', '.join(PRESETS)}")
+    return preset
+
+
+def _sub(base: str, preset: str) -> Path:
+    check_preset(preset)
+    p = root() / base
+    return p / preset if preset == "smoke" else p
+
+
+def results_dir(preset: str) -> Path:
+    d = _sub("results", preset)
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def figures_dir(preset: str) -> Path:
+    d = _sub("figures", preset)
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def data_dir(preset: str) -> Path:
+    """Campaign stores and trained models: large, never committed."""
+    d = root() / "data" / preset
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def campaign_store(preset: str) -> Path:
+    return data_dir(preset) / "campaign.zarr"
+
+
+def model_dir(preset: str, name: str) -> Path:
+    d = data_dir(preset) / "models" / name
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def notebooks_dir() -> Path:
+    return root() / "notebooks"
