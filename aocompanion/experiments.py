@@ -116,6 +116,14 @@ def standard_controllers(model_dirs: Mapping[str, str] | None = None, gain: floa
     return ctrls
 
 
+def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35,
+                       oracle: bool = True) -> dict[str, ControllerFactory]:
+    """``standard_controllers`` with the models trained for ``preset`` (``paths.model_dir``)."""
+    from . import paths
+
+    return standard_controllers({m: paths.model_dir(preset, m) for m in models}, gain=gain, oracle=oracle)
+
+
 def _named(ctrl, name):
     ctrl.name = name
     return ctrl

@@ -1,0 +1,126 @@
+"""Figure functions taking the experiments' xarray data. No physics here."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+import xarray as xr
+
+COLORS = {
+    "integrator": "#444444", "integrator_opt": "#8c6d31", "linear": "#17becf", "dense": "#1f77b4",
+    "lstm": "#d62728", "lstm_noprior": "#ff9896", "dense_noprior": "#aec7e8", "oracle": "#2ca02c",
+}
+LABELS = {
+    "integrator": "POL integrator (g=0.35)", "integrator_opt": "optimised-gain integrator",
+    "linear": "linear MMSE predictor", "dense": "dense CNN", "lstm": "ConvLSTM",
+    "lstm_noprior": "ConvLSTM, no prior", "dense_noprior": "dense CNN, no prior", "oracle": "oracle (fitting limit)",
+}
+
+
+def _style(name: str) -> dict:
+    return {"color": COLORS.get(name, None), "label": LABELS.get(name, name),
+            "ls": "--" if name == "oracle" else "-"}
+
+
+def rms_timeseries(ds: xr.Dataset, ax=None, title: str = "", switch_frame: int | None = None,
+                   vlines=None, log: bool = False):
+    """Residual RMS (nm) vs frame per controller, K Strehl in the legend; mean over ``sim``
+    if present."""
+    ax = ax or plt.subplots(figsize=(7, 3.6))[1]
+    rms = ds["rms_nm"]
+    if "sim" in rms.dims:
+        rms = rms.mean("sim")
+    for name in ds.controller.values:
+        s = ds["strehl_k"].sel(controller=name)
+        s = float(s.mean()) if s.size > 1 else float(s)
+        st = _style(str(name))
+        st["label"] = f"{st['label']}  (K Strehl {100 * s:.1f} %)"
+        ax.plot(ds["frame"].values, rms.sel(controller=name).values, lw=1.1, **st)
+    sf = switch_frame if switch_frame is not None else ds.attrs.get("switch_frame")
+    if sf is not None:
+        ax.axvline(int(sf), color="k", ls=":", lw=1)
+    for v in vlines or []:
+        ax.axvline(v, color="0.6", ls="--", lw=0.8)
+    ax.set_xlabel("frame (1.25 ms)")
+    ax.set_ylabel("residual RMS wavefront error [nm]")
+    if log:
+        ax.set_yscale("log")
+    else:
+        top = float(rms.isel(frame=slice(int(sf or 0), None)).max()) if sf is not None else float(rms.max())
+        ax.set_ylim(0, 1.3 * top)
+    ax.set_title(title)
+    ax.legend(fontsize=7, loc="upper right")
+    ax.grid(alpha=0.3)
+    return ax
+
+
+def strehl_vs(ds: xr.Dataset, x: str, ax=None, title: str = "", shade=None, xlabel: str | None = None,
+              vline=None, percent: bool = True):
+    """Mean K Strehl ± standard deviation over ``sim`` vs coordinate ``x`` per controller.
+    ``shade`` = (lo, hi) marks a range (the training range) in grey."""
+    ax = ax or plt.subplots(figsize=(6, 3.8))[1]
+    s = ds["strehl_k"] * (100 if percent else 1)
+    xs = ds[x].values
+    for name in ds.controller.values:
+        v = s.sel(controller=name)
+        m = v.mean("sim").values if "sim" in v.dims else v.values
+        e = v.std("sim").values if "sim" in v.dims and v.sizes["sim"] > 1 else None
+        st = _style(str(name))
+        ax.plot(xs, m, marker="o", ms=3, **st)
+        if e is not None:
+            ax.fill_between(xs, m - e, m + e, color=st["color"], alpha=0.12, lw=0)
+    if shade is not None:
+        ax.axvspan(*shade, color="0.85", zorder=0, label="training range")
+    if vline is not None:
+        ax.axvline(vline, color="0.5", ls="--", lw=1, label="training value")
+    ax.set_xlabel(xlabel or x)
+    ax.set_ylabel("K-band Strehl [%]" if percent else "K-band Strehl")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return ax
+
+
+def psd_maps(ds: xr.Dataset, magnitude: float, controllers=("integrator", "dense", "lstm")):
+    """Per wind direction: log10 PSD maps of each controller, then the ratio maps
+    classical/dense, classical/LSTM, dense/LSTM, cropped to the control radius 1/(2d)."""
+    ctrls = [c for c in controllers if c in ds.controller.values]
+    pairs = [(a, b) for a, b in (("integrator", "dense"), ("integrator", "lstm"), ("dense", "lstm"))
+             if a in ctrls and b in ctrls]
+    dirs = ds.direction_deg.values
+    ncol = len(ctrls) + len(pairs)
+    fig, axes = plt.subplots(len(dirs), ncol, figsize=(2.6 * ncol, 2.5 * len(dirs)), squeeze=False)
+    p = ds["psd"].sel(magnitude=magnitude)
+    fx, fy = ds.fx.values, ds.fy.values
+    ext = [fx[0], fx[-1], fy[0], fy[-1]]
+    lo = float(np.log10(p.where(p > 0).quantile(0.01)))
+    hi = float(np.log10(p.max()))
+    for i, d in enumerate(dirs):
+        for j, c in enumerate(ctrls):
+            im = axes[i, j].imshow(np.log10(p.sel(direction_deg=d, controller=c).values + 1e-30), origin="lower",
+                                   extent=ext, vmin=lo, vmax=hi, cmap="magma")
+            axes[i, j].set_title(f"{LABELS.get(c, c)}\nwind {d:g}°", fontsize=7)
+        fig.colorbar(im, ax=axes[i, len(ctrls) - 1], fraction=0.046, label="log10 PSD")
+        for k, (a, b) in enumerate(pairs):
+            r = p.sel(direction_deg=d, controller=a).values / p.sel(direction_deg=d, controller=b).values
+            im2 = axes[i, len(ctrls) + k].imshow(np.log10(r), origin="lower", extent=ext, cmap="RdBu_r", vmin=-1, vmax=1)
+            axes[i, len(ctrls) + k].set_title(f"{a} / {b}\nwind {d:g}°", fontsize=7)
+        if pairs:
+            fig.colorbar(im2, ax=axes[i, -1], fraction=0.046, label="log10 ratio")
+    for ax in axes.flat:
+        ax.set_xlabel("fx [1/m]", fontsize=7)
+        ax.set_ylabel("fy [1/m]", fontsize=7)
+        ax.tick_params(labelsize=6)
+    fig.suptitle(f"Residual phase PSD at K, NGS magnitude {magnitude:g}", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def save(fig, path) -> Path:
+    """PNG without a timestamp so reruns are byte-comparable."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130, bbox_inches="tight", metadata={"Software": None})
+    return path

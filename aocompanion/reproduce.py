@@ -1,0 +1,138 @@
+"""``aoc reproduce``: run the notebooks in dependency order with papermill and write
+``results/summary.md`` with the headline numbers next to the paper's.
+
+Notebooks run in name order (``00_system``, ``01_campaign``, ``02_training``, then the
+figures); executed copies are kept under ``results/notebooks/``. One Python process drives
+papermill for all notebooks (cheaper than a CLI call each).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import time
+from pathlib import Path
+
+from . import paths
+
+log = logging.getLogger(__name__)
+
+
+def notebook_order(only: list[str] | None = None) -> list[Path]:
+    nbs = sorted(p for p in paths.notebooks_dir().glob("*.ipynb") if not p.name.startswith("_"))
+    if only:
+        unknown = [o for o in only if not any(p.stem == o or p.stem.split("_", 1)[-1] == o for p in nbs)]
+        if unknown:
+            raise ValueError(f"unknown notebook(s) {unknown}; known: {[p.stem for p in nbs]}")
+        nbs = [p for p in nbs if p.stem in only or p.stem.split("_", 1)[-1] in only]
+    return nbs
+
+
+def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bool = True) -> Path:
+    """Execute the notebooks for ``preset``; returns the summary path."""
+    import papermill
+    from tqdm.auto import tqdm
+
+    paths.check_preset(preset)
+    out_dir = paths.results_dir(preset) / "notebooks"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    env_backend = os.environ.setdefault("MPLBACKEND", "Agg")
+    timings = {}
+    nbs = notebook_order(only)
+    for nb in tqdm(nbs, desc=f"notebooks ({preset})", unit="nb", disable=not progress):
+        t = time.perf_counter()
+        log.info("running %s", nb.name)
+        papermill.execute_notebook(str(nb), str(out_dir / nb.name), parameters={"preset": preset},
+                                   kernel_name="python3", cwd=str(paths.notebooks_dir()), progress_bar=False)
+        timings[nb.stem] = time.perf_counter() - t
+    log.info("MPLBACKEND=%s", env_backend)
+    return write_summary(preset, timings)
+
+
+def _fmt(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
+    """Markdown tables of the headline numbers found in ``results/`` (whatever exists)."""
+    import numpy as np
+    import xarray as xr
+
+    from .experiments import PAPER
+
+    res = paths.results_dir(preset)
+    lines = [f"# aocompanion results — preset `{preset}`", ""]
+    f = res / "11_strehl_vs_magnitude.nc"
+    if f.exists():
+        ds = xr.load_dataset(f, engine="h5netcdf")
+        ctrls = [str(c) for c in ds.controller.values]
+        m = ds.strehl_k.mean("sim")
+        sd = ds.strehl_k.std("sim")
+        lines += ["## K-band Strehl (%) vs NGS magnitude",
+                  f"Mean ± sd over {ds.sizes['sim']} paired simulations; Strehl over frames {ds.attrs.get('strehl_frames')}.",
+                  "", "| R mag | photons/subap/frame | " + " | ".join(ctrls) + " |",
+                  "|---|---|" + "---|" * len(ctrls)]
+        for mag, ph in zip(ds.magnitude.values, ds.photons_per_subap.values):
+            cells = [f"{_fmt(float(m.sel(controller=c, magnitude=mag)))} ± {_fmt(float(sd.sel(controller=c, magnitude=mag)))}" for c in ctrls]
+            lines.append(f"| {mag:g} | {ph:.2f} | " + " | ".join(cells) + " |")
+        if "oracle" in ctrls:
+            lines += ["", "Fraction of the integrator→oracle gap closed (mean Strehl):", "",
+                      "| R mag | " + " | ".join(c for c in ctrls if c not in ("integrator", "oracle")) + " |",
+                      "|---|" + "---|" * len([c for c in ctrls if c not in ("integrator", "oracle")])]
+            for mag in ds.magnitude.values:
+                i, o = float(m.sel(controller="integrator", magnitude=mag)), float(m.sel(controller="oracle", magnitude=mag))
+                cells = [f"{(float(m.sel(controller=c, magnitude=mag)) - i) / max(o - i, 1e-9):.2f}"
+                         for c in ctrls if c not in ("integrator", "oracle")]
+                lines.append(f"| {mag:g} | " + " | ".join(cells) + " |")
+        for c in ("dense", "lstm"):
+            if c in ctrls and 16.0 in ds.magnitude.values:
+                integ = ds.strehl_k.sel(controller="integrator", magnitude=16.0)
+                if float(integ.mean()) < 0.1:
+                    lines.append(f"\n{c} at mag 16: the integrator has lost lock (Strehl {_fmt(float(integ.mean()))} %); no ratio quoted.")
+                else:
+                    g = ds.strehl_k.sel(controller=c, magnitude=16.0) / integ - 1
+                    lines.append(f"\n{c} at mag 16: relative K Strehl gain over the integrator {100 * float(g.mean()):+.1f} % "
+                                 f"(sd {100 * float(g.std()):.1f} %); paper: > {100 * PAPER['headline_relative_gain_mag16']:.0f} %.")
+        lines.append("")
+    f = res / "12_single_runs.nc"
+    if f.exists():
+        ds = xr.load_dataset(f, engine="h5netcdf")
+        lines += ["## Single runs (K Strehl %, ours vs paper)", "", "| controller | mag 8 ours | mag 8 paper | mag 16 ours | faint paper |",
+                  "|---|---|---|---|---|"]
+        for c in ds.controller.values:
+            c = str(c)
+            p8 = PAPER["single_runs"]["mag8"].get(c)
+            pf = PAPER["single_runs"]["faint"].get(c)
+            lines.append(f"| {c} | {_fmt(float(ds.strehl_k.sel(controller=c, magnitude=8.0)))} | "
+                         f"{'' if p8 is None else _fmt(p8)} | {_fmt(float(ds.strehl_k.sel(controller=c, magnitude=16.0)))} | "
+                         f"{'' if pf is None else _fmt(pf)} |")
+        lines.append("")
+    for name, title in (("13_wind_speed", "wind multiplier"), ("14_r0", "r0"), ("17_outer_scale", "L0")):
+        f = res / f"{name}.nc"
+        if f.exists():
+            ds = xr.load_dataset(f, engine="h5netcdf")
+            df = (100 * ds.strehl_k.mean("sim")).round(1).to_dataframe().unstack("controller")
+            lines += [f"## K Strehl (%) vs {title}", "", "```", df.to_string(), "```", ""]
+    if timings:
+        lines += ["## Run times", "", "| notebook | seconds |", "|---|---|"]
+        lines += [f"| {k} | {v:.0f} |" for k, v in timings.items()]
+        lines.append(f"| total | {sum(timings.values()):.0f} |")
+    out = res / "summary.md"
+    out.write_text("\n".join(lines) + "\n")
+    return out
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="quick", choices=paths.PRESETS)
+    p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="notebooks to run (e.g. 12_single_runs or single_runs)")
+    p.add_argument("--summary-only", action="store_true", help="rewrite results/summary.md from existing results")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.summary_only:
+        print(write_summary(args.preset))
+        return 0
+    out = reproduce(args.preset, args.only)
+    print(out.read_text())
+    return 0
