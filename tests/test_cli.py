@@ -1,0 +1,55 @@
+"""The ``aoc`` command line: simulate and bench output contracts."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from aocompanion.cli import main
+
+
+def test_simulate_json_has_the_contract_keys(capsys):
+    assert main(["simulate", "--steps", "12", "--burn-in", "4", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("strehl_k", "strehl_marechal", "rms_nm", "photons_per_subap", "steps", "seconds"):
+        assert key in out, key
+    assert out["steps"] == 12 and 0 < out["strehl_k"] <= 1
+    assert out["photons_per_subap"] == pytest.approx(2143.2, rel=1e-3)
+
+
+def test_simulate_batch_gives_lists_and_writes_netcdf(tmp_path, capsys):
+    path = tmp_path / "run.nc"
+    assert main(["simulate", "--steps", "6", "--burn-in", "2", "--batch", "2", "--magnitude", "16",
+                 "--controller", "oracle", "--out", str(path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert isinstance(out["strehl_k"], list) and len(out["strehl_k"]) == 2
+    assert out["seeds"] == [0, 1]
+    import xarray as xr
+
+    ds = xr.load_dataset(path, engine="h5netcdf")
+    assert ds.sizes["sim"] == 2 and "pol_slopes" in ds
+
+
+@pytest.mark.parametrize("argv, word", [
+    (["simulate", "--r0", "-0.1"], "r0_m"),
+    (["simulate", "--L0", "0"], "L0_m"),
+    (["simulate", "--gain", "2.5"], "loop.gain"),
+    (["simulate", "--wind-speed", "1", "2"], "wind-speed"),
+    (["simulate", "--steps", "10", "--burn-in", "10"], "burn-in"),
+])
+def test_simulate_rejects_bad_input_naming_the_parameter(argv, word, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert word in err, err
+
+
+def test_bench_sim_quick_structure():
+    out = subprocess.run([sys.executable, "-m", "aocompanion.cli", "bench", "sim", "--quick", "--json"],
+                         capture_output=True, text=True, check=True)
+    res = json.loads(out.stdout)
+    assert set(res["frames_per_s"]) == {"1", "64"} and all(v > 0 for v in res["frames_per_s"].values())
+    assert res["device"] == "cpu"
+    assert "wfs_total_ms" in res["devices"]["cpu"]["parts_ms_per_frame"]["64"]
