@@ -10,7 +10,8 @@ Measures, for the ``quick`` campaign preset (SPEC §3 timing: 500 frames per sim
 - ``cuda`` (when a GPU is present and ``device`` allows it): one chunk of the paper preset's
   size simulated on the GPU in this process, after a warm-up chunk.
 
-``projected_paper_hours_*`` = 20 000 simulations / rate. With ``quick=True`` (for tests) the
+``projected_paper_hours_*`` = 20 000 simulations / rate. ``load_average`` (1 min, before the
+run) is reported because on a shared machine the rates scale with the cores actually free. With ``quick=True`` (for tests) the
 simulations run fewer frames and the rates are rescaled to 500 frames (the loop's cost is linear
 in the number of frames); the output says so in ``frames_measured``.
 """
@@ -46,7 +47,7 @@ def bench_dataset(quick: bool = False, device: str | None = None, simulator: Any
     """Simulations per minute for the quick campaign and projected hours for the paper one."""
     import torch
 
-    from aocompanion.data.generate import AOSimulator, default_workers, generate
+    from aocompanion.data.generate import AOSimulator, default_workers, generate, quiet_distributed
 
     simulator = simulator or AOSimulator()
     base, cfg = PRESETS["quick"].build()
@@ -63,6 +64,7 @@ def bench_dataset(quick: bool = False, device: str | None = None, simulator: Any
         "preset": "quick", "frames_per_sim": full_steps, "frames_measured": campaign.steps,
         "sims_per_chunk": campaign.sims_per_chunk, "cpu_count": os.cpu_count(), "workers": workers,
         "paper_n_sims": n_paper, "torch": torch.__version__,
+        "load_average": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
     }
     want_cpu = device in (None, "cpu")
     want_cuda = device in (None, "cuda") and torch.cuda.is_available()
@@ -84,8 +86,10 @@ def bench_dataset(quick: bool = False, device: str | None = None, simulator: Any
                                  "sims_per_minute": round(single, 3)}
         from distributed import Client, LocalCluster
 
+        quiet_distributed()
         t0 = time.perf_counter()
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0")
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
+                               silence_logs=logging.WARNING)
         client = Client(cluster)
         start_s = time.perf_counter() - t0
         try:

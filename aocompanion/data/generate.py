@@ -240,6 +240,13 @@ def default_workers() -> int:
         return os.cpu_count() or 1
 
 
+def quiet_distributed() -> None:
+    """distributed logs its start-up and shutdown at INFO through its own configuration; keep a
+    run quiet unless this package's logging is at INFO (``aoc -v``)."""
+    if not log.isEnabledFor(logging.INFO):
+        logging.getLogger("distributed").setLevel(logging.WARNING)
+
+
 def _check_layers(campaign: Campaign, cfg: Any) -> None:
     n = getattr(getattr(cfg, "atmosphere", None), "n_layers", None)
     if n is not None and n != campaign.distributions.n_layers:
@@ -346,10 +353,7 @@ def _run_on_dask(path, campaign, cfg, missing, simulator, device, torch_threads,
                 own_client = client = Client(scheduler)
             else:
                 n = workers if workers is not None else min(default_workers(), len(missing))
-                if not log.isEnabledFor(logging.INFO):
-                    # distributed logs its start-up and shutdown at INFO through its own config;
-                    # keep a quiet run quiet.
-                    logging.getLogger("distributed").setLevel(logging.WARNING)
+                quiet_distributed()
                 cluster = LocalCluster(n_workers=max(1, n), threads_per_worker=1, processes=True,
                                        dashboard_address=":0",  # any free port: never clash
                                        silence_logs=logging.WARNING)

@@ -26,7 +26,10 @@ from aocompanion.data.campaign import Campaign
 # set; (2) 160 training simulations still cover the 4-dimensional space of r0, wind speeds and
 # magnitude with ~20 simulations per magnitude unit, enough for the Strehl-vs-magnitude trend;
 # (3) the campaign must fit the SPEC §7 one-hour budget on a 2-core laptop beside training and
-# the figures — see ``aoc bench dataset`` for the measured rate on a given machine.
+# the figures. Measured (``aoc bench dataset``, 2-core machine shared with other jobs, load 3-6):
+# one worker process simulates 25 sims/min (batch 8, one thread; ~50 sims/min when the machine
+# was quieter), the 2-worker cluster end to end 8.5 sims/min under that load — so 200
+# simulations take ~4 min on an idle 2-core laptop and ~25 min on a heavily shared one.
 QUICK_N_SIMS = 200
 PAPER_N_SIMS = 20_000
 
