@@ -1,0 +1,115 @@
+"""Checkpoints of a predictor and its training state.
+
+A checkpoint is one ``torch.save`` file holding only plain Python types and tensors, so that
+it loads with ``torch.load(weights_only=True)`` (no pickled code is executed on load):
+
+- ``format`` / ``version``: identify the file;
+- ``kind`` ('dense' | 'lstm'), ``model_config`` (dict), ``mask`` (bool [n, n]),
+  ``scale_arcsec`` (float), ``history``, ``lead``: everything needed to rebuild the predictor
+  and drive it in the loop (see :func:`aocompanion.control.learned.load_controller`);
+- ``model``: the predictor's state_dict;
+- training state (absent in an exported-weights-only file): ``discriminator`` /
+  ``discriminator_config``, ``opt_p`` / ``opt_d`` (optimiser state_dicts), ``epoch`` (epochs
+  completed), ``step`` (optimiser steps done), ``position`` (samples of the current epoch
+  already consumed on this rank), ``partial`` (running sums of the current epoch's metrics),
+  ``rng`` (python / numpy / torch / cuda generator states), ``sampler`` (seed, epoch,
+  position), ``history_rows`` (metrics of completed epochs), ``best_val``,
+  ``train_config`` (dict).
+
+Writes are atomic (temporary file + ``os.replace``) so a kill during a save leaves the
+previous checkpoint intact.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import random
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+FORMAT = "aocompanion-predictor"
+VERSION = 1
+REQUIRED = ("format", "version", "kind", "model_config", "mask", "scale_arcsec", "model")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file is missing, truncated, corrupted or not one of ours."""
+
+
+def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
+    """Atomically write ``payload`` (plus format and version) to ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {"format": FORMAT, "version": VERSION, **payload}
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(data, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read and validate a checkpoint; raise :class:`CheckpointError` naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        data = torch.load(path, map_location=map_location, weights_only=True)
+    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile,
+            pickle.UnpicklingError, AttributeError, KeyError, IndexError) as err:
+        raise CheckpointError(
+            f"checkpoint {path} is truncated or corrupted and cannot be read "
+            f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})"
+        ) from err
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not an aocompanion predictor checkpoint")
+    if data.get("version") != VERSION:
+        raise CheckpointError(f"checkpoint {path} has version {data.get('version')!r}; "
+                              f"this code reads version {VERSION}")
+    missing = [k for k in REQUIRED if k not in data]
+    if missing:
+        raise CheckpointError(f"checkpoint {path} lacks {', '.join(missing)}")
+    return data
+
+
+def resolve_checkpoint(path: str | os.PathLike, prefer: tuple[str, ...] = ("best.pt", "last.pt")) -> Path:
+    """A checkpoint file given a file or a training directory (best.pt, else last.pt)."""
+    path = Path(path)
+    if path.is_dir():
+        for name in prefer:
+            if (path / name).is_file():
+                return path / name
+        raise CheckpointError(f"no checkpoint ({' or '.join(prefer)}) in {path}")
+    return path
+
+
+# --- random states ---------------------------------------------------------------------
+
+def rng_state() -> dict[str, Any]:
+    """Python, numpy and torch (CPU and CUDA) generator states as plain types / tensors."""
+    py = random.getstate()
+    name, keys, pos, has_gauss, gauss = np.random.get_state()
+    state: dict[str, Any] = {
+        "python": [py[0], list(py[1]), py[2]],
+        "numpy": {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                  "has_gauss": int(has_gauss), "gauss": float(gauss)},
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restore what :func:`rng_state` saved."""
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    n = state["numpy"]
+    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])

@@ -1,0 +1,88 @@
+"""Model and training sizes per preset (SPEC §7): ``smoke``, ``quick``, ``paper``.
+
+- ``paper``: the paper's widths (SPEC §4): dense 3 blocks x 5 layers x 32 filters, ConvLSTM
+  encoder 128 filters with a 2-channel predictor layer, discriminator 64-128-256-512 filters
+  (the paper's "[512 x 1]" output). The paper gives no epoch count; 30 epochs over the 100 000
+  windows' samples is this project's choice, meant for a GPU.
+- ``quick``: narrower and shallower networks so both models train on a 2-core CPU in about
+  10-15 minutes together on the quick campaign (~23 000 training samples) and run inside the
+  1.25 ms loop budget: dense 3 blocks x 3 layers x 16 filters, ConvLSTM encoder 16 filters,
+  discriminator 16-32-64-128. Each epoch is capped at ``max_steps_per_epoch`` optimiser steps
+  (a random subset of the training set, a different one each epoch).
+- ``smoke``: tiny networks, 1 short epoch — seconds, for tests and notebook checks only.
+
+All presets keep the paper's history (20 frames), batch 32, Adam 1e-4 and gamma 5.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from aocompanion.models.convlstm import LSTMConfig
+from aocompanion.models.dense import DenseConfig
+from aocompanion.models.discriminator import DiscriminatorConfig
+
+
+@dataclass(frozen=True)
+class TrainPreset:
+    """Widths of every network and the length of training for one preset.
+
+    lstm_epochs / lstm_max_steps override the dense values for the ConvLSTM, whose
+    back-propagation through 20 frames costs more per sample.
+    """
+
+    name: str
+    dense: DenseConfig
+    lstm: LSTMConfig
+    discriminator: DiscriminatorConfig
+    epochs: int
+    max_steps_per_epoch: int | None
+    lstm_epochs: int
+    lstm_max_steps_per_epoch: int | None
+    batch_size: int = 32
+    lr: float = 1e-4
+    gamma: float = 5.0
+
+    def model_config(self, kind: str) -> dict:
+        if kind == "dense":
+            return self.dense.to_dict()
+        if kind == "lstm":
+            return self.lstm.to_dict()
+        raise ValueError(f"model kind must be 'dense' or 'lstm', got {kind!r}")
+
+    def epochs_for(self, kind: str) -> int:
+        return self.lstm_epochs if kind == "lstm" else self.epochs
+
+    def max_steps_for(self, kind: str) -> int | None:
+        return self.lstm_max_steps_per_epoch if kind == "lstm" else self.max_steps_per_epoch
+
+
+PRESETS: dict[str, TrainPreset] = {
+    "smoke": TrainPreset(
+        "smoke",
+        dense=DenseConfig(width=8, blocks=2, layers=2),
+        lstm=LSTMConfig(encoder=8, predictor=2),
+        discriminator=DiscriminatorConfig(channels=(8, 16, 32, 64)),
+        epochs=1, max_steps_per_epoch=20, lstm_epochs=1, lstm_max_steps_per_epoch=20,
+    ),
+    "quick": TrainPreset(
+        "quick",
+        dense=DenseConfig(width=16, blocks=3, layers=3),
+        lstm=LSTMConfig(encoder=16, predictor=2),
+        discriminator=DiscriminatorConfig(channels=(16, 32, 64, 128)),
+        epochs=8, max_steps_per_epoch=400, lstm_epochs=6, lstm_max_steps_per_epoch=300,
+    ),
+    "paper": TrainPreset(
+        "paper",
+        dense=DenseConfig(width=32, blocks=3, layers=5),
+        lstm=LSTMConfig(encoder=128, predictor=2),
+        discriminator=DiscriminatorConfig(channels=(64, 128, 256, 512)),
+        epochs=30, max_steps_per_epoch=None, lstm_epochs=30, lstm_max_steps_per_epoch=None,
+    ),
+}
+
+
+def train_preset(name: str) -> TrainPreset:
+    if name not in PRESETS:
+        raise ValueError(f"unknown training preset {name!r}; known: {', '.join(PRESETS)}")
+    return PRESETS[name]

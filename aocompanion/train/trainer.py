@@ -1,0 +1,562 @@
+"""Adversarial training of a slope predictor (paper §3, SPEC §4).
+
+Per optimiser step, on a batch of (inputs s [B, 2T, n, n], targets s* [B, 2, n, n]):
+
+1. predictor:  L_P = L1(P(s), s*) + gamma * BCE(D(P(s)), 1)       (Adam on P)
+2. discriminator: L_D = BCE(D(s_new), 1) + BCE(D(P(s).detach()), 0)  (Adam on D)
+
+where s_new is the newest input POL frame of each sample (the "real" slopes the prior makes
+the outputs resemble). ``L1`` is the paper's vector 1-norm (sum over the valid slopes of a
+sample, averaged over the batch) by default, or the mean over valid slopes
+(``l1_reduction='mean'``); note that the choice sets the relative weight of gamma
+**(decision: 'sum', the paper's formula)**. ``prior=False`` (``--no-prior``) drops D
+entirely (gamma 0).
+
+Data: any ``torch.utils.data.Dataset`` yielding ``(inputs [2T, n, n], target [2, n, n])``
+float32 tensors, already normalised, with channel ``2k + a`` = axis a of frame k (oldest
+first); the ConvLSTM sees ``inputs.view(T, 2, n, n)``.
+
+Determinism and resume: the epoch's sample order is a pure function of (seed, epoch)
+(``EpochSampler``), checkpoints store every random state and the position inside the epoch,
+and the loader runs in the main process by default, so a run that is killed and resumed from
+``last.pt`` reaches bit-identical weights on CPU.
+
+Scale-out: under ``torchrun`` (``WORLD_SIZE > 1``) the process group is initialised (gloo on
+CPU, nccl on CUDA), the predictor and the discriminator are wrapped in
+``DistributedDataParallel``, each rank reads its shard of every epoch's permutation, metrics
+are all-reduced and only rank 0 writes files.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.nn import functional as F
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from aocompanion.models import MODEL_KINDS, build_predictor
+from aocompanion.models.discriminator import Discriminator, DiscriminatorConfig
+from aocompanion.train.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+
+log = logging.getLogger(__name__)
+
+METRIC_COLUMNS = ("epoch", "train_l1", "train_adv", "disc_loss", "disc_acc", "val_l1", "seconds",
+                  "samples_per_s")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """What to train and how.
+
+    kind : 'dense' or 'lstm'.
+    model : predictor architecture as a dict of :class:`DenseConfig` / :class:`LSTMConfig`
+        fields (empty: the paper's widths).
+    discriminator : discriminator filters per strided convolution.
+    epochs : epochs to reach (>= 1); a resumed run continues up to this number.
+    batch_size : samples per optimiser step and rank (>= 1; paper 32).
+    lr : Adam learning rate of both networks (> 0; paper 1e-4).
+    betas : Adam betas, each in [0, 1).
+    gamma : weight of the adversarial loss (>= 0; paper 5).
+    prior : train with the discriminator; False is ``--no-prior`` (gamma ignored).
+    l1_reduction : 'sum' (paper's 1-norm per sample, batch mean) or 'mean' (per slope).
+    seed : seeds initialisation and the epochs' sample order.
+    max_steps_per_epoch : cap on optimiser steps per epoch (None: the whole training set).
+    checkpoint_every : also write last.pt every this many steps inside an epoch (0: only at
+        epoch ends), so a kill loses little work.
+    num_workers : DataLoader worker processes (0: main process).
+    progress : show a tqdm progress bar (rank 0 only).
+    """
+
+    kind: str = "dense"
+    model: dict = field(default_factory=dict)
+    discriminator: tuple[int, ...] = (64, 128, 256, 512)
+    epochs: int = 10
+    batch_size: int = 32
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    gamma: float = 5.0
+    prior: bool = True
+    l1_reduction: str = "sum"
+    seed: int = 0
+    max_steps_per_epoch: int | None = None
+    checkpoint_every: int = 0
+    num_workers: int = 0
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.kind not in MODEL_KINDS:
+            raise ValueError(f"TrainConfig.kind must be one of {MODEL_KINDS}, got {self.kind!r}")
+        object.__setattr__(self, "discriminator", tuple(self.discriminator))
+        object.__setattr__(self, "betas", tuple(self.betas))
+        for name in ("epochs", "batch_size"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"TrainConfig.{name} must be an integer >= 1, got {v!r}")
+        if not (isinstance(self.lr, (int, float)) and self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"TrainConfig.lr must be a finite number > 0, got {self.lr!r}")
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            raise ValueError(f"TrainConfig.betas must be two numbers in [0, 1), got {self.betas!r}")
+        if not (self.gamma >= 0 and math.isfinite(self.gamma)):
+            raise ValueError(f"TrainConfig.gamma must be a finite number >= 0, got {self.gamma!r}")
+        if self.l1_reduction not in ("sum", "mean"):
+            raise ValueError(f"TrainConfig.l1_reduction must be 'sum' or 'mean', got {self.l1_reduction!r}")
+        if self.max_steps_per_epoch is not None and (
+                not isinstance(self.max_steps_per_epoch, int) or self.max_steps_per_epoch < 1):
+            raise ValueError(f"TrainConfig.max_steps_per_epoch must be None or an integer >= 1, "
+                             f"got {self.max_steps_per_epoch!r}")
+        for name in ("checkpoint_every", "num_workers"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 0:
+                raise ValueError(f"TrainConfig.{name} must be an integer >= 0, got {v!r}")
+        DiscriminatorConfig(channels=self.discriminator)  # validates the filters
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["discriminator"] = list(self.discriminator)
+        d["betas"] = list(self.betas)
+        return d
+
+
+@dataclass
+class TrainResult:
+    """Outcome of :meth:`Trainer.fit`: per-epoch metric rows and the checkpoint paths."""
+
+    history: list[dict[str, float]]
+    last: Path | None
+    best: Path | None
+    best_val: float
+    stopped_early: bool = False
+
+
+class EpochSampler(Sampler[int]):
+    """Sample order as a pure function of (seed, epoch): resumable without hidden state.
+
+    Epoch e uses ``torch.randperm(n)`` from a generator seeded with ``seed + e``; the
+    permutation is padded (by wrapping) to a multiple of ``world`` and rank r takes every
+    world-th index from r, as ``DistributedSampler`` does. ``limit`` keeps the first
+    ``limit`` indices of the rank's shard (a capped epoch); ``position`` skips the first
+    ``position`` of those (resuming inside an epoch).
+    """
+
+    def __init__(self, n: int, *, shuffle: bool, seed: int, rank: int = 0, world: int = 1,
+                 limit: int | None = None) -> None:
+        if n < 1:
+            raise ValueError("EpochSampler needs a non-empty data set")
+        self.n, self.shuffle, self.seed, self.rank, self.world = n, shuffle, seed, rank, world
+        self.limit = limit
+        self.epoch = 0
+        self.position = 0
+
+    def set_epoch(self, epoch: int, position: int = 0) -> None:
+        self.epoch, self.position = int(epoch), int(position)
+
+    def shard_size(self) -> int:
+        per_rank = math.ceil(self.n / self.world)
+        return per_rank if self.limit is None else min(per_rank, self.limit)
+
+    def _indices(self) -> list[int]:
+        if self.shuffle:
+            g = torch.Generator().manual_seed(self.seed + self.epoch)
+            order = torch.randperm(self.n, generator=g).tolist()
+        else:
+            order = list(range(self.n))
+        total = math.ceil(self.n / self.world) * self.world
+        order = (order * math.ceil(total / len(order)))[:total]
+        return order[self.rank::self.world][: self.shard_size()]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._indices()[self.position:])
+
+    def __len__(self) -> int:
+        return self.shard_size() - self.position
+
+    def state_dict(self) -> dict[str, int]:
+        return {"seed": self.seed, "epoch": self.epoch, "position": self.position}
+
+
+def _dist_info() -> tuple[bool, int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    return world > 1, rank, world
+
+
+class Trainer:
+    """Trains one predictor (and its discriminator) and writes checkpoints and metrics.
+
+    Parameters
+    ----------
+    config : :class:`TrainConfig`.
+    train_data, val_data : datasets of (inputs [2T, n, n], target [2, n, n]); ``val_data``
+        may be None (then ``val_l1`` is NaN and best.pt follows the training loss).
+    out_dir : where best.pt, last.pt, metrics.csv and metrics.png go.
+    mask : bool [n, n] valid subapertures (default: ``train_data.mask``).
+    scale_arcsec : normalisation of the data (default: ``train_data.scale_arcsec``); stored
+        in the checkpoint so the controller can undo it.
+    device : 'cpu' / 'cuda' / None (CUDA when present; the local rank's GPU under torchrun).
+    data_info : JSON-able description of the data, stored in the checkpoint.
+    """
+
+    def __init__(self, config: TrainConfig, train_data: Dataset, val_data: Dataset | None,
+                 out_dir: str | os.PathLike, mask: torch.Tensor | None = None,
+                 scale_arcsec: float | None = None, device: str | torch.device | None = None,
+                 data_info: dict | None = None) -> None:
+        self.config = config
+        self.out_dir = Path(out_dir)
+        self.train_data, self.val_data = train_data, val_data
+        mask = mask if mask is not None else getattr(train_data, "mask", None)
+        scale = scale_arcsec if scale_arcsec is not None else getattr(train_data, "scale_arcsec", None)
+        if mask is None or scale is None:
+            raise ValueError("Trainer needs mask and scale_arcsec (arguments or dataset attributes)")
+        self.mask = torch.as_tensor(mask, dtype=torch.bool).cpu()
+        self.scale_arcsec = float(scale)
+        if not (self.scale_arcsec > 0 and math.isfinite(self.scale_arcsec)):
+            raise ValueError(f"scale_arcsec must be a finite number > 0, got {scale!r}")
+        self.history = int(getattr(train_data, "history", config.model.get("history", 20)))
+        self.lead = int(getattr(train_data, "lead", 2))
+        self.data_info = data_info or {}
+
+        self.distributed, self.rank, self.world = _dist_info()
+        if self.distributed and not dist.is_initialized():
+            backend = "nccl" if torch.cuda.is_available() and device != "cpu" else "gloo"
+            dist.init_process_group(backend)
+        if device is None:
+            if torch.cuda.is_available():
+                device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}" if self.distributed else "cuda"
+            else:
+                device = "cpu"
+        self.device = torch.device(device)
+        if self.device.type == "cuda":
+            torch.cuda.set_device(self.device)
+
+        sample_x, sample_y = train_data[0]
+        n_sub = int(self.mask.shape[-1])
+        model_cfg = {"n_sub": n_sub, **config.model}
+        model_cfg.setdefault("history", self.history)
+        if config.kind == "dense" and sample_x.shape[0] != 2 * model_cfg["history"]:
+            raise ValueError(f"the data's inputs have {sample_x.shape[0]} channels but the dense "
+                             f"model expects 2 * history = {2 * model_cfg['history']}")
+        if tuple(sample_y.shape) != (2, n_sub, n_sub):
+            raise ValueError(f"targets must be [2, {n_sub}, {n_sub}], got {list(sample_y.shape)}")
+
+        torch.manual_seed(config.seed)  # same initial weights on every rank
+        self.model = build_predictor(config.kind, model_cfg, mask=self.mask).to(self.device)
+        self.model_config = self.model.config.to_dict()
+        self.disc_config = DiscriminatorConfig(channels=config.discriminator, n_sub=n_sub)
+        self.disc = Discriminator(self.disc_config).to(self.device) if config.prior else None
+        self.opt_p = torch.optim.Adam(self.model.parameters(), lr=config.lr, betas=config.betas)
+        self.opt_d = (torch.optim.Adam(self.disc.parameters(), lr=config.lr, betas=config.betas)
+                      if self.disc is not None else None)
+        if self.distributed:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.model_ddp: nn.Module = nn.parallel.DistributedDataParallel(self.model, device_ids=ids)
+            self.disc_ddp = (nn.parallel.DistributedDataParallel(self.disc, device_ids=ids)
+                             if self.disc is not None else None)
+        else:
+            self.model_ddp, self.disc_ddp = self.model, self.disc
+
+        self.sampler = EpochSampler(len(train_data), shuffle=True, seed=config.seed, rank=self.rank,
+                                    world=self.world,
+                                    limit=None if config.max_steps_per_epoch is None
+                                    else config.max_steps_per_epoch * config.batch_size)
+        self.loader = DataLoader(train_data, batch_size=config.batch_size, sampler=self.sampler,
+                                 num_workers=config.num_workers,
+                                 pin_memory=self.device.type == "cuda", drop_last=False)
+        self.n_valid = int(self.mask.sum())
+
+        self.epoch = 0  # epochs completed
+        self.step = 0  # optimiser steps done
+        self.position = 0  # samples of the current epoch consumed on this rank
+        self.partial = self._zero_sums()
+        self.history_rows: list[dict[str, float]] = []
+        self.best_val = math.inf
+
+    # --- the math ------------------------------------------------------------------------
+    def _predict(self, net: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        if self.config.kind == "lstm":
+            b, c, h, w = x.shape
+            x = x.view(b, c // 2, 2, h, w)
+        return net(x)
+
+    def _l1(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        # Outside the mask both are zero (the model masks its output, the data is zero
+        # there), so summing over the whole map sums over the valid slopes only.
+        per_sample = (pred - target).abs().flatten(1).sum(1)
+        if self.config.l1_reduction == "mean":
+            per_sample = per_sample / (2 * self.n_valid)
+        return per_sample.mean()
+
+    @staticmethod
+    def _zero_sums() -> dict[str, float]:
+        return {"l1": 0.0, "adv": 0.0, "dloss": 0.0, "dcorrect": 0.0, "n": 0.0, "seconds": 0.0}
+
+    def _train_step(self, x: torch.Tensor, y: torch.Tensor) -> dict[str, float]:
+        cfg = self.config
+        pred = self._predict(self.model_ddp, x)
+        l1 = self._l1(pred, y)
+        out = {"l1": float(l1.detach()), "adv": math.nan, "dloss": math.nan, "dcorrect": math.nan}
+        if self.disc is None:
+            loss = l1
+        else:
+            # The predictor's adversarial term goes through the bare module with D's weights
+            # frozen: only d adv / d pred is needed, so no gradient for D is computed (nor
+            # synchronised across ranks).
+            self.disc.requires_grad_(False)
+            adv = F.binary_cross_entropy_with_logits(self.disc(pred), torch.ones(len(x), device=x.device))
+            self.disc.requires_grad_(True)
+            loss = l1 + cfg.gamma * adv
+            out["adv"] = float(adv.detach())
+        self.opt_p.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt_p.step()
+
+        if self.disc is not None:
+            real = x[:, -2:]
+            fake = pred.detach()
+            # One call on [real; fake]: DDP wants one forward per backward, and without
+            # batch normalisation this equals two separate calls.
+            logits = self.disc_ddp(torch.cat([real, fake], dim=0))
+            labels = torch.cat([torch.ones(len(x), device=x.device), torch.zeros(len(x), device=x.device)])
+            per = F.binary_cross_entropy_with_logits(logits, labels, reduction="none")
+            d_loss = per[: len(x)].mean() + per[len(x):].mean()
+            self.opt_d.zero_grad(set_to_none=True)
+            d_loss.backward()
+            self.opt_d.step()
+            out["dloss"] = float(d_loss.detach())
+            out["dcorrect"] = float(((logits.detach() > 0) == (labels > 0.5)).float().mean())
+        return out
+
+    @torch.no_grad()
+    def evaluate(self, data: Dataset | None = None) -> float:
+        """Mean L1 (the training reduction) of the predictor on ``data`` (default: val)."""
+        data = data if data is not None else self.val_data
+        if data is None or len(data) == 0:
+            return math.nan
+        self.model.eval()
+        sampler = EpochSampler(len(data), shuffle=False, seed=0, rank=self.rank, world=self.world)
+        loader = DataLoader(data, batch_size=max(self.config.batch_size, 64), sampler=sampler,
+                            num_workers=self.config.num_workers)
+        total = torch.zeros(2, dtype=torch.float64, device=self.device)
+        for x, y in loader:
+            x, y = x.to(self.device), y.to(self.device)
+            total[0] += float(self._l1(self._predict(self.model, x), y)) * len(x)
+            total[1] += len(x)
+        if self.distributed:
+            dist.all_reduce(total)
+        self.model.train()
+        return float(total[0] / total[1])
+
+    # --- checkpoints ---------------------------------------------------------------------
+    def _payload(self) -> dict[str, Any]:
+        return {
+            "kind": self.config.kind,
+            "model_config": self.model_config,
+            "mask": self.mask.clone(),
+            "scale_arcsec": self.scale_arcsec,
+            "history": int(self.model_config.get("history", self.history)),
+            "lead": self.lead,
+            "model": self.model.state_dict(),
+            "discriminator": self.disc.state_dict() if self.disc is not None else None,
+            "discriminator_config": self.disc_config.to_dict(),
+            "opt_p": self.opt_p.state_dict(),
+            "opt_d": self.opt_d.state_dict() if self.opt_d is not None else None,
+            "epoch": self.epoch,
+            "step": self.step,
+            "position": self.position,
+            "partial": dict(self.partial),
+            "rng": rng_state(),
+            "sampler": self.sampler.state_dict(),
+            "history_rows": [dict(r) for r in self.history_rows],
+            "best_val": self.best_val,
+            "train_config": self.config.to_dict(),
+            "data": self.data_info,
+            "world_size": self.world,
+        }
+
+    def _save(self, name: str) -> Path | None:
+        path = self.out_dir / name
+        if self.rank == 0:
+            save_checkpoint(path, self._payload())
+        if self.distributed:
+            dist.barrier()
+        return path
+
+    def resume_from(self, path: str | os.PathLike) -> None:
+        """Restore the full training state from a checkpoint written by this trainer."""
+        ck = load_checkpoint(path, map_location=self.device)
+        if ck["kind"] != self.config.kind or ck["model_config"] != self.model_config:
+            raise CheckpointError(f"checkpoint {path} holds a {ck['kind']} model {ck['model_config']}, "
+                                  f"not the {self.config.kind} model {self.model_config} being trained")
+        if "opt_p" not in ck or "rng" not in ck:
+            raise CheckpointError(f"checkpoint {path} has no training state to resume from")
+        if (ck.get("discriminator") is None) != (self.disc is None):
+            raise CheckpointError(f"checkpoint {path} was trained with prior="
+                                  f"{ck.get('discriminator') is not None}, this run has prior={self.disc is not None}")
+        if int(ck.get("world_size", 1)) != self.world and int(ck.get("position", 0)) != 0:
+            raise CheckpointError(f"checkpoint {path} stopped inside an epoch with world size "
+                                  f"{ck.get('world_size')}; resume it with the same number of processes")
+        self.model.load_state_dict(ck["model"])
+        self.opt_p.load_state_dict(ck["opt_p"])
+        if self.disc is not None:
+            self.disc.load_state_dict(ck["discriminator"])
+            self.opt_d.load_state_dict(ck["opt_d"])
+        self.epoch, self.step, self.position = int(ck["epoch"]), int(ck["step"]), int(ck["position"])
+        self.partial = {k: float(v) for k, v in ck["partial"].items()}
+        self.history_rows = [dict(r) for r in ck["history_rows"]]
+        self.best_val = float(ck["best_val"])
+        set_rng_state(ck["rng"])
+        log.info("resumed %s at epoch %d, step %d, position %d", path, self.epoch, self.step, self.position)
+
+    # --- metrics files -------------------------------------------------------------------
+    def _write_metrics(self) -> None:
+        if self.rank != 0:
+            return
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        tmp = self.out_dir / "metrics.csv.tmp"
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
+            writer.writeheader()
+            for row in self.history_rows:
+                writer.writerow({k: row[k] for k in METRIC_COLUMNS})
+        os.replace(tmp, self.out_dir / "metrics.csv")
+        plot_metrics(self.history_rows, self.out_dir / "metrics.png", title=f"{self.config.kind} predictor")
+
+    # --- the loop ------------------------------------------------------------------------
+    def fit(self, resume: bool = False, stop_after_steps: int | None = None) -> TrainResult:
+        """Train up to ``config.epochs`` epochs.
+
+        resume : continue from ``out_dir/last.pt`` when it exists.
+        stop_after_steps : stop (as if killed) once this many optimiser steps are done in
+            total, after writing last.pt; for tests of resumption.
+        """
+        cfg = self.config
+        last = self.out_dir / "last.pt"
+        if resume and last.exists():
+            self.resume_from(last)
+        elif resume:
+            log.warning("--resume: %s does not exist, starting from scratch", last)
+        self.model.train()
+        if self.disc is not None:
+            self.disc.train()
+        bar_enabled = cfg.progress and self.rank == 0
+        while self.epoch < cfg.epochs:
+            self.sampler.set_epoch(self.epoch, self.position)
+            steps_left = len(self.loader)
+            bar = _progress(steps_left, f"epoch {self.epoch + 1}/{cfg.epochs}", bar_enabled)
+            t0 = time.perf_counter() - self.partial["seconds"]
+            for x, y in self.loader:
+                x, y = x.to(self.device, non_blocking=True), y.to(self.device, non_blocking=True)
+                m = self._train_step(x, y)
+                b = len(x)
+                self.step += 1
+                self.position += b
+                self.partial["n"] += b
+                for key in ("l1", "adv", "dloss", "dcorrect"):
+                    self.partial[key] += m[key] * b
+                self.partial["seconds"] = time.perf_counter() - t0
+                if bar is not None:
+                    rate = self.partial["n"] * self.world / max(self.partial["seconds"], 1e-9)
+                    post = {"l1": f"{m['l1']:.4g}", "samples/s": f"{rate:.0f}"}
+                    if self.disc is not None:
+                        post["d_acc"] = f"{m['dcorrect']:.2f}"
+                    bar.set_postfix(post, refresh=False)
+                    bar.update(1)
+                killed = stop_after_steps is not None and self.step >= stop_after_steps
+                if killed or (cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0):
+                    self._save("last.pt")
+                if killed:
+                    if bar is not None:
+                        bar.close()
+                    return TrainResult(self.history_rows, last, self._best_path(), self.best_val, True)
+            if bar is not None:
+                bar.close()
+            self._finish_epoch()
+        return TrainResult(self.history_rows, last, self._best_path(), self.best_val)
+
+    def _finish_epoch(self) -> None:
+        sums = torch.tensor([self.partial[k] for k in ("l1", "adv", "dloss", "dcorrect", "n")],
+                            dtype=torch.float64, device=self.device)
+        if self.distributed:
+            dist.all_reduce(sums)
+        l1, adv, dloss, dcorrect, n = sums.tolist()
+        seconds = self.partial["seconds"]
+        val = self.evaluate()
+        row = {
+            "epoch": self.epoch + 1,
+            "train_l1": l1 / n,
+            "train_adv": adv / n if self.disc is not None else math.nan,
+            "disc_loss": dloss / n if self.disc is not None else math.nan,
+            "disc_acc": dcorrect / n if self.disc is not None else math.nan,
+            "val_l1": val,
+            "seconds": seconds,
+            "samples_per_s": n / max(seconds, 1e-9),
+        }
+        self.history_rows.append(row)
+        log.info("epoch %d: %s", row["epoch"], ", ".join(f"{k}={v:.4g}" for k, v in row.items()))
+        self.epoch += 1
+        self.position = 0
+        self.partial = self._zero_sums()
+        score = val if math.isfinite(val) else row["train_l1"]
+        improved = score < self.best_val
+        if improved:
+            self.best_val = score
+        self._save("last.pt")
+        if improved:
+            self._save("best.pt")
+        self._write_metrics()
+
+    def _best_path(self) -> Path | None:
+        p = self.out_dir / "best.pt"
+        return p if p.exists() else None
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="step", leave=False, dynamic_ncols=True)
+
+
+def plot_metrics(rows: list[dict[str, float]], path: str | os.PathLike, title: str = "") -> None:
+    """Training and validation L1 (log scale) and the discriminator's accuracy per epoch."""
+    if not rows:
+        return
+    from matplotlib.figure import Figure  # no pyplot: no global state, no GUI backend
+
+    epochs = [r["epoch"] for r in rows]
+    fig = Figure(figsize=(8, 3.2))
+    ax1, ax2 = fig.subplots(1, 2)
+    ax1.plot(epochs, [r["train_l1"] for r in rows], "o-", label="train L1")
+    if any(math.isfinite(r["val_l1"]) for r in rows):
+        ax1.plot(epochs, [r["val_l1"] for r in rows], "s-", label="validation L1")
+    ax1.set_yscale("log")
+    ax1.set_xlabel("epoch")
+    ax1.set_ylabel("L1 (normalised slopes)")
+    ax1.legend()
+    ax2.plot(epochs, [r["disc_acc"] for r in rows], "o-", color="C2", label="D accuracy")
+    ax2.axhline(0.5, color="grey", ls=":", lw=1)
+    ax2.set_ylim(0, 1)
+    ax2.set_xlabel("epoch")
+    ax2.set_ylabel("discriminator accuracy")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    tmp = Path(path).with_name(Path(path).name + ".tmp.png")
+    fig.savefig(tmp, dpi=100, metadata={"Software": None})
+    os.replace(tmp, path)

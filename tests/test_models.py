@@ -1,0 +1,122 @@
+"""Predictor and discriminator architectures (issue 4, "what it must show" 1)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from aocompanion.models import ConvLSTMPredictor, DenseCNN, Discriminator, build_predictor
+from aocompanion.models.convlstm import LSTMConfig, lstm_parameter_count
+from aocompanion.models.dense import DenseConfig, dense_parameter_count
+from aocompanion.models.discriminator import DiscriminatorConfig, discriminator_parameter_count
+from aocompanion.train.presets import PRESETS
+
+
+def _n_params(m: torch.nn.Module) -> int:
+    return sum(p.numel() for p in m.parameters())
+
+
+def _disc_mask(n: int = 16) -> torch.Tensor:
+    yy, xx = torch.meshgrid(torch.arange(n) - 7.5, torch.arange(n) - 7.5, indexing="ij")
+    r2 = xx**2 + yy**2
+    return (r2 <= 64) & (r2 >= 2)
+
+
+def test_paper_widths_shapes_and_parameter_counts():
+    torch.manual_seed(0)
+    p = PRESETS["paper"]
+    dense, lstm, disc = DenseCNN(p.dense), ConvLSTMPredictor(p.lstm), Discriminator(p.discriminator)
+    y_dense = dense(torch.randn(3, 40, 16, 16))
+    y_lstm = lstm(torch.randn(3, 20, 2, 16, 16))
+    logits = disc(torch.randn(3, 2, 16, 16))
+    print(f"\npaper widths: dense {_n_params(dense)} parameters, out {list(y_dense.shape)}; "
+          f"ConvLSTM {_n_params(lstm)}, out {list(y_lstm.shape)}; "
+          f"discriminator {_n_params(disc)}, out {list(logits.shape)}")
+    assert y_dense.shape == (3, 2, 16, 16) and y_lstm.shape == (3, 2, 16, 16) and logits.shape == (3,)
+    # Hand-computed from the architecture (3x3 conv: 9*c_in*c_out + c_out, PReLU: 1 alpha):
+    # block 1 inputs 40,72,104,136,168 channels; blocks 2-3 inputs 32..160; two 1x1 transitions
+    # (200->32, 192->32) and a 1x1 head 192->2.
+    by_hand = sum(9 * c * 32 + 32 + 1 for c in (40, 72, 104, 136, 168)) \
+        + 2 * sum(9 * c * 32 + 32 + 1 for c in (32, 64, 96, 128, 160)) \
+        + (200 * 32 + 33) + (192 * 32 + 33) + (192 * 2 + 2)
+    assert _n_params(dense) == dense_parameter_count(p.dense) == by_hand == 439_731
+    # encoder ConvLSTM 2+128 -> 4*128 gates, predictor 128+2 -> 4*2, head 2 -> 2
+    lstm_by_hand = (9 * 130 * 512 + 512) + (9 * 130 * 8 + 8) + (2 * 2 + 2)
+    assert _n_params(lstm) == lstm_parameter_count(p.lstm) == lstm_by_hand == 608_926
+    # 2->64->128->256->512 stride-2 3x3 convs (16->8->4->2->1), then 512 -> 1
+    disc_by_hand = (9 * 2 * 64 + 64) + (9 * 64 * 128 + 128) + (9 * 128 * 256 + 256) \
+        + (9 * 256 * 512 + 512) + 513
+    assert _n_params(disc) == discriminator_parameter_count(p.discriminator) == disc_by_hand == 1_550_913
+
+
+@pytest.mark.parametrize("preset", ["smoke", "quick"])
+def test_formulas_match_modules_for_other_presets(preset):
+    p = PRESETS[preset]
+    assert _n_params(DenseCNN(p.dense)) == dense_parameter_count(p.dense)
+    assert _n_params(ConvLSTMPredictor(p.lstm)) == lstm_parameter_count(p.lstm)
+    assert _n_params(Discriminator(p.discriminator)) == discriminator_parameter_count(p.discriminator)
+
+
+def test_dense_skip_and_mask():
+    torch.manual_seed(1)
+    mask = _disc_mask()
+    m = DenseCNN(DenseConfig(width=8, blocks=2, layers=2), mask=mask)
+    x = torch.randn(2, 40, 16, 16)
+    # the head starts at zero, so the untrained model is the skip connection alone
+    assert torch.equal(m(x), x[:, -2:] * mask)
+    torch.nn.init.normal_(m.head.weight)
+    y = m(x)
+    assert torch.all(y[:, :, ~mask] == 0) and y[:, :, mask].abs().sum() > 0
+    assert not torch.allclose(y, x[:, -2:] * mask)
+
+
+def test_convlstm_step_equals_sequence_and_is_causal():
+    torch.manual_seed(2)
+    m = ConvLSTMPredictor(LSTMConfig(encoder=16, predictor=4), mask=_disc_mask()).eval()
+    x = torch.randn(3, 12, 2, 16, 16)
+    with torch.no_grad():
+        seq_all = m(x, return_all=True)
+        assert torch.equal(seq_all[:, -1], m(x))
+        state = m.initial_state(3)
+        steps = []
+        for t in range(x.shape[1]):
+            y, state = m.step(x[:, t], state)
+            steps.append(y)
+        torch.testing.assert_close(torch.stack(steps, 1), seq_all, rtol=0, atol=1e-6)
+        # causality: changing frames after t leaves predictions up to t unchanged
+        t = 6
+        x2 = x.clone()
+        x2[:, t + 1:] = torch.randn_like(x2[:, t + 1:]) * 10
+        seq2 = m(x2, return_all=True)
+        assert torch.equal(seq2[:, : t + 1], seq_all[:, : t + 1])
+        assert not torch.allclose(seq2[:, t + 1:], seq_all[:, t + 1:])
+
+
+def test_convlstm_batch_members_are_independent():
+    torch.manual_seed(3)
+    m = ConvLSTMPredictor(LSTMConfig(encoder=8)).eval()
+    x = torch.randn(4, 5, 2, 16, 16)
+    with torch.no_grad():
+        torch.testing.assert_close(m(x)[2:3], m(x[2:3]), rtol=0, atol=1e-6)
+
+
+def test_discriminator_gradient_reaches_input():
+    d = Discriminator(DiscriminatorConfig(channels=(8, 16, 32, 64)))
+    x = torch.randn(2, 2, 16, 16, requires_grad=True)
+    d(x).sum().backward()
+    assert x.grad is not None and x.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("bad, message", [
+    (lambda: DenseConfig(width=0), "DenseConfig.width"),
+    (lambda: DenseConfig(history=2.5), "DenseConfig.history"),
+    (lambda: LSTMConfig(kernel=4), "LSTMConfig.kernel"),
+    (lambda: LSTMConfig(encoder=-1), "LSTMConfig.encoder"),
+    (lambda: DiscriminatorConfig(channels=(64, 32)), "non-decreasing"),
+    (lambda: DiscriminatorConfig(negative_slope=1.5), "negative_slope"),
+    (lambda: build_predictor("gru"), "model kind"),
+    (lambda: DenseCNN(DenseConfig(), mask=torch.ones(8, 8, dtype=torch.bool)), "mask must be"),
+])
+def test_invalid_configurations_name_the_parameter(bad, message):
+    with pytest.raises(ValueError, match=message):
+        bad()

@@ -1,0 +1,237 @@
+"""Adversarial trainer: learning, the prior, resume, checkpoints (issue 4, points 2 and 3)."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+from torch.utils.data import Dataset
+
+from aocompanion.train.checkpoint import CheckpointError, load_checkpoint
+from aocompanion.train.trainer import METRIC_COLUMNS, EpochSampler, TrainConfig, Trainer
+
+
+class WaveSamples(Dataset):
+    """Travelling plane waves on a 16x16 disc: inputs ``history`` frames, target ``lead`` ahead.
+
+    Each sample is a sum of plane waves with fixed temporal frequencies ``omegas`` (rad per
+    frame) and random wave vectors, amplitudes and phases, so the target is an exact linear
+    function of each pixel's past: a learnable, deterministic stand-in for frozen flow.
+    Inputs and target are masked and of order 1, like normalised slopes.
+    """
+
+    def __init__(self, n=256, history=20, lead=2, seed=0, omegas=(0.45, 1.05), n_sub=16):
+        g = torch.Generator().manual_seed(seed)
+        c = torch.arange(n_sub) - (n_sub - 1) / 2
+        yy, xx = torch.meshgrid(c, c, indexing="ij")
+        self.mask = xx**2 + yy**2 <= (n_sub / 2) ** 2
+        t = torch.arange(history + lead, dtype=torch.float32).reshape(1, 1, -1, 1, 1)
+        frames = torch.zeros(n, 2, history + lead, n_sub, n_sub)
+        for w in omegas:
+            k = torch.randn(n, 2, 2, 1, 1, 1, generator=g) * 0.6
+            amp = 0.5 + torch.rand(n, 2, 1, 1, 1, generator=g)
+            phase = torch.rand(n, 2, 1, 1, 1, generator=g) * 2 * math.pi
+            frames += amp * torch.sin(k[:, :, 0] * xx + k[:, :, 1] * yy - w * t + phase)
+        frames = (frames * self.mask).permute(0, 2, 1, 3, 4)  # [n, frames, 2, n_sub, n_sub]
+        self.x = frames[:, :history].reshape(n, 2 * history, n_sub, n_sub).contiguous()
+        self.y = frames[:, history - 1 + lead].contiguous()
+        self.scale_arcsec, self.history, self.lead = 0.25, history, lead
+
+    def __len__(self):
+        return len(self.x)
+
+    def __getitem__(self, i):
+        return self.x[i], self.y[i]
+
+
+DISC = (8, 16, 32, 64)
+
+
+def _identity_l1(data) -> float:
+    """L1 (per-sample sum) of 'predict the last input frame'."""
+    return float((data.x[:, -2:] - data.y).abs().flatten(1).sum(1).mean())
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    n = torch.get_num_threads()
+    torch.set_num_threads(min(2, os.cpu_count() or 1))
+    yield
+    torch.set_num_threads(n)
+
+
+def test_dense_training_loss_falls_tenfold_with_the_prior(tmp_path):
+    data = WaveSamples(256)
+    cfg = TrainConfig(kind="dense", model=dict(width=8, blocks=2, layers=2), discriminator=DISC,
+                      epochs=20, lr=3e-3, gamma=5.0, progress=False)
+    trainer = Trainer(cfg, data, WaveSamples(64, seed=1), tmp_path)
+    start = trainer.evaluate(data)
+    result = trainer.fit()
+    final = result.history[-1]["train_l1"]
+    print(f"\ndense: train L1 {start:.1f} -> {final:.2f} ({start / final:.0f}x); "
+          f"predict-last-frame {_identity_l1(data):.1f}; val {result.history[-1]['val_l1']:.2f}")
+    assert final <= start / 10
+    assert result.history[-1]["val_l1"] <= _identity_l1(WaveSamples(64, seed=1)) / 10
+
+
+def test_lstm_training_loss_falls_tenfold(tmp_path):
+    data = WaveSamples(128, history=10, omegas=(0.8,))
+    cfg = TrainConfig(kind="lstm", model=dict(encoder=8, predictor=8), epochs=25, batch_size=16,
+                      lr=1e-2, prior=False, progress=False)
+    trainer = Trainer(cfg, data, None, tmp_path)
+    start = trainer.evaluate(data)
+    result = trainer.fit()
+    final = result.history[-1]["train_l1"]
+    print(f"\nlstm: train L1 {start:.1f} -> {final:.2f} ({start / final:.0f}x); "
+          f"predict-last-frame {_identity_l1(data):.1f}")
+    assert final <= start / 10
+    assert math.isnan(result.history[-1]["disc_acc"])  # --no-prior: no discriminator
+
+
+def test_prior_is_wired_discriminator_learns_and_steers_the_predictor(tmp_path):
+    """D is trained every step (finite loss and accuracy recorded each epoch), and the
+    adversarial term changes P's weights relative to gamma 0 from the same start. (That D's
+    accuracy then returns toward 0.5 is not asserted: on this tiny data the GAN dynamics
+    are not stable enough for a robust check; see the issue report.)"""
+    data = WaveSamples(128, omegas=(0.8,))
+    runs = {}
+    for gamma in (0.0, 5.0):
+        cfg = TrainConfig(kind="dense", model=dict(width=8, blocks=2, layers=2), discriminator=DISC,
+                          epochs=6, lr=3e-3, gamma=gamma, progress=False)
+        trainer = Trainer(cfg, data, None, tmp_path / f"g{gamma}")
+        with torch.no_grad():
+            trainer.model.head.bias.fill_(0.5)  # start from outputs D can tell apart
+        runs[gamma] = (trainer, trainer.fit().history)
+    rows = runs[5.0][1]
+    print("\nD accuracy per epoch (gamma 5):", [round(r["disc_acc"], 2) for r in rows])
+    assert all(0.0 <= r["disc_acc"] <= 1.0 and math.isfinite(r["disc_loss"]) for r in rows)
+    assert all(math.isfinite(r["train_adv"]) for r in rows)
+    w0 = runs[0.0][0].model.head.weight
+    w5 = runs[5.0][0].model.head.weight
+    assert not torch.equal(w0, w5)
+
+
+def _small_trainer(tmp_path, **kw):
+    cfg = TrainConfig(kind="dense", model=dict(width=4, blocks=2, layers=2), discriminator=(4, 8, 8, 8),
+                      epochs=3, batch_size=16, lr=1e-3, progress=False, **kw)
+    return Trainer(cfg, WaveSamples(72), WaveSamples(16, seed=1), tmp_path)
+
+
+def _assert_same_state(a: dict, b: dict):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_resume_after_kill_is_bit_identical(tmp_path):
+    straight = _small_trainer(tmp_path / "straight")
+    straight.fit()
+    # "kill" inside epoch 2 (72 samples = 5 steps per epoch), then resume in a new trainer
+    first = _small_trainer(tmp_path / "killed", checkpoint_every=2)
+    assert first.fit(stop_after_steps=7).stopped_early
+    torch.manual_seed(1234)  # the resumed run must not depend on the process's RNG
+    resumed = _small_trainer(tmp_path / "killed")
+    resumed.fit(resume=True)
+    assert resumed.step == straight.step == 15
+    _assert_same_state(straight.model.state_dict(), resumed.model.state_dict())
+    _assert_same_state(straight.disc.state_dict(), resumed.disc.state_dict())
+    for sa, sb in zip(straight.opt_p.state_dict()["state"].values(), resumed.opt_p.state_dict()["state"].values()):
+        _assert_same_state(sa, sb)
+    for ra, rb in zip(straight.history_rows, resumed.history_rows):
+        for k in METRIC_COLUMNS:
+            if k not in ("seconds", "samples_per_s"):
+                assert ra[k] == rb[k] or (math.isnan(ra[k]) and math.isnan(rb[k])), k
+    # files
+    with open(tmp_path / "killed" / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["epoch"]) for r in rows] == [1, 2, 3] and tuple(rows[0]) == METRIC_COLUMNS
+    assert (tmp_path / "killed" / "metrics.png").stat().st_size > 1000
+    ck = load_checkpoint(tmp_path / "killed" / "last.pt")
+    for key in ("model", "discriminator", "opt_p", "opt_d", "epoch", "step", "rng", "sampler",
+                "kind", "model_config", "mask", "scale_arcsec"):
+        assert key in ck, key
+    assert ck["epoch"] == 3 and ck["scale_arcsec"] == 0.25 and ck["mask"].dtype == torch.bool
+
+
+def test_corrupted_checkpoint_gives_a_clear_error(tmp_path):
+    trainer = _small_trainer(tmp_path)
+    trainer.config = TrainConfig(**{**trainer.config.to_dict(), "epochs": 1})
+    trainer.fit()
+    last = tmp_path / "last.pt"
+    data = last.read_bytes()
+    last.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match=r"last\.pt is truncated or corrupted"):
+        load_checkpoint(last)
+    with pytest.raises(CheckpointError, match=r"last\.pt"):
+        _small_trainer(tmp_path).fit(resume=True)
+    other = tmp_path / "other.pt"
+    torch.save({"hello": 1}, other)
+    with pytest.raises(CheckpointError, match="not an aocompanion predictor checkpoint"):
+        load_checkpoint(other)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_epoch_sampler_is_a_function_of_seed_and_epoch():
+    a = EpochSampler(50, shuffle=True, seed=3)
+    a.set_epoch(4)
+    b = EpochSampler(50, shuffle=True, seed=3)
+    b.set_epoch(4, position=20)
+    assert list(a)[20:] == list(b) and sorted(a) == list(range(50))
+    shards = []
+    for r in range(3):
+        s = EpochSampler(50, shuffle=True, seed=3, rank=r, world=3)
+        s.set_epoch(4)
+        shards += list(s)
+    assert set(shards) == set(range(50)) and len(shards) == 51  # padded to a multiple of 3
+
+
+@pytest.mark.parametrize("kw, message", [
+    (dict(kind="gru"), "TrainConfig.kind"),
+    (dict(batch_size=0), "TrainConfig.batch_size"),
+    (dict(lr=-1.0), "TrainConfig.lr"),
+    (dict(gamma=float("nan")), "TrainConfig.gamma"),
+    (dict(l1_reduction="max"), "TrainConfig.l1_reduction"),
+    (dict(discriminator=(8, 4)), "non-decreasing"),
+])
+def test_invalid_train_config(kw, message):
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(**kw)
+
+
+@pytest.mark.slow
+def test_two_process_gloo_run_matches_rank_sharding(tmp_path):
+    """torchrun-like 2-process CPU run: trains, only rank 0 writes, weights agree across ranks."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    script = tmp_path / "worker.py"
+    script.write_text(textwrap.dedent(f"""
+        import sys, torch
+        sys.path.insert(0, {os.path.dirname(__file__)!r})
+        from test_trainer import WaveSamples
+        from aocompanion.train.trainer import TrainConfig, Trainer
+        torch.set_num_threads(1)
+        cfg = TrainConfig(kind="dense", model=dict(width=4, blocks=2, layers=2),
+                          discriminator=(4, 8, 8, 8), epochs=2, batch_size=8, progress=False)
+        t = Trainer(cfg, WaveSamples(40), WaveSamples(8, seed=1), {str(tmp_path / 'out')!r}, device="cpu")
+        t.fit()
+        w = torch.cat([p.detach().flatten() for p in t.model.parameters()])
+        torch.save(w, {str(tmp_path)!r} + f"/w{{t.rank}}.pt")
+    """))
+    procs = []
+    for rank in range(2):
+        env = {**os.environ, "WORLD_SIZE": "2", "RANK": str(rank), "LOCAL_RANK": str(rank),
+               "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
+        procs.append(subprocess.Popen([sys.executable, str(script)], env=env))
+    assert [p.wait(timeout=120) for p in procs] == [0, 0]
+    assert torch.equal(torch.load(tmp_path / "w0.pt"), torch.load(tmp_path / "w1.pt"))
+    ck = load_checkpoint(tmp_path / "out" / "last.pt")
+    assert ck["epoch"] == 2 and ck["world_size"] == 2 and ck["step"] == 6  # ceil(40 / 2 / 8) per epoch
