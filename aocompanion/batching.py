@@ -9,7 +9,22 @@ same-shaped product for every simulation, which keeps each result batch-independ
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
+
+
+@contextlib.contextmanager
+def single_threaded():
+    """Run a block with one intra-op thread: LAPACK factorisations (solve, eigh, svd) give
+    different last bits with different thread counts, and calibration products must not
+    depend on how many threads a worker happens to have."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 def matmul_right(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:

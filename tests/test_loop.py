@@ -131,3 +131,35 @@ def test_integrator_is_stable_for_5000_frames_and_weak_actuators_stay_put(gemini
           f"frames 100-1000: {pmax[100:1000].max():.0f}, 4000-5000: {pmax[4000:].max():.0f}")
     assert np.isfinite(pmax).all()
     assert pmax[4000:].max() > 5 * late[1]
+
+
+def test_results_do_not_depend_on_the_thread_count(gemini, tmp_path):
+    """Calibration and extrusion matrices (LAPACK) and a short run, computed with 2 threads
+    in a subprocess, equal this process's 1-thread results bit for bit."""
+    import subprocess
+    import sys
+    import textwrap
+
+    from aocompanion.sim.atmosphere import extrusion_operator
+
+    out = tmp_path / "two.pt"
+    code = textwrap.dedent(f"""
+        import torch
+        torch.set_num_threads(2)
+        from aocompanion.config import preset
+        from aocompanion.control.integrator import POLIntegrator
+        from aocompanion.sim.atmosphere import extrusion_operator
+        from aocompanion.sim.loop import AOSystem
+        from aocompanion.sim.params import SimParams
+        s = AOSystem(preset())
+        op = extrusion_operator(136, 0.0625, 30.0)
+        ds = s.run(SimParams.from_config(s.cfg, batch=2), POLIntegrator(), steps=12, burn_in=2)
+        torch.save({{"A": op.A, "M": s.calibration.command_matrix, "pol": torch.tensor(ds.pol_slopes.values)}}, r"{out}")
+    """)
+    subprocess.run([sys.executable, "-c", code], check=True)
+    two = torch.load(out)
+    op = extrusion_operator(136, 0.0625, 30.0)
+    ds = gemini.run(SimParams.from_config(gemini.cfg, batch=2), POLIntegrator(), steps=12, burn_in=2)
+    assert torch.equal(two["A"], op.A)
+    assert torch.equal(two["M"], gemini.calibration.command_matrix)
+    assert torch.equal(two["pol"], torch.tensor(ds.pol_slopes.values))

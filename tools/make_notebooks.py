@@ -17,9 +17,10 @@ HERE = Path(__file__).resolve().parent.parent / "notebooks"
 
 PARAMS = '''import os
 preset = os.environ.get("AOC_PRESET", "quick")  # smoke | quick | paper
-progress = preset != "smoke"'''
+progress = None  # None: show progress bars unless the preset is smoke'''
 
-SETUP = '''import json
+SETUP = '''progress = (preset != "smoke") if progress is None else progress
+import json
 import numpy as np
 import matplotlib.pyplot as plt
 import xarray as xr
@@ -123,6 +124,40 @@ for m, p in zip(mags, ph):
 ph = dict(zip(back.magnitude.values, back.photons_per_subap.values))
 assert abs(ph[8.0] - 2150) / 2150 < 0.05 and abs(ph[16.0] - 1.4) / 1.4 < 0.05
 assert system.wfs.n_valid == 204
+print("checks passed:", NAME)''')
+
+    notebook("01_campaign", "Training campaign (paper §3.1)",
+             "Randomised Table-1 simulations under the POL integrator: 500 frames each, five evenly "
+             "spaced windows of 50 frames after a 100-frame burn-in, POL slopes s(t) and best-fit slopes "
+             "s*(t) as 2×16×16 maps, stored as a chunked zarr store (resumable: rerunning writes only "
+             "missing chunks). Paper scale: 20 000 simulations; `quick`: 200; `smoke`: 4 short ones.",
+             'workers = 0  # 0: in this process; None: a Dask LocalCluster sized to the machine',
+             [code('''from aocompanion.data.presets import campaign_preset
+from aocompanion.data.generate import generate
+from aocompanion.data.commands_info import store_info
+campaign, cfg = campaign_preset(preset).build()
+store = paths.campaign_store(preset)
+print(f"{campaign.n_sims} simulations x {campaign.steps} frames -> {store}")
+report = generate(store, campaign, cfg, workers=workers, progress=progress)
+info = store_info(store)
+print(json.dumps({k: info[k] for k in ("n_sims", "n_windows", "complete", "frames_per_window", "bytes")}))'''),
+              code('''ds = xr.open_zarr(store)
+fig, axes = plt.subplots(1, 4, figsize=(12, 2.8))
+for ax, (v, lab) in zip(axes, (("r0_m", "r0 [m]"), ("magnitude", "R magnitude"))):
+    ax.hist(ds[v].values, bins=20, color="0.4"); ax.set_xlabel(lab)
+ax = axes[2]
+ax.hist(ds["wind_speed_mps"].values, bins=20, label=[f"layer {i}" for i in range(ds.sizes["layer"])]); ax.set_xlabel("wind speed [m/s]"); ax.legend(fontsize=6)
+m = ds["pol_slopes"].isel(sim=0, window=0, frame=0).values
+axes[3].imshow(np.hypot(m[0], m[1]), origin="lower"); axes[3].set_title("|POL slope| map, frame 0", fontsize=8)
+fig.tight_layout()
+plots.save(fig, figures / f"{NAME}.png")
+plt.show()
+lock = info["in_lock"]
+print(f"in lock: {lock['n_in_lock']}/{lock['n_windows_written']} windows")''')],
+             '''info = store_info(store)
+assert info["complete"] and not info["missing"]
+assert info["n_windows"] == campaign.n_sims * campaign.n_windows
+assert np.isfinite(ds["pol_slopes"].values).all()
 print("checks passed:", NAME)''')
 
     figure("10_prior_effect", "Effect of the adversarial prior (paper Fig. 4)",

@@ -23,12 +23,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 import scipy.special
 import torch
 
 from . import rng
-from ..batching import matmul_right
+from ..batching import matmul_right, single_threaded
 
 # stream tags for the counter-based RNG
 _TAG_INIT = 11
@@ -144,14 +143,16 @@ def extrusion_operator(n: int, dx: float, L0_m: float, device: str = "cpu") -> E
     def cov(ax, ay, bx, by):
         return von_karman_covariance(np.hypot(ax[:, None] - bx[None, :], ay[:, None] - by[None, :]), 1.0, L0_m)
 
-    czz = cov(zx, zy, zx, zy)
-    cxz = cov(xx, xy, zx, zy)
-    cxx = cov(xx, xy, xx, xy)
-    a = scipy.linalg.solve(czz, cxz.T, assume_a="pos").T
-    bbt = cxx - a @ cxz.T
-    bbt = 0.5 * (bbt + bbt.T)
-    w, v = np.linalg.eigh(bbt)
-    b = v * np.sqrt(np.clip(w, 0.0, None))[None, :]
+    czz = torch.as_tensor(cov(zx, zy, zx, zy))
+    cxz = torch.as_tensor(cov(xx, xy, zx, zy))
+    cxx = torch.as_tensor(cov(xx, xy, xx, xy))
+    with single_threaded():  # bit-identical whatever the caller's thread count
+        a = torch.linalg.solve(czz, cxz.T).T
+        bbt = cxx - a @ cxz.T
+        bbt = 0.5 * (bbt + bbt.T)
+        w, v = torch.linalg.eigh(bbt)
+        b = v * w.clamp_min(0.0).sqrt()[None, :]
+    a, b = a.numpy(), b.numpy()
     rows = np.array([r for _, r in pts])
     ds = np.array([d for d, _ in pts])
     stencil = {

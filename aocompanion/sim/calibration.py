@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 
 from ..config import SystemConfig
-from ..batching import matmul_right
+from ..batching import matmul_right, single_threaded
 from .dm import DeformableMirror
 from .wfs import ShackHartmann
 
@@ -82,7 +82,13 @@ def slaving_matrix(dm: DeformableMirror, weak: torch.Tensor) -> torch.Tensor:
 
 def calibrate(cfg: SystemConfig, wfs: ShackHartmann, dm: DeformableMirror,
               pupil: torch.Tensor) -> Calibration:
-    """Build D, M and the best-fit operator for the configured system."""
+    """Build D, M and the best-fit operator for the configured system (single-threaded, so
+    the matrices are bit-identical whatever the caller's thread count)."""
+    with single_threaded():
+        return _calibrate(cfg, wfs, dm, pupil)
+
+
+def _calibrate(cfg, wfs, dm, pupil) -> Calibration:
     c = cfg.calibration
     D = interaction_matrix(wfs, dm, c.poke_nm)
     norms = D.norm(dim=0)
