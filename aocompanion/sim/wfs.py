@@ -86,9 +86,21 @@ class ShackHartmann:
         return s.reshape(B, self.n_sub * self.n_sub, self.p, self.p)[:, self.valid_index]
 
     # ------------------------------------------------------------------ optics
+    # Simulations per block of the spot computation: the intermediate arrays of 8
+    # simulations (~3 MB) stay in cache; a whole batch of 64 streams through memory and
+    # runs ~1.5x slower per simulation (measured). Blocking cannot change any result: every
+    # product is computed per simulation (see aocompanion.batching).
+    SPOT_BLOCK = 8
+
     def spots(self, opd_nm: torch.Tensor) -> torch.Tensor:
         """[B, n, n] OPD (nm) -> [B, n_valid, det(x), det(y)] intensity, photons per photon
-        incident on a full subaperture (a flat wavefront puts ~0.8 of it on the detector)."""
+        incident on a full subaperture (a flat wavefront puts ~0.92 of it on the detector)."""
+        B = opd_nm.shape[0]
+        if B > self.SPOT_BLOCK:
+            return torch.cat([self._spots(opd_nm[i:i + self.SPOT_BLOCK]) for i in range(0, B, self.SPOT_BLOCK)])
+        return self._spots(opd_nm)
+
+    def _spots(self, opd_nm: torch.Tensor) -> torch.Tensor:
         ph = self._subapertures(opd_nm) * self.rad_per_nm
         a = self.amplitude
         e = torch.cat([a * torch.cos(ph), a * torch.sin(ph)], dim=-1)  # [B, nv, y, (re x | im x)]
