@@ -120,3 +120,18 @@ def test_discriminator_gradient_reaches_input():
 def test_invalid_configurations_name_the_parameter(bad, message):
     with pytest.raises(ValueError, match=message):
         bad()
+
+
+def test_bench_infer_structure():
+    from aocompanion.models.bench import bench_infer
+
+    result = bench_infer(quick=True, device="cpu")
+    print("\n", {m: {w: {r: v.get("p50_ms") for r, v in rt.items()} for w, rt in ws.items()}
+                 for m, ws in result["cpu"].items()})
+    assert set(result) == {"_meta", "cpu"}
+    for model in ("dense", "lstm"):
+        for width in ("paper", "quick"):
+            runtimes = result["cpu"][model][width]
+            assert {"eager", "torchscript", "onnxruntime"} <= set(runtimes)
+            for r in runtimes.values():
+                assert 0 < r["p50_ms"] <= r["p99_ms"] and r["gflop_s"] > 0

@@ -6,7 +6,8 @@
   windows' samples is this project's choice, meant for a GPU.
 - ``quick``: narrower and shallower networks so both models train on a 2-core CPU in about
   10-15 minutes together on the quick campaign (~23 000 training samples) and run inside the
-  1.25 ms loop budget: dense 3 blocks x 3 layers x 16 filters, ConvLSTM encoder 16 filters,
+  1.25 ms loop budget: dense 3 blocks x 3 layers x 16 filters, ConvLSTM encoder 16 filters
+  and an 8-channel predictor layer (a 2-channel one learned much more slowly in our tests),
   discriminator 16-32-64-128. Each epoch is capped at ``max_steps_per_epoch`` optimiser steps
   (a random subset of the training set, a different one each epoch).
 - ``smoke``: tiny networks, 1 short epoch — seconds, for tests and notebook checks only.
@@ -68,7 +69,7 @@ PRESETS: dict[str, TrainPreset] = {
     "quick": TrainPreset(
         "quick",
         dense=DenseConfig(width=16, blocks=3, layers=3),
-        lstm=LSTMConfig(encoder=16, predictor=2),
+        lstm=LSTMConfig(encoder=16, predictor=8),
         discriminator=DiscriminatorConfig(channels=(16, 32, 64, 128)),
         epochs=8, max_steps_per_epoch=400, lstm_epochs=6, lstm_max_steps_per_epoch=300,
     ),
