@@ -161,3 +161,33 @@ def test_linear_predictor_on_simulator_beats_persistence_and_integrator_at_mag16
           f"{np.round(s_ref, 3)} mean {s_ref.mean():.3f}; linear {np.round(s_lin, 3)} mean {s_lin.mean():.3f}")
     assert np.isfinite(s_lin).all()
     assert s_lin.mean() > s_ref.mean()
+
+
+def test_fit_from_samples_reads_normalised_maps():
+    """A TrainingSamples-like dataset (maps [2H, n, n] / scale, target [2, n, n] / scale) gives
+    the same predictor as the slope tensors it was made from."""
+    from aocompanion.control.linear import fit_from_samples
+
+    ctx = _fake_context()
+    x, y = _ar_data(600)
+    xv, yv = _ar_data(200, seed=2)
+
+    class Maps(torch.utils.data.Dataset):
+        scale_arcsec, lead = 2.5, 2
+
+        def __init__(self, x, y):
+            self.x = ctx.slopes_to_maps(x).reshape(x.shape[0], -1, 4, 4) / self.scale_arcsec
+            self.y = ctx.slopes_to_maps(y) / self.scale_arcsec
+
+        def __len__(self):
+            return self.x.shape[0]
+
+        def __getitem__(self, i):
+            return self.x[i], self.y[i]
+
+    a = fit_from_samples(Maps(x, y), Maps(xv, yv), ctx, phase=torch.eye(ctx.n_actuators), lambdas=[1e-3, 1e-1],
+                         batch_size=128)
+    b = fit_linear_predictor(x, y, [1e-3, 1e-1], xv, yv, command_matrix=ctx.command_matrix,
+                             phase=torch.eye(ctx.n_actuators))
+    assert a.ridge == b.ridge and a.history == 5
+    assert torch.allclose(a.weights, b.weights, atol=1e-4)
