@@ -6,8 +6,10 @@ noise is a function of seed and frame only). Learned and predictive controllers 
 POL integrator until ``switch_frame`` and take over from there (SPEC §2); Strehl is the
 long-exposure value over the frames after the switch.
 
-Controllers are passed as ``{name: factory}``; ``standard_controllers`` builds the usual set
-(paper-gain integrator, oracle, and the trained models it finds).
+Controllers are passed as ``{name: factory}``, a factory taking the ``SimParams`` of the
+simulations it will drive (the optimised integrator picks a gain per simulation from them);
+``preset_controllers`` builds the usual set: paper-gain integrator, optimised-gain integrator,
+linear MMSE predictor, the trained networks it finds, and the oracle.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from .sim.params import SimParams
 
 log = logging.getLogger(__name__)
 
-ControllerFactory = Callable[[], Controller]
+ControllerFactory = Callable[[SimParams], Controller]
 
 # Controllers that run from frame 0 (they are what the others are compared with).
 REFERENCE_CONTROLLERS = ("integrator", "oracle")
@@ -99,7 +101,7 @@ def standard_controllers(model_dirs: Mapping[str, str] | None = None, gain: floa
     """The paper-gain integrator, the oracle and one learned controller per existing model
     directory (``{"dense": path, "lstm": path, ...}``; missing directories are skipped with a
     warning, so a figure can be made before every model is trained)."""
-    ctrls: dict[str, ControllerFactory] = {"integrator": lambda: POLIntegrator(gain)}
+    ctrls: dict[str, ControllerFactory] = {"integrator": lambda p: POLIntegrator(gain)}
     for name, path in (model_dirs or {}).items():
         from pathlib import Path
 
@@ -110,18 +112,42 @@ def standard_controllers(model_dirs: Mapping[str, str] | None = None, gain: floa
         if not ckpt.exists():
             log.warning("no trained model for %r at %s: skipped", name, ckpt)
             continue
-        ctrls[name] = (lambda c=str(ckpt), n=name: _named(load_controller(c), n))
+        ctrls[name] = (lambda p, c=str(ckpt), n=name: _named(load_controller(c), n))
     if oracle:
-        ctrls["oracle"] = Oracle
+        ctrls["oracle"] = lambda p: Oracle()
     return ctrls
 
 
-def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35,
-                       oracle: bool = True) -> dict[str, ControllerFactory]:
-    """``standard_controllers`` with the models trained for ``preset`` (``paths.model_dir``)."""
+def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35, oracle: bool = True,
+                       baselines: bool = True) -> dict[str, ControllerFactory]:
+    """``standard_controllers`` with the models trained for ``preset`` (``paths.model_dir``)
+    and, with ``baselines``, the optimised-gain integrator and the linear predictor fitted
+    by ``02_training`` (skipped with a warning where they do not exist yet)."""
     from . import paths
 
-    return standard_controllers({m: paths.model_dir(preset, m) for m in models}, gain=gain, oracle=oracle)
+    base = standard_controllers({m: paths.model_dir(preset, m) for m in models}, gain=gain, oracle=False)
+    ctrls = {"integrator": base.pop("integrator")}
+    if baselines:
+        scan = paths.model_dir(preset, "gain_scan") / "gain_scan.nc"
+        if scan.exists():
+            from .control.gain_scan import OptimisedIntegrator, best_gains
+
+            table = best_gains(xr.load_dataset(scan, engine="h5netcdf"))
+            ctrls["integrator_opt"] = lambda p, t=table: OptimisedIntegrator(t, p.magnitude, p.r0_m)
+        else:
+            log.warning("no gain scan at %s: optimised integrator skipped", scan)
+        lin = paths.model_dir(preset, "linear") / "linear.pt"
+        if lin.exists():
+            from .control.linear import LinearPredictiveController, LinearPredictor
+
+            pred = LinearPredictor.load(lin)
+            ctrls["linear"] = lambda p, q=pred: LinearPredictiveController(q, name="linear")
+        else:
+            log.warning("no linear predictor at %s: skipped", lin)
+    ctrls.update(base)
+    if oracle:
+        ctrls["oracle"] = lambda p: Oracle()
+    return ctrls
 
 
 def _named(ctrl, name):
@@ -146,7 +172,7 @@ def run_paired(cfg: SystemConfig, params: SimParams, controllers: Mapping[str, C
         parts = []
         for start in range(0, B, batch):
             sel = params.select(list(range(start, min(B, start + batch))))
-            ctrl = factory()
+            ctrl = factory(sel)
             kw = {}
             if name not in REFERENCE_CONTROLLERS and getattr(ctrl, "latency", None) != 0:
                 kw = {"warmup": POLIntegrator(gain), "switch_frame": switch_frame}
@@ -159,7 +185,12 @@ def run_paired(cfg: SystemConfig, params: SimParams, controllers: Mapping[str, C
             keep = ["strehl_k", "strehl_marechal", "rms_nm", "open_loop_rms_nm", "command_max_nm"]
             if psd:
                 keep.append("psd")
-            parts.append(ds[keep].assign_coords(sim=np.arange(start, start + sel.batch)))
+            part = ds[keep]
+            # the integrator gains actually used (per simulation for the optimised one)
+            g = getattr(ctrl, "gains", getattr(ctrl, "gain", np.nan))
+            g = np.broadcast_to(np.asarray(torch.as_tensor(g, dtype=torch.float64).reshape(-1).cpu()), (sel.batch,))
+            part["integrator_gain"] = ("sim", g.copy(), {"units": "1", "long_name": "POL integrator gain (NaN: not an integrator)"})
+            parts.append(part.assign_coords(sim=np.arange(start, start + sel.batch)))
             bar.update(sel.batch)
         merged = xr.concat(parts, dim="sim")
         merged.attrs = {}
@@ -172,13 +203,13 @@ def run_paired(cfg: SystemConfig, params: SimParams, controllers: Mapping[str, C
         "switch_frame": int(switch_frame),
         "strehl_frames": f"{switch_frame}..{steps - 1}",
         "integrator_gain": float(gain),
-        "controllers_json": json.dumps({k: _identity(f) for k, f in controllers.items()}),
+        "controllers_json": json.dumps({k: _identity(f, params) for k, f in controllers.items()}),
     })
     return res
 
 
-def _identity(factory) -> str:
-    ctrl = factory()
+def _identity(factory, params) -> str:
+    ctrl = factory(params.select([0]))
     ident = getattr(ctrl, "identity", None)
     return str(ident() if callable(ident) else ident or ctrl.name)
 

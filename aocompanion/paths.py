@@ -56,9 +56,11 @@ def campaign_store(preset: str) -> Path:
     return data_dir(preset) / "campaign.zarr"
 
 
-def model_dir(preset: str, name: str) -> Path:
+def model_dir(preset: str, name: str, create: bool = False) -> Path:
+    """Directory of a trained model (or fitted baseline); created only when ``create``."""
     d = data_dir(preset) / "models" / name
-    d.mkdir(parents=True, exist_ok=True)
+    if create:
+        d.mkdir(parents=True, exist_ok=True)
     return d
 
 

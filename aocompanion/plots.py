@@ -34,7 +34,7 @@ def rms_timeseries(ds: xr.Dataset, ax=None, title: str = "", switch_frame: int |
         rms = rms.mean("sim")
     for name in ds.controller.values:
         s = ds["strehl_k"].sel(controller=name)
-        s = float(s.mean()) if s.size > 1 else float(s)
+        s = float(s.mean())
         st = _style(str(name))
         st["label"] = f"{st['label']}  (K Strehl {100 * s:.1f} %)"
         ax.plot(ds["frame"].values, rms.sel(controller=name).values, lw=1.1, **st)

@@ -160,6 +160,78 @@ assert info["n_windows"] == campaign.n_sims * campaign.n_windows
 assert np.isfinite(ds["pol_slopes"].values).all()
 print("checks passed:", NAME)''')
 
+    notebook("02_training", "Training the predictors (paper §3.2)",
+             "The dense CNN and the ConvLSTM trained on the campaign's POL slopes: 20 input frames, "
+             "target the best-fit slopes two frames after the last input, loss L1 + 5 × adversarial "
+             "(a DCGAN-like discriminator updated every step), Adam 1e-4, batch 32. A ConvLSTM without "
+             "the prior is trained too, for the prior-effect figure. Training resumes from the last "
+             "checkpoint, so rerunning this notebook continues (or skips) finished work. The `quick` "
+             "preset uses narrower networks (see `aocompanion/train/presets.py`).",
+             'models = {"dense": ["--model", "dense"], "lstm": ["--model", "lstm"],\n          "lstm_noprior": ["--model", "lstm", "--no-prior"]}\n'
+             '# POL-integrator gain scan on training seeds (per magnitude)\n'
+             'scan_grid = {"gains": (0.15, 0.25, 0.35, 0.5, 0.7, 0.9), "magnitudes": (8.0, 10.0, 12.0, 14.0, 15.0, 16.0),\n'
+             '             "n_sims": 4, "steps": 500} if preset != "smoke" else {"gains": (0.35, 0.5), "magnitudes": (8.0, 16.0), "n_sims": 1, "steps": 120}',
+             [code('''import time
+from aocompanion.cli import main as aoc
+store = paths.campaign_store(preset)
+seconds = {}
+for name, args in models.items():
+    out = paths.model_dir(preset, name)
+    t = time.perf_counter()
+    rc = aoc(["train", *args, "--data", str(store), "--out", str(out), "--preset", preset, "--resume"]
+             + ([] if progress else ["--no-progress"]))
+    seconds[name] = time.perf_counter() - t
+    assert rc == 0, (name, rc)
+    print(f"{name}: {seconds[name]:.0f} s -> {out}")'''),
+              md("## Baselines fitted on the same campaign\nThe linear MMSE (empirical orthogonal function) predictor: one "
+                 "20-tap ridge filter per command mode, the ridge chosen on the validation split; and the POL "
+                 "integrator's gain optimised per magnitude by a scan on *training* seeds (never the test ones)."),
+              code('''from aocompanion.config import preset as system_preset
+from aocompanion.sim.loop import AOSystem
+from aocompanion.data.samples import TrainingSamples
+from aocompanion.control.linear import fit_from_samples, system_phase_metric
+from aocompanion.control.gain_scan import scan_gains, best_gains
+system = AOSystem.cached(system_preset("gemini"))
+lin_path = paths.model_dir(preset, "linear", create=True) / "linear.pt"
+if not lin_path.exists():
+    t = time.perf_counter()
+    tr, va = TrainingSamples(store, split="train"), TrainingSamples(store, split="val")
+    linear = fit_from_samples(tr, va, system.context, phase=system_phase_metric(system))
+    linear.save(lin_path)
+    seconds["linear"] = time.perf_counter() - t
+print("linear predictor:", lin_path)
+scan_path = paths.model_dir(preset, "gain_scan", create=True) / "gain_scan.nc"
+if not scan_path.exists():
+    t = time.perf_counter()
+    scan = scan_gains(system, gains=scan_grid["gains"], magnitudes=scan_grid["magnitudes"], n_sims=scan_grid["n_sims"],
+                      steps=scan_grid["steps"], progress=progress)
+    scan.to_netcdf(scan_path, engine="h5netcdf")
+    seconds["gain_scan"] = time.perf_counter() - t
+scan = xr.load_dataset(scan_path, engine="h5netcdf")
+print("optimised gains per magnitude:", best_gains(scan).to_series().to_dict())'''),
+              code('''import pandas as pd
+fig, axes = plt.subplots(1, len(models), figsize=(4 * len(models), 3.2), squeeze=False)
+curves = {}
+for ax, name in zip(axes[0], models):
+    df = pd.read_csv(paths.model_dir(preset, name) / "metrics.csv")
+    curves[name] = df
+    ax.plot(df["epoch"], df["train_l1"], marker="o", label="train L1")
+    ax.plot(df["epoch"], df["val_l1"], marker="s", label="validation L1")
+    ax.set_yscale("log"); ax.set_xlabel("epoch"); ax.set_title(name); ax.legend(fontsize=7); ax.grid(alpha=0.3)
+fig.tight_layout()
+plots.save(fig, figures / f"{NAME}.png")
+plt.show()
+summary = xr.Dataset({f"{n}_val_l1": ("epoch_" + n, c["val_l1"].values) for n, c in curves.items()})
+summary.to_netcdf(results / f"{NAME}.nc", engine="h5netcdf")
+for n, c in curves.items():
+    print(f"{n}: {len(c)} epochs, final train L1 {c['train_l1'].iloc[-1]:.4g}, best val L1 {c['val_l1'].min():.4g}")''')],
+             '''for name in models:
+    d = paths.model_dir(preset, name)
+    assert (d / "best.pt").exists() and (d / "last.pt").exists(), d
+    assert np.isfinite(curves[name]["val_l1"]).all()
+assert lin_path.exists() and scan_path.exists()
+print("checks passed:", NAME)''')
+
     figure("10_prior_effect", "Effect of the adversarial prior (paper Fig. 4)",
            "The paper trains its predictors with an adversarial prior: without it, the LSTM predicts "
            "well in open loop but diverges or falls back to integrator performance once it closes the "
