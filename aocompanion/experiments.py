@@ -53,8 +53,9 @@ class ExperimentPreset:
     """Sizes of the figure experiments. ``n_sims``: paired simulations per point."""
 
     name: str
-    n_sims: int
+    n_sims: int  # Strehl vs magnitude and prior effect
     steps: int
+    sweep_sims: int = 10  # per point of the wind-speed and r0 sweeps
     switch_frame: int = 100
     magnitudes: tuple[float, ...] = (6.0, 8.0, 10.0, 12.0, 14.0, 15.0, 16.0, 17.0, 18.0)
     sweep_magnitudes: tuple[float, ...] = (8.0, 16.0)
@@ -78,11 +79,15 @@ class ExperimentPreset:
 
 EXPERIMENT_PRESETS = {
     # seconds per notebook: for tests and nbval only
-    "smoke": ExperimentPreset("smoke", n_sims=1, steps=130, magnitudes=(8.0, 16.0),
+    "smoke": ExperimentPreset("smoke", n_sims=1, steps=130, sweep_sims=1, magnitudes=(8.0, 16.0),
                               wind_multipliers=(1.0, 5.0), r0_values_m=(0.1, 0.15), L0_values_m=(20.0, 30.0),
                               L0_sims=1, psd_length_factor=1),
     # the default of `make reproduce`: ~an hour for everything on 2 CPU cores
-    "quick": ExperimentPreset("quick", n_sims=10, steps=500, L0_sims=5, psd_length_factor=4),
+    # (sweeps thinned to keep the whole chain near an hour on a shared 2-core machine)
+    "quick": ExperimentPreset("quick", n_sims=10, steps=500, sweep_sims=3,
+                              magnitudes=(6.0, 8.0, 10.0, 12.0, 14.0, 15.0, 16.0, 18.0),
+                              r0_values_m=(0.05, 0.10, 0.15, 0.20), L0_values_m=(10.0, 30.0, 100.0),
+                              L0_sims=3, psd_length_factor=2),
     # the paper's sizes (25 simulations per magnitude, 20x longer PSD runs)
     "paper": ExperimentPreset("paper", n_sims=25, steps=500, L0_sims=5, psd_length_factor=20),
 }
@@ -297,12 +302,12 @@ def wind_speed(controllers, preset="quick", cfg=None, **kw):
     parts = []
     for m in p.sweep_magnitudes:
         for f in p.wind_multipliers:
-            parts.append(SimParams.from_config(cfg, batch=p.n_sims, seed=p.seed + 3, magnitude=m,
-                                               wind_speed_mps=(base_w * f).expand(p.n_sims, -1)))
+            parts.append(SimParams.from_config(cfg, batch=p.sweep_sims, seed=p.seed + 3, magnitude=m,
+                                               wind_speed_mps=(base_w * f).expand(p.sweep_sims, -1)))
     ds = run_paired(cfg, SimParams.concat(parts), controllers, steps=p.steps, switch_frame=p.switch_frame,
                     batch=p.batch, desc="wind speed", **kw)
     keys = [(m, f) for m in p.sweep_magnitudes for f in p.wind_multipliers]
-    ds = _unstack(ds, "point", range(len(keys)), p.n_sims)
+    ds = _unstack(ds, "point", range(len(keys)), p.sweep_sims)
     ds = ds.assign_coords(magnitude=("point", [k[0] for k in keys]), wind_multiplier=("point", [k[1] for k in keys]))
     ds = ds.set_index(point=["magnitude", "wind_multiplier"]).unstack("point")
     ds["wind_multiplier"].attrs.update({"long_name": "factor on the base winds [5, 10, 25] m/s"})
@@ -312,7 +317,7 @@ def wind_speed(controllers, preset="quick", cfg=None, **kw):
 def r0_sweep(controllers, preset="quick", cfg=None, **kw):
     """Strehl vs r0 (0.05–0.20 m), other parameters at Table-1 values, mags 8 and 16. Training
     r0 range: N(0.15, 0.02) m, i.e. ~0.11–0.19 m (±2 sigma)."""
-    return _sweep(controllers, preset, cfg, "r0_m", "r0_values_m", "r0", seed_offset=4, **kw)
+    return _sweep(controllers, preset, cfg, "r0_m", "r0_values_m", "r0", seed_offset=4, n_attr="sweep_sims", **kw)
 
 
 def outer_scale(controllers, preset="quick", cfg=None, **kw):
@@ -320,7 +325,7 @@ def outer_scale(controllers, preset="quick", cfg=None, **kw):
     return _sweep(controllers, preset, cfg, "L0_m", "L0_values_m", "L0", seed_offset=5, n_attr="L0_sims", **kw)
 
 
-def _sweep(controllers, preset, cfg, field_name, values_attr, desc, seed_offset, n_attr="n_sims", **kw):
+def _sweep(controllers, preset, cfg, field_name, values_attr, desc, seed_offset, n_attr, **kw):
     p = experiment_preset(preset) if isinstance(preset, str) else preset
     cfg = cfg or system_preset()
     n = getattr(p, n_attr)
