@@ -135,3 +135,15 @@ def test_bench_infer_structure():
             assert {"eager", "torchscript", "onnxruntime"} <= set(runtimes)
             for r in runtimes.values():
                 assert 0 < r["p50_ms"] <= r["p99_ms"] and r["gflop_s"] > 0
+
+
+def test_dense_linear_skip_starts_as_the_newest_frame_and_counts_its_parameters():
+    from aocompanion.models.dense import DenseCNN, DenseConfig, dense_parameter_count
+
+    cfg = DenseConfig(width=4, blocks=2, layers=2, skip="linear")
+    net = DenseCNN(cfg)
+    x = torch.randn(3, 40, 16, 16)
+    torch.testing.assert_close(net(x), x[:, -2:])  # untrained: head is zero, skip = newest frame
+    assert sum(p.numel() for p in net.parameters()) == dense_parameter_count(cfg)
+    with pytest.raises(ValueError, match="skip"):
+        DenseConfig(skip="mean")

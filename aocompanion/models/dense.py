@@ -22,6 +22,10 @@ class DenseConfig:
     blocks : densely connected blocks (paper: 3), >= 1.
     layers : convolutional layers per block (paper: 5), >= 1.
     n_sub : subapertures across the maps (paper: 16), >= 1.
+    skip : ``"last"`` (paper): the newest input frame is added to the output; ``"linear"``:
+        a learned 1×1 convolution of all input frames (a temporal linear filter shared by the
+        subapertures, initialised to the newest frame) is added instead — it lets a small
+        network average noise over the history without learning to cancel the newest frame.
     """
 
     history: int = 20
@@ -29,8 +33,11 @@ class DenseConfig:
     blocks: int = 3
     layers: int = 5
     n_sub: int = 16
+    skip: str = "last"
 
     def __post_init__(self) -> None:
+        if self.skip not in ("last", "linear"):
+            raise ValueError(f"DenseConfig.skip must be 'last' or 'linear', got {self.skip!r}")
         for name in ("history", "width", "blocks", "layers", "n_sub"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -100,6 +107,13 @@ class DenseCNN(nn.Module):
         # any training) behaves like a plain POL reconstructor rather than random noise.
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
+        self.skip = None
+        if cfg.skip == "linear":
+            self.skip = nn.Conv2d(2 * cfg.history, 2, kernel_size=1, bias=False)
+            with torch.no_grad():
+                self.skip.weight.zero_()
+                self.skip.weight[0, -2] = 1.0
+                self.skip.weight[1, -1] = 1.0
         if mask is None:
             mask = torch.ones(cfg.n_sub, cfg.n_sub, dtype=torch.bool)
         if tuple(mask.shape) != (cfg.n_sub, cfg.n_sub):
@@ -108,7 +122,7 @@ class DenseCNN(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: [B, 2T, n, n] normalised POL slope maps -> [B, 2, n, n] predicted best-fit maps."""
-        last = x[:, -2:]
+        last = x[:, -2:] if self.skip is None else self.skip(x)
         return (self.head(self.body(x)) + last) * self.mask
 
 
@@ -128,7 +142,8 @@ def dense_parameter_count(config: DenseConfig) -> int:
         if b < config.blocks - 1:
             total += c * w + w + 1
             c = w
-    return total + 2 * c + 2
+    skip = 2 * 2 * config.history if config.skip == "linear" else 0
+    return total + 2 * c + 2 + skip
 
 
 def dense_flops(config: DenseConfig) -> int:
