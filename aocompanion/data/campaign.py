@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from aocompanion.config import _check_int
+
 # Version of the way parameters are drawn; stored with every campaign so that a change of the
 # drawing order or method can never silently resume an old store with new parameters.
 DRAW_VERSION = 1
@@ -40,10 +42,6 @@ def _check_finite(name: str, value: float) -> None:
     if not (isinstance(value, (int, float)) and math.isfinite(value)):
         raise ValueError(f"{name} = {value!r} must be a finite number")
 
-
-def _check_int(name: str, value: int, lo: int, hi: int | None = None) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < lo or (hi is not None and value > hi):
-        raise ValueError(f"{name} = {value!r} must be an integer in [{lo}, {'inf' if hi is None else hi}]")
 
 
 @dataclass(frozen=True)
