@@ -183,7 +183,9 @@ SIGINT_SCRIPT = textwrap.dedent("""
     from aocompanion.data.campaign import Campaign
     from aocompanion.data.generate import RandomWalkSimulator, generate
     c = Campaign.from_json(sys.argv[2])
-    generate(sys.argv[1], c, preset("gemini"), simulator=RandomWalkSimulator(lose_lock_above=14.0, delay_s=1.5),
+    # 4 s per chunk: the parent, polling on a loaded 2-core machine, must see the first chunk
+    # done and interrupt before the last one (1.5 s once let the run finish first in CI).
+    generate(sys.argv[1], c, preset("gemini"), simulator=RandomWalkSimulator(lose_lock_above=14.0, delay_s=4.0),
              workers=1, progress=False)
 """)
 
