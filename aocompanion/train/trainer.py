@@ -399,7 +399,10 @@ class Trainer:
     def resume_from(self, path: str | os.PathLike) -> None:
         """Restore the full training state from a checkpoint written by this trainer."""
         ck = load_checkpoint(path, map_location=self.device)
-        if ck["kind"] != self.config.kind or ck["model_config"] != self.model_config:
+        # compare with defaults filled in, so a checkpoint written before a new optional
+        # field (e.g. DenseConfig.skip) still resumes when it means the same architecture
+        saved = type(self.model.config)(**ck["model_config"]).to_dict() if ck["kind"] == self.config.kind else None
+        if ck["kind"] != self.config.kind or saved != self.model_config:
             raise CheckpointError(f"checkpoint {path} holds a {ck['kind']} model {ck['model_config']}, "
                                   f"not the {self.config.kind} model {self.model_config} being trained")
         if "opt_p" not in ck or "rng" not in ck:
