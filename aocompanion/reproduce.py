@@ -9,6 +9,7 @@ papermill for all notebooks (cheaper than a CLI call each).
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import time
@@ -46,8 +47,18 @@ def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bo
         papermill.execute_notebook(str(nb), str(out_dir / nb.name), parameters={"preset": preset},
                                    kernel_name="python3", cwd=str(paths.notebooks_dir()), progress_bar=False)
         timings[nb.stem] = time.perf_counter() - t
+        _record_timing(preset, nb.stem, timings[nb.stem])
     log.info("MPLBACKEND=%s", env_backend)
-    return write_summary(preset, timings)
+    return write_summary(preset)
+
+
+def _record_timing(preset: str, name: str, seconds: float) -> None:
+    """Keep the latest run time of each notebook in results/timings.json, so a summary
+    written after partial runs (``--only``) still lists every stage."""
+    path = paths.results_dir(preset) / "timings.json"
+    data = json.loads(path.read_text()) if path.exists() else {}
+    data[name] = round(seconds, 1)
+    path.write_text(json.dumps(dict(sorted(data.items())), indent=1))
 
 
 def _fmt(x: float) -> str:
@@ -62,6 +73,8 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
     from .experiments import PAPER
 
     res = paths.results_dir(preset)
+    if timings is None and (res / "timings.json").exists():
+        timings = json.loads((res / "timings.json").read_text())
     lines = [f"# aocompanion results — preset `{preset}`", ""]
     f = res / "11_strehl_vs_magnitude.nc"
     if f.exists():
@@ -115,7 +128,7 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
             df = (100 * ds.strehl_k.mean("sim")).round(1).to_dataframe().unstack("controller")
             lines += [f"## K Strehl (%) vs {title}", "", "```", df.to_string(), "```", ""]
     if timings:
-        lines += ["## Run times", "", "| notebook | seconds |", "|---|---|"]
+        lines += ["## Run times (latest run of each notebook)", "", "| notebook | seconds |", "|---|---|"]
         lines += [f"| {k} | {v:.0f} |" for k, v in timings.items()]
         lines.append(f"| total | {sum(timings.values()):.0f} |")
     out = res / "summary.md"
