@@ -20,9 +20,14 @@ def _atmosphere(B, speed, direction, seed0=0, r0=0.15, L0=30.0):
         wind_speed_mps=torch.full((B, 1), float(speed)), wind_dir_deg=torch.full((B, 1), float(direction)))
 
 
+SEPARATIONS_M = np.concatenate([[np.sqrt(2) * DX], LAGS_PX * DX])  # plus the (1, 1) diagonal, 0.088 m
+
+
 def _structure_function(ph: torch.Tensor) -> np.ndarray:
-    """Mean of x and y structure functions at LAGS_PX over a [B, n, n] batch, rad²."""
-    out = []
+    """Structure functions (rad²) over a [B, n, n] batch at SEPARATIONS_M: the mean of the two
+    pixel diagonals, then the mean of x and y at LAGS_PX. The diagonal brings the lower end of
+    the issue's 0.1–4 m range inside the test (the smallest axis lag above 0.1 m is 0.125 m)."""
+    out = [0.5 * float(((ph[:, 1:, 1:] - ph[:, :-1, :-1]) ** 2).mean() + ((ph[:, 1:, :-1] - ph[:, :-1, 1:]) ** 2).mean())]
     for lag in LAGS_PX:
         dx = ((ph[:, :, lag:] - ph[:, :, :-lag]) ** 2).mean()
         dy = ((ph[:, lag:, :] - ph[:, :-lag, :]) ** 2).mean()
@@ -54,8 +59,8 @@ def test_structure_function_is_kolmogorov_well_inside_the_outer_scale():
 def test_initial_screens_follow_von_karman():
     """Tolerance 10 % (issue): 48 screens of 8 m estimate D(4 m) to ~5 % (1 sigma)."""
     atm = _atmosphere(48, 0.0, 0.0)
-    ratio = _structure_function(atm.layer_phase_rad()[:, 0]) / von_karman_structure_function(LAGS_PX * DX, 0.15, 30.0)
-    print("D/D_vK at", LAGS_PX * DX, "m:", np.round(ratio, 3))
+    ratio = _structure_function(atm.layer_phase_rad()[:, 0]) / von_karman_structure_function(SEPARATIONS_M, 0.15, 30.0)
+    print("D/D_vK at", np.round(SEPARATIONS_M, 3), "m:", np.round(ratio, 3))
     assert np.all(np.abs(ratio - 1) < 0.10), ratio
 
 
@@ -114,8 +119,8 @@ def test_moving_screens_keep_statistics_and_decorrelate():
             late = _remove_plane(ph)
             corr.append(float((first * late).sum() / (first.norm() * late.norm())))
     moved_m = float(atm.shift[0, 0].norm()) * DX
-    ratio = acc / n / von_karman_structure_function(LAGS_PX * DX, 0.15, 30.0)
-    print(f"moved {moved_m:.0f} m; D/D_vK at", LAGS_PX * DX, "m:", np.round(ratio, 3))
+    ratio = acc / n / von_karman_structure_function(SEPARATIONS_M, 0.15, 30.0)
+    print(f"moved {moved_m:.0f} m; D/D_vK at", np.round(SEPARATIONS_M, 3), "m:", np.round(ratio, 3))
     print("ensemble correlation with the first screen (tip/tilt removed):", np.round(corr, 3))
     assert moved_m > 10 * 136 * DX
     assert np.all(np.abs(ratio - 1) < 0.10), ratio
