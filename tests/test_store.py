@@ -178,7 +178,11 @@ def test_half_written_chunk_is_not_counted(reference, tmp_path, monkeypatch):
 
 
 SIGINT_SCRIPT = textwrap.dedent("""
+    import signal
     import sys
+    # A background job (nohup, `cmd &` without job control) starts with SIGINT ignored and
+    # Python keeps that; restore the default so the interrupt really reaches generate().
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     from aocompanion.config import preset
     from aocompanion.data.campaign import Campaign
     from aocompanion.data.generate import RandomWalkSimulator, generate
