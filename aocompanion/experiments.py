@@ -224,24 +224,20 @@ def _draw_test_params(cfg: SystemConfig, n: int, seed: int, **fixed) -> SimParam
     fields held fixed (e.g. magnitude)."""
     from .data.campaign import ParameterDistributions, draw_parameters
 
-    dist = ParameterDistributions()
-    p = draw_parameters(dist, seed, range(n)).to_sim_params()
-    kw = {f: getattr(p, f) for f in ("r0_m", "L0_m", "wind_speed_mps", "wind_dir_deg", "magnitude", "seed")}
-    for k, v in fixed.items():
-        v = torch.as_tensor(v, dtype=kw[k].dtype)
-        kw[k] = v.expand_as(kw[k]).clone()
-    return SimParams(**kw)
+    return draw_parameters(ParameterDistributions(), seed, range(n)).to_sim_params().replace(**fixed)
 
 
-def _grid(cfg, base: SimParams, values, field_name: str):
-    """Repeat ``base`` once per value of ``field_name``: returns params and the value per sim."""
-    parts, per_sim = [], []
-    for v in values:
-        kw = {f: getattr(base, f) for f in ("r0_m", "L0_m", "wind_speed_mps", "wind_dir_deg", "magnitude", "seed")}
-        kw[field_name] = torch.as_tensor(v, dtype=torch.float64).expand_as(kw[field_name]).clone()
-        parts.append(SimParams(**kw))
-        per_sim += [v] * base.batch
-    return SimParams.concat(parts), per_sim
+def _grid(base: SimParams, values, field_name: str) -> SimParams:
+    """``base`` repeated once per value of ``field_name`` (value-major along ``sim``)."""
+    return SimParams.concat([base.replace(**{field_name: v}) for v in values])
+
+
+def _points_to_dims(ds: xr.Dataset, keys: list[tuple], names: list[str], per_point: int) -> xr.Dataset:
+    """(controller, sim = point × per_point) -> (controller, *names, sim) for grid points
+    ``keys`` (one tuple of coordinate values per point, in run order)."""
+    ds = _unstack(ds, "point", range(len(keys)), per_point)
+    ds = ds.assign_coords({n: ("point", [k[i] for k in keys]) for i, n in enumerate(names)})
+    return ds.set_index(point=list(names)).unstack("point")
 
 
 def _unstack(ds: xr.Dataset, dim: str, values, per_point: int) -> xr.Dataset:
@@ -265,7 +261,7 @@ def strehl_vs_magnitude(controllers, preset: str | ExperimentPreset = "quick", c
     cfg = cfg or system_preset()
     mags = tuple(magnitudes or p.magnitudes)
     base = _draw_test_params(cfg, p.n_sims, p.seed)
-    params, _ = _grid(cfg, base, mags, "magnitude")
+    params = _grid(base, mags, "magnitude")
     ds = run_paired(cfg, params, controllers, steps=p.steps, switch_frame=p.switch_frame, batch=p.batch,
                     desc="Strehl vs magnitude", **kw)
     ds = _unstack(ds, "magnitude", mags, p.n_sims)
@@ -307,9 +303,7 @@ def wind_speed(controllers, preset="quick", cfg=None, **kw):
     ds = run_paired(cfg, SimParams.concat(parts), controllers, steps=p.steps, switch_frame=p.switch_frame,
                     batch=p.batch, desc="wind speed", **kw)
     keys = [(m, f) for m in p.sweep_magnitudes for f in p.wind_multipliers]
-    ds = _unstack(ds, "point", range(len(keys)), p.sweep_sims)
-    ds = ds.assign_coords(magnitude=("point", [k[0] for k in keys]), wind_multiplier=("point", [k[1] for k in keys]))
-    ds = ds.set_index(point=["magnitude", "wind_multiplier"]).unstack("point")
+    ds = _points_to_dims(ds, keys, ["magnitude", "wind_multiplier"], p.sweep_sims)
     ds["wind_multiplier"].attrs.update({"long_name": "factor on the base winds [5, 10, 25] m/s"})
     return ds.drop_vars(["rms_nm", "open_loop_rms_nm", "command_max_nm"])
 
@@ -333,14 +327,11 @@ def _sweep(controllers, preset, cfg, field_name, values_attr, desc, seed_offset,
     parts, keys = [], []
     for m in p.sweep_magnitudes:
         base = SimParams.from_config(cfg, batch=n, seed=p.seed + seed_offset, magnitude=m)
-        grid, _ = _grid(cfg, base, values, field_name)
-        parts.append(grid)
+        parts.append(_grid(base, values, field_name))
         keys += [(m, v) for v in values]
     ds = run_paired(cfg, SimParams.concat(parts), controllers, steps=p.steps, switch_frame=p.switch_frame,
                     batch=p.batch, desc=desc, **kw)
-    ds = _unstack(ds, "point", range(len(keys)), n)
-    ds = ds.assign_coords(magnitude=("point", [k[0] for k in keys]), **{field_name: ("point", [k[1] for k in keys])})
-    ds = ds.set_index(point=["magnitude", field_name]).unstack("point")
+    ds = _points_to_dims(ds, keys, ["magnitude", field_name], n)
     ds[field_name].attrs.update({"units": "m"})
     return ds.drop_vars(["rms_nm", "open_loop_rms_nm", "command_max_nm"])
 
@@ -395,9 +386,7 @@ def psd(controllers, preset="quick", cfg=None, magnitudes=(8.0, 16.0), direction
     ds = run_paired(cfg, SimParams.concat(parts), controllers, steps=steps, switch_frame=p.switch_frame,
                     psd=True, desc="PSD", **kw)
     ds = ds.drop_vars(["rms_nm", "open_loop_rms_nm", "command_max_nm"])
-    ds = _unstack(ds, "point", range(len(keys)), 1).isel(sim=0)
-    ds = ds.assign_coords(direction_deg=("point", [k[0] for k in keys]), magnitude=("point", [k[1] for k in keys]))
-    return ds.set_index(point=["direction_deg", "magnitude"]).unstack("point")
+    return _points_to_dims(ds, keys, ["direction_deg", "magnitude"], 1).isel(sim=0)
 
 
 def save(ds: xr.Dataset, path) -> None:

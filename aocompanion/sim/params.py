@@ -14,6 +14,17 @@ def _as(t, dtype) -> torch.Tensor:
     return torch.as_tensor(t, dtype=dtype).cpu()
 
 
+def _override(kw: dict[str, torch.Tensor], overrides: dict) -> dict[str, torch.Tensor]:
+    """``kw`` with ``overrides`` broadcast to each field's shape and dtype."""
+    kw = dict(kw)
+    for k, v in overrides.items():
+        if k not in kw:
+            raise ValueError(f"unknown SimParams field {k!r}; fields: {', '.join(kw)}")
+        v = torch.as_tensor(v, dtype=kw[k].dtype)
+        kw[k] = v.expand_as(kw[k]).clone() if v.ndim < kw[k].ndim or v.shape != kw[k].shape else v
+    return kw
+
+
 @dataclass(frozen=True)
 class SimParams:
     """Batch parameters, B simulations × L layers.
@@ -78,12 +89,11 @@ class SimParams:
             magnitude=torch.full((batch,), cfg.guide_star.magnitude, dtype=torch.float64),
             seed=torch.arange(seed, seed + batch, dtype=torch.int64),
         )
-        for k, v in overrides.items():
-            if k not in kw:
-                raise ValueError(f"unknown SimParams field {k!r}; fields: {', '.join(kw)}")
-            v = torch.as_tensor(v, dtype=kw[k].dtype)
-            kw[k] = v.expand_as(kw[k]).clone() if v.ndim < kw[k].ndim or v.shape != kw[k].shape else v
-        return cls(**kw)
+        return cls(**_override(kw, overrides))
+
+    def replace(self, **overrides) -> "SimParams":
+        """A copy with fields replaced by scalars or per-simulation values (broadcast)."""
+        return SimParams(**_override({f.name: getattr(self, f.name) for f in fields(self)}, overrides))
 
     def select(self, index) -> "SimParams":
         """The simulations at ``index`` (int, slice, list or tensor)."""
