@@ -76,7 +76,8 @@ class Observation:
     residual_slopes : [B, n_slopes] measured residual slopes, arcsec (``None`` as above).
     command : [B, n_act] command on the mirror during this frame, nm.
     best_fit_slopes : [B, n_slopes] noise-free s*(t) = D F+ Phi(t), arcsec. Privileged
-        truth: only reference controllers (the oracle) may use it.
+        truth for zero-latency reference controllers (the oracle); the loop computes it only
+        for them and for recorded frames, so other controllers may see ``None``.
     """
 
     frame: int

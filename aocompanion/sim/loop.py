@@ -177,7 +177,8 @@ class AOSystem:
                 if t > 0:
                     atm.advance(cfg.loop.dt_s)
                 phi = sc.remove_piston(atm.phase_nm())
-                s_star = self.best_fit_slopes(phi)
+                # s* feeds only the zero-latency oracle and the record: skip it otherwise
+                s_star = self.best_fit_slopes(phi) if delay == 0 or t in rec_pos else None
                 if delay == 0:
                     c = controller.step(Observation(t, None, None, zero_cmd, s_star))
                 else:
