@@ -11,9 +11,7 @@ At frame t, with Phi(t) the atmosphere and c(t) the command on the mirror:
 from __future__ import annotations
 
 import collections
-import json
 import logging
-import math
 import time
 from dataclasses import dataclass
 
