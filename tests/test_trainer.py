@@ -98,8 +98,8 @@ def test_lstm_training_loss_falls_tenfold(tmp_path):
 def test_prior_is_wired_discriminator_learns_and_steers_the_predictor(tmp_path):
     """D is trained every step (finite loss and accuracy recorded each epoch), and the
     adversarial term changes P's weights relative to gamma 0 from the same start. (That D's
-    accuracy then returns toward 0.5 is not asserted: on this tiny data the GAN dynamics
-    are not stable enough for a robust check; see the issue report.)"""
+    accuracy then returns toward 0.5 is the next test's, with a pre-trained D and a held-out
+    accuracy: the running per-epoch mean over 4 steps here is too noisy for it.)"""
     data = WaveSamples(128, omegas=(0.8,))
     runs = {}
     for gamma in (0.0, 5.0):
@@ -116,6 +116,51 @@ def test_prior_is_wired_discriminator_learns_and_steers_the_predictor(tmp_path):
     w0 = runs[0.0][0].model.head.weight
     w5 = runs[5.0][0].model.head.weight
     assert not torch.equal(w0, w5)
+
+
+def _disc_accuracy(trainer: Trainer, data: WaveSamples) -> float:
+    """D's accuracy on held-out data: real = the newest input frame, fake = P's prediction."""
+    with torch.no_grad():
+        real, fake = data.x[:, -2:], trainer.model(data.x)
+        logits = trainer.disc(torch.cat([real, fake]))
+    labels = torch.cat([torch.ones(len(real)), torch.zeros(len(real))])
+    return float(((logits > 0) == (labels > 0.5)).float().mean())
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_with_the_prior_discriminator_accuracy_moves_to_one_half(tmp_path, seed):
+    """Issue 4 point 2. P starts with an offset D learns to see (D is first trained alone for
+    40 steps, to >= 0.85 held-out accuracy); joint training then removes what D keys on and
+    D's held-out accuracy returns to 0.5 +- 0.12 (chance on 2 x 128 held-out maps has a
+    standard deviation of 0.03; measured 0.50 and 0.55 for seeds 0 and 1, 0.44 for seed 2),
+    while the predictor's adversarial loss falls. On this noise-free data L1 alone would
+    also remove the offset; on campaign data it does not go to 0.5 (see the issue note)."""
+    data = WaveSamples(256, omegas=(0.8,), seed=seed)
+    held = WaveSamples(128, omegas=(0.8,), seed=100 + seed)
+    cfg = TrainConfig(kind="dense", model=dict(width=8, blocks=2, layers=2), discriminator=DISC,
+                      epochs=8, lr=3e-3, gamma=5.0, progress=False, seed=seed)
+    trainer = Trainer(cfg, data, None, tmp_path)
+    with torch.no_grad():
+        trainer.model.head.bias.fill_(0.5)  # an offset in every output map
+    g = torch.Generator().manual_seed(seed)
+    labels = torch.cat([torch.ones(32), torch.zeros(32)])
+    for _ in range(40):
+        x = data.x[torch.randint(0, len(data), (32,), generator=g)]
+        with torch.no_grad():
+            fake = trainer.model(x)
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(
+            trainer.disc(torch.cat([x[:, -2:], fake])), labels)
+        trainer.opt_d.zero_grad()
+        loss.backward()
+        trainer.opt_d.step()
+    before = _disc_accuracy(trainer, held)
+    rows = trainer.fit().history
+    after = _disc_accuracy(trainer, held)
+    print(f"\nseed {seed}: D held-out accuracy {before:.2f} -> {after:.2f}; per epoch",
+          [round(r["disc_acc"], 2) for r in rows])
+    assert before >= 0.85
+    assert abs(after - 0.5) <= 0.12
+    assert rows[-1]["train_adv"] < rows[0]["train_adv"]
 
 
 def _small_trainer(tmp_path, **kw):
