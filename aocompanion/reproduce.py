@@ -98,15 +98,21 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
                 cells = [f"{(float(m.sel(controller=c, magnitude=mag)) - i) / max(o - i, 1e-9):.2f}"
                          for c in ctrls if c not in ("integrator", "oracle")]
                 lines.append(f"| {mag:g} | " + " | ".join(cells) + " |")
-        for c in ("dense", "lstm"):
-            if c in ctrls and 16.0 in ds.magnitude.values:
-                integ = ds.strehl_k.sel(controller="integrator", magnitude=16.0)
+        others = [c for c in ctrls if c not in ("integrator", "oracle")]
+        if "integrator" in ctrls and others:
+            lines += ["", "Paired relative K Strehl gain over the POL integrator, mean ± sd over simulations "
+                      "(S_c / S_integrator − 1 per simulation, %); no ratio where the integrator has lost lock "
+                      "(mean Strehl < 10 %):", "",
+                      "| R mag | photons/subap/frame | " + " | ".join(others) + " |", "|---|---|" + "---|" * len(others)]
+            for mag, ph in zip(ds.magnitude.values, ds.photons_per_subap.values):
+                integ = ds.strehl_k.sel(controller="integrator", magnitude=mag)
                 if float(integ.mean()) < 0.1:
-                    lines.append(f"\n{c} at mag 16: the integrator has lost lock (Strehl {_fmt(float(integ.mean()))} %); no ratio quoted.")
+                    cells = [f"integrator lost lock ({_fmt(float(integ.mean()))} %)"] * len(others)
                 else:
-                    g = ds.strehl_k.sel(controller=c, magnitude=16.0) / integ - 1
-                    lines.append(f"\n{c} at mag 16: relative K Strehl gain over the integrator {100 * float(g.mean()):+.1f} % "
-                                 f"(sd {100 * float(g.std()):.1f} %); paper: > {100 * PAPER['headline_relative_gain_mag16']:.0f} %.")
+                    g = [ds.strehl_k.sel(controller=c, magnitude=mag) / integ - 1 for c in others]
+                    cells = [f"{100 * float(x.mean()):+.1f} ± {100 * float(x.std()):.1f}" for x in g]
+                lines.append(f"| {mag:g} | {ph:.2f} | " + " | ".join(cells) + " |")
+            lines.append(f"\nPaper (full scale): > {100 * PAPER['headline_relative_gain_mag16']:.0f} % at mag 16.")
         lines.append("")
     f = res / "12_single_runs.nc"
     if f.exists():
@@ -127,6 +133,13 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
             ds = xr.load_dataset(f, engine="h5netcdf")
             df = (100 * ds.strehl_k.mean("sim")).round(1).to_dataframe().unstack("controller")
             lines += [f"## K Strehl (%) vs {title}", "", "```", df.to_string(), "```", ""]
+    f = res / "02_training_open_loop.nc"
+    if f.exists():
+        ds = xr.load_dataset(f, engine="h5netcdf")
+        df = ds.wfe_rms_nm.round(1).to_pandas()
+        df.columns = [f"{c} (n={n})" for c, n in zip(df.columns, ds.n_samples.values)]
+        lines += ["## Open-loop prediction error on the validation split (nm RMS on the mirror, by R magnitude bin)",
+                  "", "```", df.to_string(), "```", ""]
     if timings:
         lines += ["## Run times (latest run of each notebook)", "", "| notebook | seconds |", "|---|---|"]
         lines += [f"| {k} | {v:.0f} |" for k, v in timings.items()]

@@ -54,6 +54,8 @@ def notebook(name, title, intro, params_extra, body, checks):
         md("## Checks\nThe invariants this notebook guarantees (nbval runs them on the smoke preset)."),
         code(checks),
     ]
+    for i, cell in enumerate(nb.cells):  # stable ids: regenerating leaves unchanged notebooks unchanged
+        cell["id"] = f"{name[:2]}-{i:02d}"
     nbf.write(nb, HERE / f"{name}.ipynb")
 
 
@@ -209,6 +211,29 @@ if not scan_path.exists():
     seconds["gain_scan"] = time.perf_counter() - t
 scan = xr.load_dataset(scan_path, engine="h5netcdf")
 print("optimised gains per magnitude:", best_gains(scan).to_series().to_dict())'''),
+              md("## Open-loop accuracy per magnitude\nBefore closing the loop: each predictor's error against "
+                 "the best-fit slopes two frames ahead on the validation split, as the RMS wavefront error "
+                 "it would leave on the mirror ((M e)ᵀ Q (M e), `aocompanion.train.open_loop`), per guide-star "
+                 "magnitude. `persistence` is the newest input frame. A network that is not below the linear "
+                 "predictor here will not beat it in closed loop either."),
+              code('''from aocompanion.control.learned import load_controller
+from aocompanion.control.linear import LinearPredictor
+from aocompanion.train.open_loop import open_loop_error
+va = TrainingSamples(store, split="val")
+predictors = {"persistence": "persistence", "linear": LinearPredictor.load(lin_path)}
+predictors.update({n: load_controller(paths.model_dir(preset, n)).model for n in models})
+ol = open_loop_error(va, system.context, system_phase_metric(system), predictors,
+                     n_samples=3000 if preset != "smoke" else 200, progress=progress)
+ol.to_netcdf(results / f"{NAME}_open_loop.nc", engine="h5netcdf")
+print(ol["wfe_rms_nm"].round(1).to_pandas().to_string())
+print("samples per bin:", dict(zip(ol.magnitude_bin.values, ol.n_samples.values.tolist())))
+fig, ax = plt.subplots(figsize=(5.5, 3.4))
+for name in ol.predictor.values:
+    ax.plot(ol.magnitude_bin.values, ol.wfe_rms_nm.sel(predictor=name), marker="o", label=name)
+ax.set_xlabel("R magnitude bin"); ax.set_ylabel("open-loop prediction WFE [nm RMS]"); ax.grid(alpha=0.3); ax.legend(fontsize=7)
+fig.tight_layout()
+plots.save(fig, figures / f"{NAME}_open_loop.png")
+plt.show()'''),
               code('''import pandas as pd
 fig, axes = plt.subplots(1, len(models), figsize=(4 * len(models), 3.2), squeeze=False)
 curves = {}
@@ -230,6 +255,9 @@ for n, c in curves.items():
     assert (d / "best.pt").exists() and (d / "last.pt").exists(), d
     assert np.isfinite(curves[name]["val_l1"]).all()
 assert lin_path.exists() and scan_path.exists()
+assert (results / f"{NAME}_open_loop.nc").exists() and (figures / f"{NAME}_open_loop.png").exists()
+assert int(ol.n_samples.sum()) > 0 and (ol.n_samples.sum() <= ol.attrs["n_samples_total"])
+assert np.isfinite(ol.wfe_rms_nm.values[:, ol.n_samples.values > 0]).all()
 print("checks passed:", NAME)''')
 
     figure("10_prior_effect", "Effect of the adversarial prior (paper Fig. 4)",

@@ -1,0 +1,132 @@
+"""Open-loop prediction error of the predictors on held-out campaign samples, per magnitude.
+
+Closed-loop Strehl mixes the predictor's accuracy with loop effects; this measures the
+accuracy alone, on the samples the networks were validated on: for each sample the error
+e = ŝ(t+2) − s*(t+2) of a predictor's slopes against the best-fit target, turned into the
+wavefront error it would leave on the mirror, σ² = (M e)ᵀ Q (M e) (M the command matrix, Q
+the pupil-averaged piston-removed phase metric of the DM, ``control.linear.phase_metric``).
+Slope directions M cannot act on (waffle, unseen modes) cost nothing here, as in the loop.
+The summed L1 error in the networks' normalised units (their training loss) is kept beside it.
+
+Predictors compared: ``persistence`` (the newest input frame, what the paper's skip
+connection starts from), the linear MMSE predictor, and any trained network (dense CNN or
+ConvLSTM), all on the same random subset of samples.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm.auto import tqdm
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MAGNITUDE_EDGES = (8.0, 10.0, 12.0, 14.0, 15.0, 16.0)
+
+
+def _predict_slopes(predictor, maps: torch.Tensor, flat: torch.Tensor, context, scale: float) -> torch.Tensor:
+    """ŝ [N, n_slopes] in arcsec; maps [N, H, 2, n, n] normalised, flat [N, H, n_slopes] arcsec."""
+    if isinstance(predictor, str):
+        if predictor != "persistence":
+            raise ValueError(f"unknown built-in predictor {predictor!r}; the only one is 'persistence'")
+        return flat[:, -1]
+    if isinstance(predictor, nn.Module):
+        from aocompanion.models import ConvLSTMPredictor
+
+        x = maps if isinstance(predictor, ConvLSTMPredictor) else maps.flatten(1, 2)
+        return context.maps_to_slopes(predictor(x)) * scale
+    if hasattr(predictor, "predict"):  # control.linear.LinearPredictor
+        return predictor.predict(flat)
+    raise TypeError(f"cannot predict with a {type(predictor).__name__}")
+
+
+@torch.no_grad()
+def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Mapping[str, object], *,
+                    magnitudes: Sequence[float] | np.ndarray | None = None,
+                    magnitude_edges: Sequence[float] = DEFAULT_MAGNITUDE_EDGES,
+                    n_samples: int | None = 3000, seed: int = 0, batch_size: int = 200,
+                    progress: bool = False):
+    """Per-magnitude open-loop error of each predictor, as an ``xarray.Dataset``.
+
+    samples : a ``data.samples.TrainingSamples`` split (normalised maps; ``scale_arcsec``).
+    context : the system's ``ControlContext`` (command matrix M, map <-> slope layout).
+    phase_metric : Q [n_act, n_act], nm² of phase per nm² of command (``system_phase_metric``).
+    predictors : name -> ``"persistence"``, a ``LinearPredictor`` or a trained network.
+    magnitudes : R magnitude of every simulation of the campaign (default: the campaign's
+        drawn parameters, ``samples.campaign.draw().magnitude``).
+    magnitude_edges : bin edges; a bin holds lo <= mag < hi (the last also mag == hi).
+    n_samples : a random subset of that many samples (``None``: all), the same for every predictor.
+
+    Returns dims (predictor, magnitude_bin) with ``wfe_rms_nm`` (root of the bin's mean σ²),
+    ``l1`` (mean summed L1 in normalised units), ``n_samples``, ``magnitude_lo`` / ``_hi``.
+    """
+    import xarray as xr
+
+    if not predictors:
+        raise ValueError("predictors is empty: give at least one (e.g. {'persistence': 'persistence'})")
+    edges = np.asarray(magnitude_edges, dtype=float)
+    if edges.ndim != 1 or len(edges) < 2 or not np.all(np.diff(edges) > 0):
+        raise ValueError(f"magnitude_edges = {magnitude_edges!r} must be >= 2 increasing values")
+    if n_samples is not None and n_samples < 1:
+        raise ValueError(f"n_samples = {n_samples!r} must be >= 1 or None")
+    if batch_size < 1:
+        raise ValueError(f"batch_size = {batch_size!r} must be >= 1")
+    mags = np.asarray(samples.campaign.draw().magnitude if magnitudes is None else magnitudes, dtype=float)
+    total = len(samples)
+    if total == 0:
+        raise ValueError("the split holds no samples")
+    idx = np.arange(total)
+    if n_samples is not None and n_samples < total:
+        idx = np.sort(np.random.default_rng(seed).choice(total, size=n_samples, replace=False))
+    M = context.command_matrix.detach().float().cpu()
+    Q = phase_metric.detach().float().cpu()
+    scale = float(samples.scale_arcsec)
+    names = list(predictors)
+    for p in predictors.values():
+        if isinstance(p, nn.Module):
+            p.eval()
+    sq = {k: [] for k in names}
+    l1 = {k: [] for k in names}
+    sample_mag = mags[[samples.sample_index(int(i))[0] for i in idx]]
+    for b in tqdm(range(0, len(idx), batch_size), desc="open-loop error", disable=not progress):
+        pairs = [samples[int(i)] for i in idx[b:b + batch_size]]
+        x = torch.stack([p[0] for p in pairs]).float()
+        y = torch.stack([p[1] for p in pairs]).float()
+        maps = x.reshape(len(x), x.shape[1] // 2, 2, *x.shape[-2:])
+        flat = context.maps_to_slopes(maps) * scale
+        target = context.maps_to_slopes(y) * scale
+        for name in names:
+            err = _predict_slopes(predictors[name], maps, flat, context, scale) - target
+            c = err @ M.T  # nm of command
+            sq[name].append(((c @ Q) * c).sum(1).double())
+            l1[name].append(err.abs().sum(1).double() / scale)
+    lo, hi = edges[:-1], edges[1:]
+    inside = [(sample_mag >= a) & ((sample_mag < b) | ((sample_mag == b) & (j == len(lo) - 1)))
+              for j, (a, b) in enumerate(zip(lo, hi))]
+    counts = np.array([int(s.sum()) for s in inside])
+    wfe = np.full((len(names), len(lo)), np.nan)
+    l1m = np.full((len(names), len(lo)), np.nan)
+    for i, name in enumerate(names):
+        e2 = torch.cat(sq[name]).numpy()
+        a1 = torch.cat(l1[name]).numpy()
+        for j, sel in enumerate(inside):
+            if sel.any():
+                wfe[i, j] = float(np.sqrt(e2[sel].mean()))
+                l1m[i, j] = float(a1[sel].mean())
+    if (counts == 0).any():
+        log.warning("magnitude bins without samples: %s", [f"{a:g}-{b:g}" for a, b, n in zip(lo, hi, counts) if n == 0])
+    return xr.Dataset(
+        {"wfe_rms_nm": (("predictor", "magnitude_bin"), wfe,
+                        {"units": "nm", "long_name": "RMS wavefront error the prediction error leaves on the mirror"}),
+         "l1": (("predictor", "magnitude_bin"), l1m,
+                {"units": "normalised slope units", "long_name": "mean summed L1 error (the training loss)"}),
+         "n_samples": ("magnitude_bin", counts)},
+        coords={"predictor": names, "magnitude_bin": [f"{a:g}-{b:g}" for a, b in zip(lo, hi)],
+                "magnitude_lo": ("magnitude_bin", lo), "magnitude_hi": ("magnitude_bin", hi)},
+        attrs={"split": getattr(samples, "split", ""), "store": str(getattr(samples, "path", "")),
+               "n_samples_total": int(len(idx)), "seed": int(seed), "lead_frames": int(getattr(samples, "lead", 2))},
+    )

@@ -1,0 +1,68 @@
+"""Open-loop prediction error per magnitude (train.open_loop): the phase-metric route equals the
+pupil RMS of the mirror shape the error commands, computed directly."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from aocompanion.config import preset
+from aocompanion.control.linear import system_phase_metric
+from aocompanion.data.campaign import Campaign
+from aocompanion.data.generate import RandomWalkSimulator, generate
+from aocompanion.data.samples import TrainingSamples
+from aocompanion.models import build_predictor
+from aocompanion.train.open_loop import open_loop_error
+
+
+@pytest.fixture(scope="module")
+def samples(tmp_path_factory):
+    path = tmp_path_factory.mktemp("open_loop") / "c.zarr"
+    generate(path, Campaign(n_sims=10, seed=3, sims_per_chunk=5), preset("gemini"),
+             simulator=RandomWalkSimulator(), workers=0, progress=False)
+    return TrainingSamples(path, split="train", in_lock_only=False)
+
+
+def test_wfe_equals_direct_pupil_rms_of_the_commanded_mirror_error(gemini, samples):
+    ctx, Q = gemini.context, system_phase_metric(gemini)
+    mags = np.linspace(8.0, 16.0, samples.campaign.n_sims)
+    edges = (8.0, 12.0, 16.0)
+    net = build_predictor("dense", dict(width=4, blocks=1, layers=1), mask=samples.mask)
+    ds = open_loop_error(samples, ctx, Q, {"persistence": "persistence", "dense": net}, magnitudes=mags,
+                         magnitude_edges=edges, n_samples=60, seed=1, batch_size=25)
+    # independent route: φ = F M e on the pupil pixels, weighted and piston-removed (float64)
+    idx = np.sort(np.random.default_rng(1).choice(len(samples), size=60, replace=False))
+    F = gemini.dm.influence_matrix().double()
+    w = gemini.pupil.double().reshape(-1)
+    w = w / w.sum()
+    var, smag = [], []
+    for i in idx:
+        x, y = samples[int(i)]
+        maps = x.reshape(1, -1, 2, *x.shape[-2:])
+        e = (ctx.maps_to_slopes(maps)[:, -1] - ctx.maps_to_slopes(y[None])) * samples.scale_arcsec
+        phi = F @ (ctx.command_matrix.double() @ e.double().T)[:, 0]
+        var.append(float((w * phi**2).sum() - (w * phi).sum() ** 2))
+        smag.append(mags[samples.sample_index(int(i))[0]])
+    var, smag = np.array(var), np.array(smag)
+    for j, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        sel = (smag >= lo) & ((smag < hi) | (hi == edges[-1]) & (smag == hi))
+        assert int(ds.n_samples[j]) == sel.sum()
+        # float32 products of ~1e3 nm commands: 1e-3 relative is well above their rounding
+        np.testing.assert_allclose(float(ds.wfe_rms_nm.sel(predictor="persistence")[j]),
+                                   np.sqrt(var[sel].mean()), rtol=1e-3)
+    assert int(ds.n_samples.sum()) == 60 and ds.attrs["n_samples_total"] == 60
+    assert np.isfinite(ds.wfe_rms_nm.values).all() and (ds.l1.values > 0).all()
+    assert ds.wfe_rms_nm.attrs["units"] == "nm"
+
+
+def test_bad_arguments_name_the_parameter(gemini, samples):
+    ctx, Q = gemini.context, system_phase_metric(gemini)
+    with pytest.raises(ValueError, match="magnitude_edges"):
+        open_loop_error(samples, ctx, Q, {"p": "persistence"}, magnitude_edges=(12.0, 8.0))
+    with pytest.raises(ValueError, match="n_samples"):
+        open_loop_error(samples, ctx, Q, {"p": "persistence"}, n_samples=0)
+    with pytest.raises(ValueError, match="predictors"):
+        open_loop_error(samples, ctx, Q, {})
+    with pytest.raises(ValueError, match="persistence"):
+        open_loop_error(samples, ctx, Q, {"p": "last"}, n_samples=3)

@@ -1,0 +1,29 @@
+"""results/summary.md: paired relative gains per magnitude, and no ratio where the integrator lost lock."""
+
+from __future__ import annotations
+
+import numpy as np
+import xarray as xr
+
+from aocompanion.reproduce import write_summary
+
+
+def test_summary_gains_are_paired_and_lost_lock_is_named(tmp_path, monkeypatch):
+    monkeypatch.setenv("AOC_HOME", str(tmp_path))
+    mags = np.array([8.0, 16.0])
+    s = np.zeros((3, 2, 4))  # controller, magnitude, sim
+    s[0, 0] = [0.80, 0.82, 0.84, 0.86]          # integrator, mag 8
+    s[1, 0] = s[0, 0] * np.array([1.1, 1.1, 1.2, 1.2])  # dense: +15 % ± 5.8 % (paired)
+    s[0, 1] = 0.02                               # integrator lost lock at mag 16
+    s[1, 1] = 0.3
+    s[2] = 0.9                                   # oracle
+    ds = xr.Dataset({"strehl_k": (("controller", "magnitude", "sim"), s)},
+                    coords={"controller": ["integrator", "dense", "oracle"], "magnitude": mags,
+                            "photons_per_subap": ("magnitude", [2143.2, 1.35])})
+    out = tmp_path / "results"
+    out.mkdir()
+    ds.to_netcdf(out / "11_strehl_vs_magnitude.nc", engine="h5netcdf")
+    text = write_summary("quick", timings={}).read_text()
+    gain = 100 * (s[1, 0] / s[0, 0] - 1)
+    assert f"| 8 | 2143.20 | {gain.mean():+.1f} ± {gain.std():.1f} |" in text
+    assert "| 16 | 1.35 | integrator lost lock (2.0 %) |" in text
