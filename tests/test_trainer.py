@@ -205,6 +205,24 @@ def test_resume_after_kill_is_bit_identical(tmp_path):
     assert ck["epoch"] == 3 and ck["scale_arcsec"] == 0.25 and ck["mask"].dtype == torch.bool
 
 
+def test_prior_real_target_trains_the_discriminator_on_targets_and_guards_resume(tmp_path):
+    """With prior_real='target' D's real class is s* (y), not the newest input frame: on data
+    whose targets differ from the inputs the two settings give different D weights, and a
+    checkpoint of one does not resume under the other."""
+    runs = {}
+    for real in ("input", "target"):
+        t = _small_trainer(tmp_path / real, prior_real=real)
+        t.config = TrainConfig(**{**t.config.to_dict(), "epochs": 1})
+        t.fit()
+        runs[real] = t
+    d_in, d_tg = runs["input"].disc.state_dict(), runs["target"].disc.state_dict()
+    assert any(not torch.equal(d_in[k], d_tg[k]) for k in d_in)
+    # same predictor init and the same sample order: only D's real class differs
+    assert load_checkpoint(tmp_path / "target" / "last.pt")["train_config"]["prior_real"] == "target"
+    with pytest.raises(CheckpointError, match="prior_real='input'"):
+        _small_trainer(tmp_path / "input", prior_real="target").fit(resume=True)
+
+
 def test_corrupted_checkpoint_gives_a_clear_error(tmp_path):
     trainer = _small_trainer(tmp_path)
     trainer.config = TrainConfig(**{**trainer.config.to_dict(), "epochs": 1})
@@ -244,6 +262,7 @@ def test_epoch_sampler_is_a_function_of_seed_and_epoch():
     (dict(lr=-1.0), "TrainConfig.lr"),
     (dict(gamma=float("nan")), "TrainConfig.gamma"),
     (dict(l1_reduction="max"), "TrainConfig.l1_reduction"),
+    (dict(prior_real="noise"), "TrainConfig.prior_real"),
     (dict(discriminator=(8, 4)), "non-decreasing"),
 ])
 def test_invalid_train_config(kw, message):

@@ -22,6 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="network widths and training length (default: quick)")
     parser.add_argument("--gamma", type=float, default=None, help="adversarial weight (default 5)")
     parser.add_argument("--no-prior", action="store_true", help="no discriminator (gamma 0)")
+    parser.add_argument("--prior-real", choices=("input", "target"), default="input",
+                        help="what the discriminator calls real: the newest input POL frame (paper, "
+                             "default) or the best-fit target slopes")
     parser.add_argument("--epochs", type=int, default=None, help="epochs (default: the preset's)")
     parser.add_argument("--batch-size", type=int, default=None, help="batch per process (default 32)")
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-4)")
@@ -61,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
         lr=args.lr if args.lr is not None else preset.lr,
         gamma=0.0 if args.no_prior else (args.gamma if args.gamma is not None else preset.gamma),
         prior=not args.no_prior,
+        prior_real=args.prior_real,
         seed=args.seed,
         max_steps_per_epoch=(args.max_steps_per_epoch if args.max_steps_per_epoch is not None
                              else preset.max_steps_for(args.model)),

@@ -56,6 +56,7 @@ from aocompanion.train.checkpoint import (
 
 log = logging.getLogger(__name__)
 
+PRIOR_REAL = ("input", "target")
 METRIC_COLUMNS = ("epoch", "train_l1", "train_adv", "disc_loss", "disc_acc", "val_l1", "seconds",
                   "samples_per_s")
 
@@ -74,6 +75,12 @@ class TrainConfig:
     betas : Adam betas, each in [0, 1).
     gamma : weight of the adversarial loss (>= 0; paper 5).
     prior : train with the discriminator; False is ``--no-prior`` (gamma ignored).
+    prior_real : what the discriminator learns to call real: ``"input"`` (SPEC §4, the paper:
+        the newest input POL frame) or ``"target"`` (the best-fit slopes s* the predictor is
+        fitted to). With ``"input"`` the real class carries the WFS noise, so at faint
+        magnitudes a prediction that removes the noise is what the discriminator flags as
+        fake and the prior pulls against the L1 term; ``"target"`` asks instead for
+        predictions that look like noise-free slopes.
     l1_reduction : 'sum' (paper's 1-norm per sample, batch mean) or 'mean' (per slope).
     seed : seeds initialisation and the epochs' sample order.
     max_steps_per_epoch : cap on optimiser steps per epoch (None: the whole training set).
@@ -92,6 +99,7 @@ class TrainConfig:
     betas: tuple[float, float] = (0.9, 0.999)
     gamma: float = 5.0
     prior: bool = True
+    prior_real: str = "input"
     l1_reduction: str = "sum"
     seed: int = 0
     max_steps_per_epoch: int | None = None
@@ -114,6 +122,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.betas must be two numbers in [0, 1), got {self.betas!r}")
         if not (self.gamma >= 0 and math.isfinite(self.gamma)):
             raise ValueError(f"TrainConfig.gamma must be a finite number >= 0, got {self.gamma!r}")
+        if self.prior_real not in PRIOR_REAL:
+            raise ValueError(f"TrainConfig.prior_real must be one of {PRIOR_REAL}, got {self.prior_real!r}")
         if self.l1_reduction not in ("sum", "mean"):
             raise ValueError(f"TrainConfig.l1_reduction must be 'sum' or 'mean', got {self.l1_reduction!r}")
         if self.max_steps_per_epoch is not None and (
@@ -326,7 +336,7 @@ class Trainer:
         self.opt_p.step()
 
         if self.disc is not None:
-            real = x[:, -2:]
+            real = x[:, -2:] if cfg.prior_real == "input" else y
             fake = pred.detach()
             # One call on [real; fake]: DDP wants one forward per backward, and without
             # batch normalisation this equals two separate calls.
@@ -410,6 +420,10 @@ class Trainer:
         if (ck.get("discriminator") is None) != (self.disc is None):
             raise CheckpointError(f"checkpoint {path} was trained with prior="
                                   f"{ck.get('discriminator') is not None}, this run has prior={self.disc is not None}")
+        saved_real = (ck.get("train_config") or {}).get("prior_real", "input")
+        if self.disc is not None and saved_real != self.config.prior_real:
+            raise CheckpointError(f"checkpoint {path} was trained with prior_real={saved_real!r}, "
+                                  f"this run has prior_real={self.config.prior_real!r}")
         if int(ck.get("world_size", 1)) != self.world and int(ck.get("position", 0)) != 0:
             raise CheckpointError(f"checkpoint {path} stopped inside an epoch with world size "
                                   f"{ck.get('world_size')}; resume it with the same number of processes")
