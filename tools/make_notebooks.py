@@ -228,9 +228,11 @@ ol.to_netcdf(results / f"{NAME}_open_loop.nc", engine="h5netcdf")
 print(ol["wfe_rms_nm"].round(1).to_pandas().to_string())
 print("samples per bin:", dict(zip(ol.magnitude_bin.values, ol.n_samples.values.tolist())))
 fig, ax = plt.subplots(figsize=(5.5, 3.4))
+centre = (ol.magnitude_lo + ol.magnitude_hi).values / 2
 for name in ol.predictor.values:
-    ax.plot(ol.magnitude_bin.values, ol.wfe_rms_nm.sel(predictor=name), marker="o", label=name)
-ax.set_xlabel("R magnitude bin"); ax.set_ylabel("open-loop prediction WFE [nm RMS]"); ax.grid(alpha=0.3); ax.legend(fontsize=7)
+    ax.plot(centre, ol.wfe_rms_nm.sel(predictor=name), marker="o", label=name)
+ax.set_xticks(centre, ol.magnitude_bin.values)
+ax.set_xlabel("R magnitude bin (validation split)"); ax.set_ylabel("open-loop prediction WFE [nm RMS]"); ax.grid(alpha=0.3); ax.legend(fontsize=7)
 fig.tight_layout()
 plots.save(fig, figures / f"{NAME}_open_loop.png")
 plt.show()'''),

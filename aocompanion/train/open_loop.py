@@ -25,7 +25,8 @@ from tqdm.auto import tqdm
 
 log = logging.getLogger(__name__)
 
-DEFAULT_MAGNITUDE_EDGES = (8.0, 10.0, 12.0, 14.0, 15.0, 16.0)
+# 2-mag bins over the training range: a quick validation split (20 simulations) fills each
+DEFAULT_MAGNITUDE_EDGES = (8.0, 10.0, 12.0, 14.0, 16.0)
 
 
 def _predict_slopes(predictor, maps: torch.Tensor, flat: torch.Tensor, context, scale: float) -> torch.Tensor:
