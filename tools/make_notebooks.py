@@ -166,10 +166,10 @@ print("checks passed:", NAME)''')
              "The dense CNN and the ConvLSTM trained on the campaign's POL slopes: 20 input frames, "
              "target the best-fit slopes two frames after the last input, loss L1 + 5 × adversarial "
              "(a DCGAN-like discriminator updated every step), Adam 1e-4, batch 32. A ConvLSTM without "
-             "the prior is trained too, for the prior-effect figure. Training resumes from the last "
+             "the prior and a dense CNN without it are trained too, for the prior-effect figure. Training resumes from the last "
              "checkpoint, so rerunning this notebook continues (or skips) finished work. The `quick` "
              "preset uses narrower networks (see `aocompanion/train/presets.py`).",
-             'models = {"dense": ["--model", "dense"], "lstm": ["--model", "lstm"],\n          "lstm_noprior": ["--model", "lstm", "--no-prior"]}\n'
+             'models = {"dense": ["--model", "dense"], "lstm": ["--model", "lstm"],\n          "lstm_noprior": ["--model", "lstm", "--no-prior"], "dense_noprior": ["--model", "dense", "--no-prior"]}\n'
              '# POL-integrator gain scan on training seeds (per magnitude)\n'
              'scan_grid = {"gains": (0.15, 0.25, 0.35, 0.5, 0.7, 0.9), "magnitudes": (8.0, 10.0, 12.0, 14.0, 15.0, 16.0),\n'
              '             "n_sims": 4, "steps": 500} if preset != "smoke" else {"gains": (0.35, 0.5), "magnitudes": (8.0, 16.0), "n_sims": 1, "steps": 120}',
@@ -265,14 +265,28 @@ print("checks passed:", NAME)''')
     figure("10_prior_effect", "Effect of the adversarial prior (paper Fig. 4)",
            "The paper trains its predictors with an adversarial prior: without it, the LSTM predicts "
            "well in open loop but diverges or falls back to integrator performance once it closes the "
-           "loop on its own outputs. Here the ConvLSTM trained without the prior (`lstm_noprior`) and "
-           "with it run on the same simulations as the integrator.",
-           "ds = E.prior_effect(controllers, preset, progress=progress)",
-           'fig, ax = plt.subplots(figsize=(7, 3.8))\nplots.rms_timeseries(ds, ax=ax, title=f"Prior effect, magnitude 12 (mean of {ds.sizes[\'sim\']} runs)")',
-           '''s = ds.strehl_k.mean("sim").to_series()
-print("mean K Strehl over frames 100..:", (100 * s).round(1).to_dict())''',
-           extra_params='models = ("lstm", "lstm_noprior", "dense")',
-           checks_extra='if preset != "smoke":\n    assert "lstm_noprior" in back.controller.values')
+           "loop on its own outputs. Here the ConvLSTM and the dense CNN, each trained with and without "
+           "the prior (`*_noprior`), run on the same simulations as the integrator: at magnitude 12 "
+           "(the paper's figure) and at magnitude 16, where the WFS noise is large. The discriminator "
+           "learns to call the newest *input* POL frame real (SPEC §4); that frame carries the noise, so "
+           "at the faint end a prediction that removes it is what the discriminator flags as fake.",
+           '''import pandas as pd
+# each run carries its (constant) per-simulation magnitude; it becomes the new dimension
+runs = [E.prior_effect(controllers, preset, magnitude=m, progress=progress).drop_vars("magnitude", errors="ignore")
+        for m in (12.0, 16.0)]
+ds = xr.concat(runs,
+               dim=pd.Index([12.0, 16.0], name="magnitude"), combine_attrs="override")
+ds["magnitude"].attrs.update({"units": "mag", "long_name": "NGS R magnitude"})''',
+           '''fig, axes = plt.subplots(1, 2, figsize=(13, 3.9))
+for ax, m in zip(axes, ds.magnitude.values):
+    plots.rms_timeseries(ds.sel(magnitude=m), ax=ax, title=f"Prior effect, magnitude {m:g} (mean of {ds.sizes['sim']} runs)")
+fig.tight_layout()''',
+           '''s = ds.strehl_k.mean("sim").to_series().unstack("controller")
+print("mean K Strehl (%) over frames 100..:")
+print((100 * s).round(1).to_string())
+print("paper (Fig. 4, magnitude 12): the LSTM without the prior diverges; with it, it beats the integrator")''',
+           extra_params='models = ("lstm", "lstm_noprior", "dense", "dense_noprior")',
+           checks_extra='assert set(back.magnitude.values.tolist()) == {12.0, 16.0}\nif preset != "smoke":\n    assert {"lstm_noprior", "dense_noprior"} <= set(back.controller.values.tolist())')
 
     figure("11_strehl_vs_magnitude", "K-band Strehl vs guide-star magnitude (paper Fig. 5)",
            "Average K-band Strehl over random Table-1 simulations at each NGS magnitude, including "
@@ -289,12 +303,13 @@ for mag, ph in zip(ds.magnitude.values, ds.photons_per_subap.values):
     for c in ds.controller.values:
         line += f"{c} {100*float(m.sel(controller=c, magnitude=mag)):5.1f}±{100*float(sd.sel(controller=c, magnitude=mag)):.1f}  "
     lost = float(integ.sel(magnitude=mag)) < 0.1
-    for c in ("dense", "lstm"):
+    for c in ("dense", "lstm", "dense_noprior"):
         if c in ds.controller.values and not lost:
             g = ds.strehl_k.sel(controller=c, magnitude=mag) / ds.strehl_k.sel(controller="integrator", magnitude=mag) - 1
             line += f"| {c} gain {100*float(g.mean()):+.1f}% (sd {100*float(g.std()):.1f}) "
     print(line + ("  [integrator lost lock]" if lost else ""))
-print("paper: > 55 % relative gain at magnitude 16 (full scale)")''')
+print("paper: > 55 % relative gain at magnitude 16 (full scale)")''',
+           extra_params='models = ("dense", "lstm", "dense_noprior")  # the last: the prior ablation (10_prior_effect)')
 
     figure("12_single_runs", "Single runs at magnitudes 8 and 16 (paper Fig. 6)",
            "Residual RMS wavefront error over one simulation at the Table-1 means, for a bright (8) and "
