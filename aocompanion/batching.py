@@ -41,6 +41,21 @@ def complex_dft_block(w: torch.Tensor) -> torch.Tensor:
     return torch.cat([torch.cat([wr, wi], 1), torch.cat([-wi, wr], 1)], 0).contiguous()
 
 
+def separable_dft_power(amplitude: torch.Tensor, phase_rad: torch.Tensor, block: torch.Tensor) -> torch.Tensor:
+    """|W E Wᵀ|² for the field E = amplitude · exp(i · phase) [B, ..., n, n] (y, x), W [m, n]
+    complex given as ``block = complex_dft_block(W.T)`` [2n, 2m]: two real GEMMs per leading
+    index, the x transform first. Returns [B, ..., m, m] indexed (kx, ky)."""
+    e = torch.cat([amplitude * torch.cos(phase_rad), amplitude * torch.sin(phase_rad)], dim=-1)
+    m = block.shape[1] // 2
+    g = matmul_right(e, block)  # [B, ..., y, (re kx | im kx)]
+    *lead, ny, _ = g.shape
+    nl = len(lead)
+    g = g.reshape(*lead, ny, 2, m).permute(*range(nl), nl + 2, nl + 1, nl).reshape(*lead, m, 2 * ny)
+    f = matmul_right(g, block)  # [B, ..., kx, (re ky | im ky)]
+    fr, fi = f[..., :m], f[..., m:]
+    return fr * fr + fi * fi
+
+
 def matmul_left(w: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """w [N, K] @ x [B, K, M] -> [B, N, M], computed per leading index."""
     return torch.bmm(w.expand(x.shape[0], *w.shape), x)

@@ -7,7 +7,7 @@ import math
 import torch
 
 from ..config import SystemConfig
-from ..batching import complex_dft_block, matmul_right
+from ..batching import complex_dft_block, separable_dft_power
 
 
 class ScienceCamera:
@@ -40,16 +40,8 @@ class ScienceCamera:
 
     def psf_core(self, opd_nm: torch.Tensor) -> torch.Tensor:
         """[B, n, n] residual OPD -> [B, 2h, 2h] PSF core (y, x), diffraction peak = 1."""
-        ph = opd_nm * self.rad_per_nm
-        a = self.amplitude
-        e = torch.cat([a * torch.cos(ph), a * torch.sin(ph)], dim=-1)  # [B, y, (re x | im x)]
-        m = self.mft.shape[0]
-        g = matmul_right(e, self._mft_block)  # [B, y, (re kx | im kx)]
-        n = g.shape[1]
-        g = g.reshape(-1, n, 2, m).permute(0, 3, 2, 1).reshape(-1, m, 2 * n)  # [B, kx, (re y | im y)]
-        f = matmul_right(g, self._mft_block)  # [B, kx, (re ky | im ky)]
-        fr, fi = f[..., :m], f[..., m:]
-        return ((fr * fr + fi * fi) / self._norm).transpose(-1, -2)  # [B, ky, kx]
+        power = separable_dft_power(self.amplitude, opd_nm * self.rad_per_nm, self._mft_block)  # [B, kx, ky]
+        return (power / self._norm).transpose(-1, -2)  # [B, ky, kx]
 
     def remove_piston(self, opd_nm: torch.Tensor) -> torch.Tensor:
         """Subtract the pupil-weighted mean (piston) of each [B, n, n] OPD map."""

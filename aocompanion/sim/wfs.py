@@ -12,7 +12,7 @@ import torch
 
 from ..config import SystemConfig
 from . import rng
-from ..batching import complex_dft_block, matmul_right
+from ..batching import complex_dft_block, separable_dft_power
 from .pupil import subaperture_illumination
 
 ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
@@ -102,14 +102,7 @@ class ShackHartmann:
 
     def _spots(self, opd_nm: torch.Tensor) -> torch.Tensor:
         ph = self._subapertures(opd_nm) * self.rad_per_nm
-        a = self.amplitude
-        e = torch.cat([a * torch.cos(ph), a * torch.sin(ph)], dim=-1)  # [B, nv, y, (re x | im x)]
-        nf = self.det * self.sub
-        g = matmul_right(e, self._dft_block)  # [B, nv, y, (re u | im u)]
-        g = g.reshape(*g.shape[:-1], 2, nf).permute(0, 1, 4, 3, 2).reshape(*g.shape[:2], nf, 2 * self.p)
-        h = matmul_right(g, self._dft_block)  # [B, nv, u, (re v | im v)]
-        hr, hi = h[..., :nf], h[..., nf:]
-        return self._bin(hr * hr + hi * hi)
+        return self._bin(separable_dft_power(self.amplitude, ph, self._dft_block))  # [B, nv, u(x), v(y)]
 
     def _bin(self, fine: torch.Tensor) -> torch.Tensor:
         """Sum sub×sub intensity samples into each detector pixel, normalised to photons."""
