@@ -15,7 +15,7 @@ import os
 import torch
 from torch import nn
 
-from aocompanion.control.base import ControlContext, Observation
+from aocompanion.control.base import ControlContext, Observation, push_history
 from aocompanion.models import build_predictor
 from aocompanion.models.convlstm import ConvLSTMPredictor
 from aocompanion.models.dense import DenseCNN
@@ -90,12 +90,7 @@ class DenseController(_LearnedController):
     @torch.no_grad()
     def step(self, obs: Observation) -> torch.Tensor:
         frame = self._to_maps(self._pol(obs))  # [B, 2, n, n]
-        if self.buffer is None:
-            # Every slot starts as the first frame; shifting left keeps those copies in
-            # front, so until T frames exist the oldest real frame pads the history.
-            self.buffer = frame.unsqueeze(1).repeat(1, self.history, 1, 1, 1)
-        else:
-            self.buffer = torch.cat([self.buffer[:, 1:], frame.unsqueeze(1)], dim=1)
+        self.buffer = push_history(self.buffer, frame, self.history)
         b, t, c, h, w = self.buffer.shape
         prediction = self.model(self.buffer.reshape(b, t * c, h, w))
         return self._to_command(prediction)

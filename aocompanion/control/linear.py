@@ -58,7 +58,7 @@ import numpy as np
 import torch
 
 from ..batching import matmul_right
-from .base import ControlContext, Observation
+from .base import ControlContext, Observation, push_history
 
 log = logging.getLogger(__name__)
 
@@ -492,9 +492,6 @@ class LinearPredictiveController:
         s = obs.pol_slopes
         if s is None:
             raise ValueError(f"controller {self.name!r} needs POL slopes (latency must not be 0)")
-        if self.buffer is None:
-            self.buffer = s.unsqueeze(1).expand(-1, self.predictor.history, -1).clone()
-        else:
-            self.buffer = torch.cat([self.buffer[:, 1:], s.unsqueeze(1)], dim=1)
+        self.buffer = push_history(self.buffer, s, self.predictor.history)
         self.predicted_slopes = self.predictor.predict(self.buffer)
         return matmul_right(self.predicted_slopes, self.M.T)
