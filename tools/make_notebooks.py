@@ -216,12 +216,12 @@ print("optimised gains per magnitude:", best_gains(scan).to_series().to_dict())'
                  "it would leave on the mirror ((M e)ᵀ Q (M e), `aocompanion.train.open_loop`), per guide-star "
                  "magnitude. `persistence` is the newest input frame. A network that is not below the linear "
                  "predictor here will not beat it in closed loop either."),
-              code('''from aocompanion.control.learned import load_controller
-from aocompanion.control.linear import LinearPredictor
+              code('''from aocompanion.control.linear import LinearPredictor
+from aocompanion.train.checkpoint import predictor_from_checkpoint
 from aocompanion.train.open_loop import open_loop_error
 va = TrainingSamples(store, split="val")
 predictors = {"persistence": "persistence", "linear": LinearPredictor.load(lin_path)}
-predictors.update({n: load_controller(paths.model_dir(preset, n)).model for n in models})
+predictors.update({n: predictor_from_checkpoint(paths.model_dir(preset, n))[0] for n in models})
 ol = open_loop_error(va, system.context, system_phase_metric(system), predictors,
                      n_samples=3000 if preset != "smoke" else 200, progress=progress)
 ol.to_netcdf(results / f"{NAME}_open_loop.nc", engine="h5netcdf")

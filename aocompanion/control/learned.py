@@ -16,7 +16,6 @@ import torch
 from torch import nn
 
 from aocompanion.control.base import ControlContext, Observation, push_history
-from aocompanion.models import build_predictor
 from aocompanion.models.convlstm import ConvLSTMPredictor
 from aocompanion.models.dense import DenseCNN
 
@@ -132,14 +131,12 @@ def load_controller(checkpoint_dir_or_file: str | os.PathLike, kind: str | None 
     name : the controller's name (default: the kind, with '-noprior' when it was trained
         without the adversarial prior).
     """
-    from aocompanion.train.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
+    from aocompanion.train.checkpoint import CheckpointError, predictor_from_checkpoint, resolve_checkpoint
 
     path = resolve_checkpoint(checkpoint_dir_or_file)
-    ck = load_checkpoint(path)
+    model, ck = predictor_from_checkpoint(path)
     if kind is not None and ck["kind"] != kind:
         raise CheckpointError(f"checkpoint {path} holds a {ck['kind']!r} model, not {kind!r}")
-    model = build_predictor(ck["kind"], ck["model_config"], mask=ck["mask"])
-    model.load_state_dict(ck["model"])
     if name is None:
         prior = (ck.get("train_config") or {}).get("prior", True)
         name = ck["kind"] if prior else f"{ck['kind']}-noprior"

@@ -89,6 +89,17 @@ def resolve_checkpoint(path: str | os.PathLike, prefer: tuple[str, ...] = ("best
 
 # --- random states ---------------------------------------------------------------------
 
+
+def predictor_from_checkpoint(path: str | os.PathLike) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """(eval-mode predictor on CPU, checkpoint dict) from a checkpoint file or a training
+    directory (best.pt, else last.pt)."""
+    from aocompanion.models import build_predictor
+
+    ck = load_checkpoint(resolve_checkpoint(path))
+    model = build_predictor(ck["kind"], ck["model_config"], mask=ck["mask"])
+    model.load_state_dict(ck["model"])
+    return model.eval(), ck
+
 def rng_state() -> dict[str, Any]:
     """Python, numpy and torch (CPU and CUDA) generator states as plain types / tensors."""
     py = random.getstate()

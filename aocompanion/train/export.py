@@ -30,9 +30,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from aocompanion.models import build_predictor
 from aocompanion.models.convlstm import ConvLSTMPredictor
-from aocompanion.train.checkpoint import load_checkpoint, resolve_checkpoint
+from aocompanion.train.checkpoint import predictor_from_checkpoint, resolve_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -50,14 +49,6 @@ class LSTMStep(nn.Module):
     def forward(self, frame, h_enc, c_enc, h_pred, c_pred):
         prediction, (h_enc, c_enc, h_pred, c_pred) = self.model.step(frame, (h_enc, c_enc, h_pred, c_pred))
         return prediction, h_enc, c_enc, h_pred, c_pred
-
-
-def predictor_from_checkpoint(path: str | os.PathLike) -> tuple[nn.Module, dict]:
-    """(eval-mode predictor on CPU, checkpoint dict) from a checkpoint file or directory."""
-    ck = load_checkpoint(resolve_checkpoint(path))
-    model = build_predictor(ck["kind"], ck["model_config"], mask=ck["mask"])
-    model.load_state_dict(ck["model"])
-    return model.eval(), ck
 
 
 def export_module(model: nn.Module, kind: str) -> tuple[nn.Module, tuple[torch.Tensor, ...], list[str], list[str]]:
