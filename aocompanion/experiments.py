@@ -281,13 +281,22 @@ def single_runs(controllers, preset="quick", cfg=None, magnitudes=(8.0, 16.0), s
     return _unstack(ds, "magnitude", magnitudes, 1).isel(sim=0)
 
 
-def prior_effect(controllers, preset="quick", cfg=None, magnitude: float = 12.0, **kw):
-    """LSTM with and without the adversarial prior vs the integrator: RMS WFE vs frame over
-    ``n_sims`` random simulations at one magnitude."""
+def prior_effect(controllers, preset="quick", cfg=None, magnitudes=(12.0, 16.0), **kw):
+    """Predictors with and without the adversarial prior vs the integrator: RMS WFE vs frame over
+    ``n_sims`` random simulations (the same atmospheres at every magnitude). The paper's figure
+    is at magnitude 12; 16 shows the faint end. Dims (controller, magnitude, sim, frame)."""
     p = experiment_preset(preset) if isinstance(preset, str) else preset
     cfg = cfg or system_preset()
-    params = _draw_test_params(cfg, p.n_sims, p.seed + 2, magnitude=magnitude)
-    return run_paired(cfg, params, controllers, steps=p.steps, switch_frame=p.switch_frame, desc="prior effect", **kw)
+    mags = tuple(magnitudes)
+    params = _grid(_draw_test_params(cfg, p.n_sims, p.seed + 2), mags, "magnitude")
+    # one batch per magnitude: the networks' convolutions round differently in their last
+    # bits with the batch size (the simulator does not), so this keeps the figure's numbers
+    # those of one run per magnitude
+    ds = run_paired(cfg, params, controllers, steps=p.steps, switch_frame=p.switch_frame, desc="prior effect",
+                    **{"batch": p.n_sims, **kw})
+    ds = _unstack(ds, "magnitude", mags, p.n_sims)
+    ds["magnitude"].attrs.update({"units": "mag", "long_name": "NGS R magnitude"})
+    return ds
 
 
 def wind_speed(controllers, preset="quick", cfg=None, **kw):

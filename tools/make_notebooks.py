@@ -270,13 +270,7 @@ print("checks passed:", NAME)''')
            "(the paper's figure) and at magnitude 16, where the WFS noise is large. The discriminator "
            "learns to call the newest *input* POL frame real (SPEC §4); that frame carries the noise, so "
            "at the faint end a prediction that removes it is what the discriminator flags as fake.",
-           '''import pandas as pd
-# each run carries its (constant) per-simulation magnitude; it becomes the new dimension
-runs = [E.prior_effect(controllers, preset, magnitude=m, progress=progress).drop_vars("magnitude", errors="ignore")
-        for m in (12.0, 16.0)]
-ds = xr.concat(runs,
-               dim=pd.Index([12.0, 16.0], name="magnitude"), combine_attrs="override")
-ds["magnitude"].attrs.update({"units": "mag", "long_name": "NGS R magnitude"})''',
+           "ds = E.prior_effect(controllers, preset, magnitudes=(12.0, 16.0), progress=progress)",
            '''fig, axes = plt.subplots(1, 2, figsize=(13, 3.9))
 for ax, m in zip(axes, ds.magnitude.values):
     plots.rms_timeseries(ds.sel(magnitude=m), ax=ax, title=f"Prior effect, magnitude {m:g} (mean of {ds.sizes['sim']} runs)")
