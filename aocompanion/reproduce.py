@@ -39,15 +39,13 @@ def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bo
     out_dir = paths.results_dir(preset) / "notebooks"
     out_dir.mkdir(parents=True, exist_ok=True)
     env_backend = os.environ.setdefault("MPLBACKEND", "Agg")
-    timings = {}
     nbs = notebook_order(only)
     for nb in tqdm(nbs, desc=f"notebooks ({preset})", unit="nb", disable=not progress):
         t = time.perf_counter()
         log.info("running %s", nb.name)
         papermill.execute_notebook(str(nb), str(out_dir / nb.name), parameters={"preset": preset},
                                    kernel_name="python3", cwd=str(paths.notebooks_dir()), progress_bar=False)
-        timings[nb.stem] = time.perf_counter() - t
-        _record_timing(preset, nb.stem, timings[nb.stem])
+        _record_timing(preset, nb.stem, time.perf_counter() - t)
     log.info("MPLBACKEND=%s", env_backend)
     return write_summary(preset)
 

@@ -6,7 +6,7 @@ Per optimiser step, on a batch of (inputs s [B, 2T, n, n], targets s* [B, 2, n, 
 2. discriminator: L_D = BCE(D(s_new), 1) + BCE(D(P(s).detach()), 0)  (Adam on D)
 
 where s_new is the newest input POL frame of each sample (the "real" slopes the prior makes
-the outputs resemble). ``L1`` is the paper's vector 1-norm (sum over the valid slopes of a
+the outputs resemble; ``prior_real='target'`` uses the targets s* instead). ``L1`` is the paper's vector 1-norm (sum over the valid slopes of a
 sample, averaged over the batch) by default, or the mean over valid slopes
 (``l1_reduction='mean'``); note that the choice sets the relative weight of gamma
 **(decision: 'sum', the paper's formula)**. ``prior=False`` (``--no-prior``) drops D
