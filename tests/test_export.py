@@ -18,15 +18,21 @@ def _checkpoint(tmp_path, kind, config):
     mask = torch.ones(16, 16, dtype=torch.bool)
     mask[:2, :2] = False
     model = build_predictor(kind, config, mask=mask)
-    if kind == "dense":
-        torch.nn.init.normal_(model.head.weight, std=0.1)  # not the zero-initialised head
+    torch.nn.init.normal_(model.head.weight, std=0.1)  # not the zero-initialised head
+    if getattr(model, "skip", None) is not None and model.config.skip == "modal":
+        g = torch.Generator().manual_seed(6)
+        modes, _ = torch.linalg.qr(torch.randn(2 * 16 * 16, model.config.modes, generator=g))
+        model.skip.load_filter((modes.T.reshape(-1, 2, 16, 16) * mask).contiguous(),
+                               torch.randn(model.config.modes, model.config.history, generator=g) * 0.3)
     path = save_checkpoint(tmp_path / "best.pt", {
         "kind": kind, "model_config": model.config.to_dict(), "mask": mask, "scale_arcsec": 0.3,
         "history": model.config.history, "lead": 2, "model": model.state_dict()})
     return model.eval(), path
 
 
-CASES = [("dense", dict(width=8, blocks=2, layers=3)), ("lstm", dict(encoder=16, predictor=2))]
+CASES = [("dense", dict(width=8, blocks=2, layers=3)), ("lstm", dict(encoder=16, predictor=2)),
+         ("dense", dict(width=8, blocks=2, layers=2, history=5, skip="modal", modes=7)),
+         ("lstm", dict(encoder=8, predictor=2, history=5, skip="modal", modes=7))]
 
 
 @pytest.mark.parametrize("kind, config", CASES)
@@ -43,7 +49,10 @@ def test_export_parity(tmp_path, kind, config, fmt):
         with torch.no_grad():
             expected = (model(*inputs),)
     else:
-        state = tuple(torch.randn(s.shape, generator=g) * 0.3 for s in model.initial_state(batch))
+        state = model.initial_state(batch)
+        if len(state) == 5:  # the modal skip's frame buffer: exported at its steady-state length
+            state = (*state[:4], torch.zeros(batch, model.config.history, 2, 16, 16))
+        state = tuple(torch.randn(s.shape, generator=g) * 0.3 for s in state)
         inputs = (torch.randn(batch, 2, 16, 16, generator=g), *state)
         with torch.no_grad():
             pred, new_state = model.step(inputs[0], inputs[1:])

@@ -147,3 +147,93 @@ def test_dense_linear_skip_starts_as_the_newest_frame_and_counts_its_parameters(
     assert sum(p.numel() for p in net.parameters()) == dense_parameter_count(cfg)
     with pytest.raises(ValueError, match="skip"):
         DenseConfig(skip="mean")
+
+
+def _random_linear_predictor(mask: torch.Tensor, modes: int = 12, history: int = 6, seed: int = 0):
+    """A 'modal' LinearPredictor with a random orthonormal slope basis and random taps."""
+    from aocompanion.control.linear import LinearPredictor
+
+    g = torch.Generator().manual_seed(seed)
+    basis, _ = torch.linalg.qr(torch.randn(2 * int(mask.sum()), modes, generator=g, dtype=torch.float64))
+    return LinearPredictor(basis, torch.randn(modes, history, generator=g) * 0.3, history=history)
+
+
+def _flat(maps: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    v = maps.reshape(*maps.shape[:-3], 2, -1)[..., mask.reshape(-1)]
+    return torch.cat([v[..., 0, :], v[..., 1, :]], dim=-1)
+
+
+@pytest.mark.parametrize("kind, widths", [("dense", dict(width=8, blocks=2, layers=2)),
+                                          ("lstm", dict(encoder=8, predictor=4))])
+def test_modal_skip_untrained_model_is_the_linear_predictor(kind, widths):
+    """With the modal skip and the zero-initialised head, an untrained network predicts what
+    the linear MMSE predictor it was loaded from predicts (same slopes to float32 rounding),
+    and it stays a residual model: a non-zero head adds to that prediction."""
+    from aocompanion.control.base import slopes_to_maps
+
+    mask = _disc_mask()
+    lp = _random_linear_predictor(mask)
+    torch.manual_seed(1)
+    hist = torch.randn(3, lp.history, lp.n_slopes)
+    expected = lp.predict(hist)
+    model = build_predictor(kind, dict(widths, history=lp.history, skip="modal", modes=lp.n_modes), mask=mask).eval()
+    model.skip.load_filter(*lp.map_filter(mask))
+    assert _n_params(model) == (dense_parameter_count(model.config) if kind == "dense"
+                                else lstm_parameter_count(model.config))  # the filter is not trained
+    maps = slopes_to_maps(hist, mask)
+    x = maps.reshape(3, -1, 16, 16) if kind == "dense" else maps
+    with torch.no_grad():
+        got = _flat(model(x), mask)
+        torch.testing.assert_close(got, expected, rtol=0, atol=1e-5)
+        torch.nn.init.normal_(model.head.weight, std=0.1)
+        assert (_flat(model(x), mask) - expected).abs().max() > 1e-3
+    # the filter round-trips through the state dict (checkpoints hold it)
+    fresh = build_predictor(kind, model.config.to_dict(), mask=mask).eval()
+    fresh.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        assert torch.equal(fresh(x), model(x))
+
+
+def test_lstm_modal_skip_streams_like_the_sequence_and_pads_with_the_oldest_frame():
+    mask = _disc_mask()
+    lp = _random_linear_predictor(mask, history=5)
+    torch.manual_seed(4)
+    m = ConvLSTMPredictor(LSTMConfig(encoder=8, predictor=2, history=5, skip="modal", modes=lp.n_modes), mask=mask).eval()
+    m.skip.load_filter(*lp.map_filter(mask))
+    torch.nn.init.normal_(m.head.weight, std=0.1)
+    x = torch.randn(2, 9, 2, 16, 16) * mask
+    with torch.no_grad():
+        seq_all = m(x, return_all=True)
+        state = m.initial_state(2)
+        for t in range(x.shape[1]):
+            y, state = m.step(x[:, t], state)
+            torch.testing.assert_close(y, seq_all[:, t], rtol=0, atol=1e-6)
+            assert state[4].shape[1] == min(t + 1, 5)  # the frame buffer never exceeds H
+        # after 2 frames the window is [x0, x0, x0, x0, x1]: the linear prediction of that
+        m.head.weight.zero_()
+        m.head.bias.zero_()
+        y0, s = m.step(x[:, 0], m.initial_state(2))
+        y1, _ = m.step(x[:, 1], s)
+        window = torch.stack([x[:, 0]] * 4 + [x[:, 1]], dim=1)
+        torch.testing.assert_close(_flat(y1, mask), lp.predict(_flat(window, mask)), rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("bad, message", [
+    (lambda: DenseConfig(skip="modal"), "DenseConfig.modes"),
+    (lambda: DenseConfig(modes=5), "DenseConfig.modes"),
+    (lambda: LSTMConfig(skip="modal", modes=0), "LSTMConfig.modes"),
+    (lambda: LSTMConfig(skip="linear"), "LSTMConfig.skip"),
+])
+def test_modal_skip_configuration_errors(bad, message):
+    with pytest.raises(ValueError, match=message):
+        bad()
+
+
+def test_modal_filter_rejects_wrong_shapes():
+    from aocompanion.models.modal_filter import ModalFilter
+
+    f = ModalFilter(modes=3, history=4, n_sub=16)
+    with pytest.raises(ValueError, match="taps must be"):
+        f.load_filter(torch.zeros(3, 2, 16, 16), torch.zeros(3, 5))
+    with pytest.raises(ValueError, match="frames must be"):
+        f(torch.zeros(1, 5, 2, 16, 16))

@@ -299,3 +299,66 @@ def test_two_process_gloo_run_matches_rank_sharding(tmp_path):
     assert torch.equal(torch.load(tmp_path / "w0.pt"), torch.load(tmp_path / "w1.pt"))
     ck = load_checkpoint(tmp_path / "out" / "last.pt")
     assert ck["epoch"] == 2 and ck["world_size"] == 2 and ck["step"] == 6  # ceil(40 / 2 / 8) per epoch
+
+
+def _fit_wave_linear_predictor(data: WaveSamples, modes: int = 40):
+    """A 'modal' linear predictor for WaveSamples, fitted in closed form (per-mode ridge)."""
+    from aocompanion.control.linear import LinearPredictor
+
+    mask = data.mask
+    n = len(data)
+    frames = data.x.reshape(n, data.history, 2, 16, 16).reshape(n, data.history, 2, -1)[..., mask.reshape(-1)]
+    flat = torch.cat([frames[..., 0, :], frames[..., 1, :]], -1).double()  # [n, H, S]
+    yv = data.y.reshape(n, 2, -1)[..., mask.reshape(-1)]
+    target = torch.cat([yv[:, 0], yv[:, 1]], -1).double()
+    _, _, vh = torch.linalg.svd(flat.reshape(-1, flat.shape[-1]), full_matrices=False)
+    basis = vh[:modes].T
+    a, b = flat @ basis, target @ basis  # [n, H, K], [n, K]
+    taps = torch.stack([torch.linalg.solve(a[:, :, k].T @ a[:, :, k] + 1e-3 * torch.eye(data.history, dtype=a.dtype),
+                                           a[:, :, k].T @ b[:, k]) for k in range(modes)])
+    return LinearPredictor(basis, taps, history=data.history, lead=data.lead)
+
+
+def test_skip_from_a_linear_predictor_starts_there_keeps_it_fixed_and_resumes(tmp_path):
+    """``skip_from``: the model's skip is the linear predictor (its validation L1 before any
+    step equals the linear predictor's own), the filter stays fixed while the residual network
+    trains and lowers the L1 further, and the checkpoint carries the filter."""
+    train, val = WaveSamples(128), WaveSamples(32, seed=1)
+    lp = _fit_wave_linear_predictor(train)
+    path = tmp_path / "linear.pt"
+    lp.save(path)
+    cfg = TrainConfig(kind="dense", model=dict(width=8, blocks=2, layers=2), discriminator=DISC, epochs=4,
+                      batch_size=16, lr=1e-3, prior=False, progress=False, skip_from=str(path))
+    trainer = Trainer(cfg, train, val, tmp_path / "run")
+    assert trainer.model_config["skip"] == "modal" and trainer.model_config["modes"] == lp.n_modes
+    start = trainer.evaluate(val)
+    modes, taps = lp.map_filter(train.mask)
+    pred = lp.predict(torch.cat([(f := val.x.reshape(32, 20, 2, 256)[..., train.mask.reshape(-1)])[..., 0, :],
+                                 f[..., 1, :]], -1))
+    yv = val.y.reshape(32, 2, -1)[..., train.mask.reshape(-1)]
+    linear_l1 = float((pred - torch.cat([yv[:, 0], yv[:, 1]], -1)).abs().sum(1).mean())
+    assert start == pytest.approx(linear_l1, rel=1e-4)
+    assert linear_l1 < 0.5 * _identity_l1(val)  # the linear predictor is far better than persistence
+    result = trainer.fit()
+    assert result.best_val < start
+    assert torch.equal(trainer.model.skip.taps, taps) and torch.equal(trainer.model.skip.modes, modes)
+    ck = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert ck["train_config"]["skip_from"] == str(path) and torch.equal(ck["model"]["skip.taps"], taps)
+    resumed = Trainer(cfg, train, val, tmp_path / "run")
+    resumed.fit(resume=True)  # nothing left to do: same state
+    _assert_same_state(trainer.model.state_dict(), resumed.model.state_dict())
+
+
+def test_skip_from_errors_name_the_problem(tmp_path):
+    train = WaveSamples(32)
+    with pytest.raises(FileNotFoundError, match="skip_from"):
+        Trainer(TrainConfig(kind="dense", model=dict(width=4, blocks=1, layers=1), discriminator=DISC,
+                            progress=False, skip_from=str(tmp_path / "missing.pt")), train, None, tmp_path / "a")
+    lp = _fit_wave_linear_predictor(train, modes=8)
+    from aocompanion.control.linear import LinearPredictor
+
+    short = LinearPredictor(lp.basis, lp.weights[:, -5:], history=5)
+    short.save(tmp_path / "short.pt")
+    with pytest.raises(ValueError, match="history 5"):
+        Trainer(TrainConfig(kind="dense", model=dict(width=4, blocks=1, layers=1), discriminator=DISC,
+                            progress=False, skip_from=str(tmp_path / "short.pt")), train, None, tmp_path / "b")

@@ -19,6 +19,22 @@ from typing import Protocol, runtime_checkable
 import torch
 
 
+def slopes_to_maps(slopes: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """[..., n_slopes] slope vectors (x block then y block, valid subapertures in row-major
+    order of ``mask`` [n, n] bool) -> [..., 2, n, n] maps, zeros off the mask."""
+    mask = mask.to(torch.bool)
+    n_valid = int(mask.sum())
+    if slopes.shape[-1] != 2 * n_valid:
+        raise ValueError(f"slopes have {slopes.shape[-1]} entries, the mask has 2 x {n_valid} valid slopes")
+    out = slopes.new_zeros(*slopes.shape[:-1], 2, *mask.shape)
+    flat = out.reshape(*slopes.shape[:-1], 2, -1)
+    idx = mask.reshape(-1).nonzero().squeeze(-1).to(slopes.device)
+    x = slopes[..., :n_valid]
+    y = slopes[..., n_valid:]
+    flat = flat.index_copy(-1, idx, torch.stack([x, y], dim=-2))
+    return flat.reshape(out.shape)
+
+
 @dataclass(frozen=True)
 class ControlContext:
     """What a controller may know about the system it drives.
@@ -50,15 +66,7 @@ class ControlContext:
 
     def slopes_to_maps(self, slopes: torch.Tensor) -> torch.Tensor:
         """[..., n_slopes] slope vectors -> [..., 2, n_sub, n_sub] maps, zeros off the mask."""
-        mask = self.valid_subapertures
-        n_valid = int(mask.sum())
-        out = slopes.new_zeros(*slopes.shape[:-1], 2, *mask.shape)
-        flat = out.reshape(*slopes.shape[:-1], 2, -1)
-        idx = mask.reshape(-1).nonzero().squeeze(-1)
-        x = slopes[..., :n_valid]
-        y = slopes[..., n_valid:]
-        flat = flat.index_copy(-1, idx, torch.stack([x, y], dim=-2))
-        return flat.reshape(out.shape)
+        return slopes_to_maps(slopes, self.valid_subapertures)
 
     def maps_to_slopes(self, maps: torch.Tensor) -> torch.Tensor:
         """[..., 2, n_sub, n_sub] maps -> [..., n_slopes] vectors (x block then y block)."""

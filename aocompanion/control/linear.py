@@ -58,7 +58,7 @@ import numpy as np
 import torch
 
 from ..batching import matmul_right
-from .base import ControlContext, Observation, push_history
+from .base import ControlContext, Observation, push_history, slopes_to_maps
 
 log = logging.getLogger(__name__)
 
@@ -180,6 +180,16 @@ class LinearPredictor:
     def predict(self, history: torch.Tensor) -> torch.Tensor:
         """[B, H, n_slopes] POL history (arcsec) -> [B, n_slopes] ŝ(t+lead) in arcsec."""
         return matmul_right(self.predict_modes(history), self.basis.T)
+
+    def map_filter(self, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The predictor as a network skip (``aocompanion.models.modal_filter.ModalFilter``):
+        (modes [K, 2, n, n] — the basis columns as slope maps on ``mask`` [n, n], orthonormal —,
+        taps [K, H]). Only the ``"modal"`` structure is a per-mode filter. Scale-free: the
+        filter is linear, so it predicts normalised maps as it predicts arcsec."""
+        if self.structure != "modal":
+            raise ValueError(f"only a 'modal' linear predictor is a per-mode filter, this one is {self.structure!r}")
+        modes = slopes_to_maps(self.basis.T.cpu(), torch.as_tensor(mask, dtype=torch.bool).cpu())
+        return modes.contiguous(), self.weights.cpu().clone()
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict:

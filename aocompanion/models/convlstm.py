@@ -15,8 +15,12 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-State = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
-"""(h_enc, c_enc, h_pred, c_pred), each [B, channels, n, n]."""
+from aocompanion.models.dense import _check_modes
+from aocompanion.models.modal_filter import ModalFilter
+
+State = tuple[torch.Tensor, ...]
+"""(h_enc, c_enc, h_pred, c_pred), each [B, channels, n, n]; with the modal skip also the
+frames seen so far, [B, <= history, 2, n, n] (oldest first)."""
 
 
 @dataclass(frozen=True)
@@ -30,6 +34,11 @@ class LSTMConfig:
     n_sub : subapertures across the maps (paper: 16), >= 1.
     history : frames per training sequence (paper: 20); the model itself accepts any
         length, this is stored so controllers and data loaders agree on it.
+    skip : ``"last"`` (paper): the newest input frame is added to the head's output;
+        ``"modal"``: a fixed per-mode temporal filter of the last ``history`` frames
+        (:class:`~aocompanion.models.modal_filter.ModalFilter`, loaded from a fitted linear
+        MMSE predictor) is added instead, so the model starts as that predictor.
+    modes : spatial modes K of the ``"modal"`` skip (>= 1 then; 0 otherwise).
     """
 
     encoder: int = 128
@@ -37,8 +46,13 @@ class LSTMConfig:
     kernel: int = 3
     n_sub: int = 16
     history: int = 20
+    skip: str = "last"
+    modes: int = 0
 
     def __post_init__(self) -> None:
+        if self.skip not in ("last", "modal"):
+            raise ValueError(f"LSTMConfig.skip must be 'last' or 'modal', got {self.skip!r}")
+        _check_modes("LSTMConfig", self.skip, self.modes)
         for name in ("encoder", "predictor", "n_sub", "history"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -79,11 +93,13 @@ class ConvLSTMPredictor(nn.Module):
     """Encoder ConvLSTM -> predictor ConvLSTM -> 1x1 head, plus a skip from the input frame.
 
     Per frame: ``h_e = Enc(frame, state_e)``, ``h_p = Pred(h_e, state_p)``,
-    ``prediction = (frame + head(h_p)) * mask``. The predictor layer's hidden state is the
+    ``prediction = (frame + head(h_p)) * mask`` (with the modal skip, ``frame`` is replaced by
+    the modal filter of the last ``history`` frames). The predictor layer's hidden state is the
     paper's "predicted slopes" when ``predictor == 2``; the 1x1 head (2 -> 2 channels for the
     paper widths, 4*2+2 parameters) is added because an LSTM's output o * tanh(c) is bounded
-    to (-1, 1) and the predicted change of normalised slopes need not be. The head starts at
-    zero, so an untrained model predicts "the current frame" (a plain POL reconstructor).
+    to (-1, 1) and the predicted change of normalised slopes need not be. With the modal skip
+    the head starts at zero, so an untrained model is the linear predictor; with the paper's
+    skip it keeps PyTorch's default initialisation.
     Inputs/outputs: normalised 2-channel slope maps, [B, 2, n, n].
     """
 
@@ -94,6 +110,14 @@ class ConvLSTMPredictor(nn.Module):
         self.encoder = ConvLSTMCell(2, cfg.encoder, cfg.kernel)
         self.predictor = ConvLSTMCell(cfg.encoder, cfg.predictor, cfg.kernel)
         self.head = nn.Conv2d(cfg.predictor, 2, kernel_size=1)
+        if cfg.skip == "modal":
+            # Zero head: the untrained model is the linear predictor it was loaded from. The
+            # paper-skip model keeps the default initialisation: a zero head holds back the
+            # gradient into both ConvLSTM layers at the start (in the trainer's plane-wave test
+            # the L1 then fell 7.6x instead of >= 10x in the same 200 steps).
+            nn.init.zeros_(self.head.weight)
+            nn.init.zeros_(self.head.bias)
+        self.skip = ModalFilter(cfg.modes, cfg.history, cfg.n_sub) if cfg.skip == "modal" else None
         if mask is None:
             mask = torch.ones(cfg.n_sub, cfg.n_sub, dtype=torch.bool)
         if tuple(mask.shape) != (cfg.n_sub, cfg.n_sub):
@@ -108,15 +132,25 @@ class ConvLSTMPredictor(nn.Module):
         device = device if device is not None else self.mask.device
         ze = torch.zeros(batch, self.config.encoder, n, n, device=device, dtype=dtype)
         zp = torch.zeros(batch, self.config.predictor, n, n, device=device, dtype=dtype)
-        return (ze, ze.clone(), zp, zp.clone())
+        if self.skip is None:
+            return (ze, ze.clone(), zp, zp.clone())
+        return (ze, ze.clone(), zp, zp.clone(), torch.zeros(batch, 0, 2, n, n, device=device, dtype=dtype))
 
     def step(self, frame: torch.Tensor, state: State) -> tuple[torch.Tensor, State]:
         """One frame: frame [B, 2, n, n] + state -> (prediction [B, 2, n, n], new state)."""
-        h_e, c_e, h_p, c_p = state
+        h_e, c_e, h_p, c_p = state[:4]
         h_e, c_e = self.encoder(frame, h_e, c_e)
         h_p, c_p = self.predictor(h_e, h_p, c_p)
-        prediction = (frame + self.head(h_p)) * self.mask
-        return prediction, (h_e, c_e, h_p, c_p)
+        if self.skip is None:
+            return (frame + self.head(h_p)) * self.mask, (h_e, c_e, h_p, c_p)
+        H = self.config.history
+        seen = torch.cat([state[4], frame.unsqueeze(1)], dim=1)[:, -H:]
+        # Fewer than H frames since the reset: pad with the oldest one, as the dense and
+        # linear controllers do (a frozen stretch of real data, not zeros).
+        window = seen if seen.shape[1] == H else torch.cat(
+            [seen[:, :1].expand(-1, H - seen.shape[1], -1, -1, -1), seen], dim=1)
+        prediction = (self.skip(window) + self.head(h_p)) * self.mask
+        return prediction, (h_e, c_e, h_p, c_p, seen)
 
     def forward(self, x: torch.Tensor, return_all: bool = False) -> torch.Tensor:
         """x: [B, T, 2, n, n] oldest first, from a zero state.

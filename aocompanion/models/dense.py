@@ -12,6 +12,19 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from aocompanion.models.modal_filter import ModalFilter
+
+SKIPS = ("last", "linear", "modal")
+
+
+def _check_modes(owner: str, skip: str, modes: object) -> None:
+    """``modes`` is the modal skip's K: an integer >= 1 with skip 'modal', 0 without."""
+    if skip == "modal":
+        if not isinstance(modes, int) or isinstance(modes, bool) or modes < 1:
+            raise ValueError(f"{owner}.modes must be an integer >= 1 with skip='modal', got {modes!r}")
+    elif modes != 0:
+        raise ValueError(f"{owner}.modes is the modal skip's mode count; with skip={skip!r} it must be 0, got {modes!r}")
+
 
 @dataclass(frozen=True)
 class DenseConfig:
@@ -25,7 +38,11 @@ class DenseConfig:
     skip : ``"last"`` (paper): the newest input frame is added to the output; ``"linear"``:
         a learned 1×1 convolution of all input frames (a temporal linear filter shared by the
         subapertures, initialised to the newest frame) is added instead — it lets a small
-        network average noise over the history without learning to cancel the newest frame.
+        network average noise over the history without learning to cancel the newest frame;
+        ``"modal"``: a fixed per-mode temporal filter of all input frames
+        (:class:`~aocompanion.models.modal_filter.ModalFilter`, loaded from a fitted linear MMSE
+        predictor) is added, so the network starts as that predictor and learns a residual.
+    modes : spatial modes K of the ``"modal"`` skip (>= 1 then; 0 otherwise).
     """
 
     history: int = 20
@@ -34,10 +51,12 @@ class DenseConfig:
     layers: int = 5
     n_sub: int = 16
     skip: str = "last"
+    modes: int = 0
 
     def __post_init__(self) -> None:
-        if self.skip not in ("last", "linear"):
-            raise ValueError(f"DenseConfig.skip must be 'last' or 'linear', got {self.skip!r}")
+        if self.skip not in SKIPS:
+            raise ValueError(f"DenseConfig.skip must be one of {SKIPS}, got {self.skip!r}")
+        _check_modes("DenseConfig", self.skip, self.modes)
         for name in ("history", "width", "blocks", "layers", "n_sub"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -114,6 +133,8 @@ class DenseCNN(nn.Module):
                 self.skip.weight.zero_()
                 self.skip.weight[0, -2] = 1.0
                 self.skip.weight[1, -1] = 1.0
+        elif cfg.skip == "modal":
+            self.skip = ModalFilter(cfg.modes, cfg.history, cfg.n_sub)
         if mask is None:
             mask = torch.ones(cfg.n_sub, cfg.n_sub, dtype=torch.bool)
         if tuple(mask.shape) != (cfg.n_sub, cfg.n_sub):
@@ -122,7 +143,12 @@ class DenseCNN(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: [B, 2T, n, n] normalised POL slope maps -> [B, 2, n, n] predicted best-fit maps."""
-        last = x[:, -2:] if self.skip is None else self.skip(x)
+        if self.skip is None:
+            last = x[:, -2:]
+        elif self.config.skip == "modal":
+            last = self.skip(x.reshape(x.shape[0], -1, 2, *x.shape[-2:]))
+        else:
+            last = self.skip(x)
         return (self.head(self.body(x)) + last) * self.mask
 
 

@@ -25,6 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prior-real", choices=("input", "target"), default="input",
                         help="what the discriminator calls real: the newest input POL frame (paper, "
                              "default) or the best-fit target slopes")
+    parser.add_argument("--skip-from", default=None, metavar="LINEAR_PT",
+                        help="a fitted linear MMSE predictor (02_training's linear.pt) as the skip "
+                             "connection: the network starts as it and learns a residual")
     parser.add_argument("--epochs", type=int, default=None, help="epochs (default: the preset's)")
     parser.add_argument("--batch-size", type=int, default=None, help="batch per process (default 32)")
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-4)")
@@ -71,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every,
         num_workers=args.workers,
         progress=not args.no_progress,
+        skip_from=args.skip_from,
     )
     info = train.describe() if hasattr(train, "describe") else {"store": str(args.data)}
     info["preset"] = args.preset

@@ -40,15 +40,18 @@ OPSET = 17
 
 
 class LSTMStep(nn.Module):
-    """The ConvLSTM's streaming step with the state as separate tensors (export-friendly)."""
+    """The ConvLSTM's streaming step with the state as separate tensors (export-friendly).
+
+    With the modal skip the state also holds the last ``history`` frames; the exported step is
+    the steady-state one (a full frame buffer), which is what runs after the first H frames."""
 
     def __init__(self, model: ConvLSTMPredictor) -> None:
         super().__init__()
         self.model = model
 
-    def forward(self, frame, h_enc, c_enc, h_pred, c_pred):
-        prediction, (h_enc, c_enc, h_pred, c_pred) = self.model.step(frame, (h_enc, c_enc, h_pred, c_pred))
-        return prediction, h_enc, c_enc, h_pred, c_pred
+    def forward(self, frame, *state):
+        prediction, state = self.model.step(frame, tuple(state))
+        return (prediction, *state)
 
 
 def export_module(model: nn.Module, kind: str) -> tuple[nn.Module, tuple[torch.Tensor, ...], list[str], list[str]]:
@@ -59,8 +62,11 @@ def export_module(model: nn.Module, kind: str) -> tuple[nn.Module, tuple[torch.T
         return model, example, ["x"], ["prediction"]
     if kind == "lstm":
         state = model.initial_state(1)
-        example = (torch.zeros(1, 2, n, n), *state)
         names = ["h_enc", "c_enc", "h_pred", "c_pred"]
+        if len(state) == 5:
+            state = (*state[:4], torch.zeros(1, model.config.history, 2, n, n))
+            names.append("frames")
+        example = (torch.zeros(1, 2, n, n), *state)
         return LSTMStep(model).eval(), example, ["frame", *names], ["prediction", *[f"{s}_out" for s in names]]
     raise ValueError(f"model kind must be 'dense' or 'lstm', got {kind!r}")
 

@@ -88,6 +88,10 @@ class TrainConfig:
         epoch ends), so a kill loses little work.
     num_workers : DataLoader worker processes (0: main process).
     progress : show a tqdm progress bar (rank 0 only).
+    skip_from : path of a fitted linear MMSE predictor (``LinearPredictor.save``, structure
+        'modal') to use as the model's skip connection (``skip='modal'``, see
+        :mod:`aocompanion.models.modal_filter`): the model starts as that predictor and learns a
+        residual. ``None``: the skip of ``model`` (the paper's newest frame by default).
     """
 
     kind: str = "dense"
@@ -106,6 +110,7 @@ class TrainConfig:
     checkpoint_every: int = 0
     num_workers: int = 0
     progress: bool = True
+    skip_from: str | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
@@ -264,8 +269,15 @@ class Trainer:
         if tuple(sample_y.shape) != (2, n_sub, n_sub):
             raise ValueError(f"targets must be [2, {n_sub}, {n_sub}], got {list(sample_y.shape)}")
 
+        skip_filter = None
+        if config.skip_from is not None:
+            skip_filter = self._skip_filter(config.skip_from, int(model_cfg["history"]))
+            model_cfg.update(skip="modal", modes=int(skip_filter[1].shape[0]))
         torch.manual_seed(config.seed)  # same initial weights on every rank
-        self.model = build_predictor(config.kind, model_cfg, mask=self.mask).to(self.device)
+        self.model = build_predictor(config.kind, model_cfg, mask=self.mask)
+        if skip_filter is not None:
+            self.model.skip.load_filter(*skip_filter)
+        self.model = self.model.to(self.device)
         self.model_config = self.model.config.to_dict()
         self.disc_config = DiscriminatorConfig(channels=config.discriminator, n_sub=n_sub)
         self.disc = Discriminator(self.disc_config).to(self.device) if config.prior else None
@@ -295,6 +307,20 @@ class Trainer:
         self.partial = self._zero_sums()
         self.history_rows: list[dict[str, float]] = []
         self.best_val = math.inf
+
+    def _skip_filter(self, path: str, history: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(modes, taps) of the linear predictor at ``path``, checked against the data."""
+        from aocompanion.control.linear import LinearPredictor
+
+        if not Path(path).exists():
+            raise FileNotFoundError(f"TrainConfig.skip_from: no linear predictor at {path}")
+        lp = LinearPredictor.load(path)
+        if lp.history != history or lp.lead != self.lead:
+            raise ValueError(f"skip_from {path}: the linear predictor has history {lp.history}, lead {lp.lead}; "
+                             f"the model and data have history {history}, lead {self.lead}")
+        if lp.n_slopes != 2 * int(self.mask.sum()):
+            raise ValueError(f"skip_from {path}: {lp.n_slopes} slopes, the data's mask has {2 * int(self.mask.sum())}")
+        return lp.map_filter(self.mask)
 
     # --- the math ------------------------------------------------------------------------
     def _predict(self, net: nn.Module, x: torch.Tensor) -> torch.Tensor:
@@ -414,7 +440,8 @@ class Trainer:
         saved = type(self.model.config)(**ck["model_config"]).to_dict() if ck["kind"] == self.config.kind else None
         if ck["kind"] != self.config.kind or saved != self.model_config:
             raise CheckpointError(f"checkpoint {path} holds a {ck['kind']} model {ck['model_config']}, "
-                                  f"not the {self.config.kind} model {self.model_config} being trained")
+                                  f"not the {self.config.kind} model {self.model_config} being trained; train into "
+                                  f"another output directory, or delete {Path(path).parent} to start over")
         if "opt_p" not in ck or "rng" not in ck:
             raise CheckpointError(f"checkpoint {path} has no training state to resume from")
         if (ck.get("discriminator") is None) != (self.disc is None):
