@@ -168,32 +168,26 @@ print("checks passed:", NAME)''')
              "(a DCGAN-like discriminator updated every step), Adam 1e-4, batch 32. A ConvLSTM without "
              "the prior and a dense CNN without it are trained too, for the prior-effect figure. Training resumes from the last "
              "checkpoint, so rerunning this notebook continues (or skips) finished work. The `quick` "
-             "preset uses narrower networks (see `aocompanion/train/presets.py`).",
+             "preset uses narrower networks, and builds them on the linear MMSE predictor (see "
+             "`aocompanion/train/presets.py`).",
              'models = {"dense": ["--model", "dense"], "lstm": ["--model", "lstm"],\n          "lstm_noprior": ["--model", "lstm", "--no-prior"], "dense_noprior": ["--model", "dense", "--no-prior"]}\n'
              '# POL-integrator gain scan on training seeds (per magnitude)\n'
              'scan_grid = {"gains": (0.15, 0.25, 0.35, 0.5, 0.7, 0.9), "magnitudes": (8.0, 10.0, 12.0, 14.0, 15.0, 16.0),\n'
              '             "n_sims": 4, "steps": 500} if preset != "smoke" else {"gains": (0.35, 0.5), "magnitudes": (8.0, 16.0), "n_sims": 1, "steps": 120}',
-             [code('''import time
-from aocompanion.cli import main as aoc
-store = paths.campaign_store(preset)
-seconds = {}
-for name, args in models.items():
-    out = paths.model_dir(preset, name)
-    t = time.perf_counter()
-    rc = aoc(["train", *args, "--data", str(store), "--out", str(out), "--preset", preset, "--resume"]
-             + ([] if progress else ["--no-progress"]))
-    seconds[name] = time.perf_counter() - t
-    assert rc == 0, (name, rc)
-    print(f"{name}: {seconds[name]:.0f} s -> {out}")'''),
-              md("## Baselines fitted on the same campaign\nThe linear MMSE (empirical orthogonal function) predictor: one "
-                 "20-tap ridge filter per command mode, the ridge chosen on the validation split; and the POL "
-                 "integrator's gain optimised per magnitude by a scan on *training* seeds (never the test ones)."),
-              code('''from aocompanion.config import preset as system_preset
+             [md("## The linear MMSE predictor\nFitted first, on the same campaign: one 20-tap ridge filter per "
+                 "command mode (empirical orthogonal functions), the ridge chosen on the validation split. It is a "
+                 "baseline in every figure and, on the `quick` (and `smoke`) preset, the networks' skip connection: "
+                 "each network starts as this predictor and learns a residual on top of it "
+                 "(`TrainPreset.linear_skip`; the `paper` preset keeps the paper's skip, the newest frame)."),
+              code('''import time
+from aocompanion.config import preset as system_preset
 from aocompanion.sim.loop import AOSystem
 from aocompanion.data.samples import TrainingSamples
 from aocompanion.control.linear import fit_from_samples, system_phase_metric
-from aocompanion.control.gain_scan import scan_gains, best_gains
+from aocompanion.train.presets import train_preset
 system = AOSystem.cached(system_preset("gemini"))
+store = paths.campaign_store(preset)
+seconds = {}
 lin_path = paths.model_dir(preset, "linear", create=True) / "linear.pt"
 if not lin_path.exists():
     t = time.perf_counter()
@@ -202,6 +196,21 @@ if not lin_path.exists():
     linear.save(lin_path)
     seconds["linear"] = time.perf_counter() - t
 print("linear predictor:", lin_path)
+linear_skip = train_preset(preset).linear_skip
+print("networks' skip connection:", "the linear predictor" if linear_skip else "the newest input frame (paper)")'''),
+              md("## The networks"),
+              code('''from aocompanion.cli import main as aoc
+for name, args in models.items():
+    out = paths.model_dir(preset, name)
+    t = time.perf_counter()
+    rc = aoc(["train", *args, "--data", str(store), "--out", str(out), "--preset", preset, "--resume"]
+             + (["--skip-from", str(lin_path)] if linear_skip else [])
+             + ([] if progress else ["--no-progress"]))
+    seconds[name] = time.perf_counter() - t
+    assert rc == 0, (name, rc)
+    print(f"{name}: {seconds[name]:.0f} s -> {out}")'''),
+              md("## The POL integrator's gain, optimised per magnitude\nBy a scan on *training* seeds (never the test ones)."),
+              code('''from aocompanion.control.gain_scan import scan_gains, best_gains
 scan_path = paths.model_dir(preset, "gain_scan", create=True) / "gain_scan.nc"
 if not scan_path.exists():
     t = time.perf_counter()
@@ -257,6 +266,8 @@ for n, c in curves.items():
     assert (d / "best.pt").exists() and (d / "last.pt").exists(), d
     assert np.isfinite(curves[name]["val_l1"]).all()
 assert lin_path.exists() and scan_path.exists()
+for name in models:  # the skip each network was trained with is the one the preset asks for
+    assert (predictors[name].config.skip == "modal") == linear_skip, (name, predictors[name].config)
 assert (results / f"{NAME}_open_loop.nc").exists() and (figures / f"{NAME}_open_loop.png").exists()
 assert int(ol.n_samples.sum()) > 0 and (ol.n_samples.sum() <= ol.attrs["n_samples_total"])
 assert np.isfinite(ol.wfe_rms_nm.values[:, ol.n_samples.values > 0]).all()

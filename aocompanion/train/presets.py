@@ -12,6 +12,14 @@
   (a random subset of the training set, a different one each epoch).
 - ``smoke``: tiny networks, 1 short epoch — seconds, for tests and notebook checks only.
 
+``linear_skip`` (quick and smoke): the networks' skip connection is the linear MMSE predictor
+fitted on the same campaign (``aoc train --skip-from``, :mod:`aocompanion.models.modal_filter`)
+instead of the paper's newest input frame, so each network starts as that predictor and learns
+a residual. Why: with the paper's skip the quick-width networks, trained for minutes, did not
+learn the noise averaging the faint end needs and lost to the POL integrator at magnitudes
+14-16 (dense −3.6/−7.6/−12.7 %, ConvLSTM −11.9/−27.9/−38.5 % mean paired K-Strehl gain on 10
+simulations; README, "the faint end"). ``paper`` keeps the paper's architecture.
+
 All presets keep the paper's history (20 frames), batch 32, Adam 1e-4 and gamma 5.
 """
 
@@ -29,7 +37,8 @@ class TrainPreset:
     """Widths of every network and the length of training for one preset.
 
     lstm_epochs / lstm_max_steps override the dense values for the ConvLSTM, whose
-    back-propagation through 20 frames costs more per sample.
+    back-propagation through 20 frames costs more per sample. linear_skip: train the networks
+    on top of the fitted linear MMSE predictor (module docstring).
     """
 
     name: str
@@ -43,6 +52,7 @@ class TrainPreset:
     batch_size: int = 32
     lr: float = 1e-4
     gamma: float = 5.0
+    linear_skip: bool = False
 
     def model_config(self, kind: str) -> dict:
         if kind == "dense":
@@ -64,14 +74,14 @@ PRESETS: dict[str, TrainPreset] = {
         dense=DenseConfig(width=8, blocks=2, layers=2),
         lstm=LSTMConfig(encoder=8, predictor=2),
         discriminator=DiscriminatorConfig(channels=(8, 16, 32, 64)),
-        epochs=1, max_steps_per_epoch=20, lstm_epochs=1, lstm_max_steps_per_epoch=20,
+        epochs=1, max_steps_per_epoch=20, lstm_epochs=1, lstm_max_steps_per_epoch=20, linear_skip=True,
     ),
     "quick": TrainPreset(
         "quick",
         dense=DenseConfig(width=16, blocks=3, layers=3),
         lstm=LSTMConfig(encoder=16, predictor=8),
         discriminator=DiscriminatorConfig(channels=(16, 32, 64, 128)),
-        epochs=8, max_steps_per_epoch=400, lstm_epochs=6, lstm_max_steps_per_epoch=300,
+        epochs=8, max_steps_per_epoch=400, lstm_epochs=6, lstm_max_steps_per_epoch=300, linear_skip=True,
     ),
     "paper": TrainPreset(
         "paper",
