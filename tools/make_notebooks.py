@@ -280,7 +280,9 @@ print("checks passed:", NAME)''')
            "the prior (`*_noprior`), run on the same simulations as the integrator: at magnitude 12 "
            "(the paper's figure) and at magnitude 16, where the WFS noise is large. The discriminator "
            "learns to call the newest *input* POL frame real (SPEC §4); that frame carries the noise, so "
-           "at the faint end a prediction that removes it is what the discriminator flags as fake.",
+           "at the faint end a prediction that removes it is what the discriminator flags as fake. On the "
+           "`quick` preset all four networks are built on the linear MMSE predictor (`02_training`), so "
+           "what differs between `x` and `x_noprior` is the residual network on top of it.",
            "ds = E.prior_effect(controllers, preset, magnitudes=(12.0, 16.0), progress=progress)",
            '''fig, axes = plt.subplots(1, 2, figsize=(13, 3.9))
 for ax, m in zip(axes, ds.magnitude.values):
