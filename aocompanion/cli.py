@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("aocompanion.sim.commands", "run closed-loop simulations of the AO system"),
     "dataset": ("aocompanion.data.commands", "generate a training campaign (zarr store)"),
     "dataset-info": ("aocompanion.data.commands_info", "describe a campaign store"),
+    "fit-linear": ("aocompanion.train.linear_commands", "fit the linear MMSE predictor on a campaign"),
     "train": ("aocompanion.train.commands", "train a predictor with the adversarial prior"),
     "export": ("aocompanion.train.export_commands", "export a trained predictor"),
     "reproduce": ("aocompanion.reproduce", "run the figure notebooks with papermill"),

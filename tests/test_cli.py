@@ -53,3 +53,29 @@ def test_bench_sim_quick_structure():
     assert set(res["frames_per_s"]) == {"1", "64"} and all(v > 0 for v in res["frames_per_s"].values())
     assert res["device"] == "cpu"
     assert "wfs_total_ms" in res["devices"]["cpu"]["parts_ms_per_frame"]["64"]
+
+
+def test_fit_linear_then_train_on_it_from_the_command_line(tmp_path, capsys):
+    """``aoc fit-linear`` writes a predictor that ``aoc train --skip-from`` builds the network
+    on: the checkpoint's model has the modal skip, holding that predictor's taps."""
+    import torch
+
+    from aocompanion.config import preset
+    from aocompanion.control.linear import LinearPredictor
+    from aocompanion.data.campaign import Campaign
+    from aocompanion.data.generate import RandomWalkSimulator, generate
+    from aocompanion.train.checkpoint import load_checkpoint
+
+    store = tmp_path / "c.zarr"
+    generate(store, Campaign(n_sims=20, seed=3, sims_per_chunk=10), preset("gemini"),
+             simulator=RandomWalkSimulator(), workers=0, progress=False)
+    lin = tmp_path / "linear" / "linear.pt"
+    assert main(["fit-linear", "--data", str(store), "--out", str(lin)]) == 0
+    assert "K=" in capsys.readouterr().out and lin.exists()
+    out = tmp_path / "dense"
+    assert main(["train", "--model", "dense", "--data", str(store), "--out", str(out), "--preset", "smoke",
+                 "--max-steps-per-epoch", "2", "--skip-from", str(lin), "--no-progress"]) == 0
+    ck = load_checkpoint(out / "last.pt")
+    lp = LinearPredictor.load(lin)
+    assert ck["model_config"]["skip"] == "modal" and ck["model_config"]["modes"] == lp.n_modes
+    assert torch.equal(ck["model"]["skip.taps"], lp.weights)

@@ -1,0 +1,39 @@
+"""``aoc fit-linear``: fit the linear MMSE predictor on a campaign store.
+
+The baseline of every figure, and on the ``quick`` preset the networks' skip connection
+(``aoc train --skip-from``). The same fit as ``notebooks/02_training``: train split for the
+statistics, the ridge chosen on the validation split.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from aocompanion.control.linear import STRUCTURES
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="campaign store (aoc dataset)")
+    parser.add_argument("--out", required=True, help="output file, e.g. data/quick/models/linear/linear.pt")
+    parser.add_argument("--structure", choices=STRUCTURES, default="modal",
+                        help="per-mode filters (default; the only one usable as --skip-from) or the full map")
+    parser.add_argument("--system", default="gemini", help="system preset the campaign was simulated with")
+
+
+def run(args: argparse.Namespace) -> int:
+    from aocompanion.config import preset
+    from aocompanion.control.linear import fit_from_samples, system_phase_metric
+    from aocompanion.data.samples import TrainingSamples
+    from aocompanion.sim.loop import AOSystem
+
+    system = AOSystem.cached(preset(args.system))
+    train, val = TrainingSamples(args.data, split="train"), TrainingSamples(args.data, split="val")
+    predictor = fit_from_samples(train, val, system.context, phase=system_phase_metric(system),
+                                 structure=args.structure)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    predictor.save(out)
+    print(f"linear MMSE predictor ({predictor.structure}, K={predictor.n_modes}, H={predictor.history}, "
+          f"ridge {predictor.ridge:g}) -> {out}")
+    return 0
