@@ -208,7 +208,7 @@ def test_lstm_modal_skip_streams_like_the_sequence_and_pads_with_the_oldest_fram
         for t in range(x.shape[1]):
             y, state = m.step(x[:, t], state)
             torch.testing.assert_close(y, seq_all[:, t], rtol=0, atol=1e-6)
-            assert state[4].shape[1] == min(t + 1, 5)  # the frame buffer never exceeds H
+            assert state[4].shape[1] == 5  # the padded frame history, H frames from the first step
         # after 2 frames the window is [x0, x0, x0, x0, x1]: the linear prediction of that
         m.head.weight.zero_()
         m.head.bias.zero_()

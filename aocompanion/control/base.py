@@ -107,16 +107,3 @@ class Controller(Protocol):
 
     def step(self, obs: Observation) -> torch.Tensor:
         """Return the command for frame ``obs.frame + latency``."""
-
-
-def push_history(buffer: torch.Tensor | None, frame: torch.Tensor, length: int) -> torch.Tensor:
-    """The last ``length`` frames [B, length, ...] (oldest first) after appending ``frame`` [B, ...].
-
-    ``buffer`` is None for the first frame after a reset: every slot then starts as that frame,
-    and shifting left keeps those copies in front, so until ``length`` frames exist the oldest
-    real frame pads the history — a frozen stretch of real data rather than zeros, which a
-    predictor never saw.
-    """
-    if buffer is None:
-        return frame.unsqueeze(1).expand(-1, length, *frame.shape[1:]).clone()
-    return torch.cat([buffer[:, 1:], frame.unsqueeze(1)], dim=1)

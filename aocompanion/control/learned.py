@@ -15,7 +15,8 @@ import os
 import torch
 from torch import nn
 
-from aocompanion.control.base import ControlContext, Observation, push_history
+from aocompanion.control.base import ControlContext, Observation
+from aocompanion.models.history import push_history
 from aocompanion.models.convlstm import ConvLSTMPredictor
 from aocompanion.models.dense import DenseCNN
 

@@ -58,7 +58,8 @@ import numpy as np
 import torch
 
 from ..batching import matmul_right
-from .base import ControlContext, Observation, push_history, slopes_to_maps
+from ..models.history import push_history
+from .base import ControlContext, Observation, slopes_to_maps
 
 log = logging.getLogger(__name__)
 

@@ -16,11 +16,13 @@ import torch
 from torch import nn
 
 from aocompanion.models.dense import _check_modes
+from aocompanion.models.history import push_history
 from aocompanion.models.modal_filter import ModalFilter
 
 State = tuple[torch.Tensor, ...]
 """(h_enc, c_enc, h_pred, c_pred), each [B, channels, n, n]; with the modal skip also the
-frames seen so far, [B, <= history, 2, n, n] (oldest first)."""
+frame history of ``push_history``, [B, history, 2, n, n] (oldest first; [B, 0, ...] in the zero
+state)."""
 
 
 @dataclass(frozen=True)
@@ -143,14 +145,10 @@ class ConvLSTMPredictor(nn.Module):
         h_p, c_p = self.predictor(h_e, h_p, c_p)
         if self.skip is None:
             return (frame + self.head(h_p)) * self.mask, (h_e, c_e, h_p, c_p)
-        H = self.config.history
-        seen = torch.cat([state[4], frame.unsqueeze(1)], dim=1)[:, -H:]
-        # Fewer than H frames since the reset: pad with the oldest one, as the dense and
-        # linear controllers do (a frozen stretch of real data, not zeros).
-        window = seen if seen.shape[1] == H else torch.cat(
-            [seen[:, :1].expand(-1, H - seen.shape[1], -1, -1, -1), seen], dim=1)
+        # an empty buffer is the zero state: the first frame then pads the whole history
+        window = push_history(state[4] if state[4].shape[1] else None, frame, self.config.history)
         prediction = (self.skip(window) + self.head(h_p)) * self.mask
-        return prediction, (h_e, c_e, h_p, c_p, seen)
+        return prediction, (h_e, c_e, h_p, c_p, window)
 
     def forward(self, x: torch.Tensor, return_all: bool = False) -> torch.Tensor:
         """x: [B, T, 2, n, n] oldest first, from a zero state.

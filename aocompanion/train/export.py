@@ -42,8 +42,8 @@ OPSET = 17
 class LSTMStep(nn.Module):
     """The ConvLSTM's streaming step with the state as separate tensors (export-friendly).
 
-    With the modal skip the state also holds the last ``history`` frames; the exported step is
-    the steady-state one (a full frame buffer), which is what runs after the first H frames."""
+    With the modal skip the state also holds the last ``history`` frames; the exported step
+    takes that full history, which is what every step after the first one carries."""
 
     def __init__(self, model: ConvLSTMPredictor) -> None:
         super().__init__()
