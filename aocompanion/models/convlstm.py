@@ -15,9 +15,8 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from aocompanion.models.dense import _check_modes
 from aocompanion.models.history import push_history
-from aocompanion.models.modal_filter import ModalFilter
+from aocompanion.models.modal_filter import ModalFilter, check_modal_skip
 
 State = tuple[torch.Tensor, ...]
 """(h_enc, c_enc, h_pred, c_pred), each [B, channels, n, n]; with the modal skip also the
@@ -54,7 +53,7 @@ class LSTMConfig:
     def __post_init__(self) -> None:
         if self.skip not in ("last", "modal"):
             raise ValueError(f"LSTMConfig.skip must be 'last' or 'modal', got {self.skip!r}")
-        _check_modes("LSTMConfig", self.skip, self.modes)
+        check_modal_skip("LSTMConfig", self.skip, self.modes)
         for name in ("encoder", "predictor", "n_sub", "history"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:

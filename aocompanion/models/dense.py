@@ -12,18 +12,9 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from aocompanion.models.modal_filter import ModalFilter
+from aocompanion.models.modal_filter import ModalFilter, check_modal_skip
 
 SKIPS = ("last", "linear", "modal")
-
-
-def _check_modes(owner: str, skip: str, modes: object) -> None:
-    """``modes`` is the modal skip's K: an integer >= 1 with skip 'modal', 0 without."""
-    if skip == "modal":
-        if not isinstance(modes, int) or isinstance(modes, bool) or modes < 1:
-            raise ValueError(f"{owner}.modes must be an integer >= 1 with skip='modal', got {modes!r}")
-    elif modes != 0:
-        raise ValueError(f"{owner}.modes is the modal skip's mode count; with skip={skip!r} it must be 0, got {modes!r}")
 
 
 @dataclass(frozen=True)
@@ -56,7 +47,7 @@ class DenseConfig:
     def __post_init__(self) -> None:
         if self.skip not in SKIPS:
             raise ValueError(f"DenseConfig.skip must be one of {SKIPS}, got {self.skip!r}")
-        _check_modes("DenseConfig", self.skip, self.modes)
+        check_modal_skip("DenseConfig", self.skip, self.modes)
         for name in ("history", "width", "blocks", "layers", "n_sub"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:

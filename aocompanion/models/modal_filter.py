@@ -19,6 +19,15 @@ import torch
 from torch import nn
 
 
+def check_modal_skip(owner: str, skip: str, modes: object) -> None:
+    """A config's ``modes`` is the modal skip's K: an integer >= 1 with skip 'modal', 0 without."""
+    if skip == "modal":
+        if not isinstance(modes, int) or isinstance(modes, bool) or modes < 1:
+            raise ValueError(f"{owner}.modes must be an integer >= 1 with skip='modal', got {modes!r}")
+    elif modes != 0:
+        raise ValueError(f"{owner}.modes is the modal skip's mode count; with skip={skip!r} it must be 0, got {modes!r}")
+
+
 class ModalFilter(nn.Module):
     """frames [B, H, 2, n, n] -> [B, 2, n, n]; ``modes`` [K, 2, n, n], ``taps`` [K, H] buffers
     (zero until :meth:`load_filter`, so an unloaded filter outputs zeros)."""
