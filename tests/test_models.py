@@ -9,6 +9,7 @@ from aocompanion.models import ConvLSTMPredictor, DenseCNN, Discriminator, build
 from aocompanion.models.convlstm import LSTMConfig, lstm_parameter_count
 from aocompanion.models.dense import DenseConfig, dense_parameter_count
 from aocompanion.models.discriminator import DiscriminatorConfig, discriminator_parameter_count
+from aocompanion.control.base import maps_to_slopes
 from aocompanion.train.presets import PRESETS
 
 
@@ -158,9 +159,6 @@ def _random_linear_predictor(mask: torch.Tensor, modes: int = 12, history: int =
     return LinearPredictor(basis, torch.randn(modes, history, generator=g) * 0.3, history=history)
 
 
-def _flat(maps: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    v = maps.reshape(*maps.shape[:-3], 2, -1)[..., mask.reshape(-1)]
-    return torch.cat([v[..., 0, :], v[..., 1, :]], dim=-1)
 
 
 @pytest.mark.parametrize("kind, widths", [("dense", dict(width=8, blocks=2, layers=2)),
@@ -183,10 +181,10 @@ def test_modal_skip_untrained_model_is_the_linear_predictor(kind, widths):
     maps = slopes_to_maps(hist, mask)
     x = maps.reshape(3, -1, 16, 16) if kind == "dense" else maps
     with torch.no_grad():
-        got = _flat(model(x), mask)
+        got = maps_to_slopes(model(x), mask)
         torch.testing.assert_close(got, expected, rtol=0, atol=1e-5)
         torch.nn.init.normal_(model.head.weight, std=0.1)
-        assert (_flat(model(x), mask) - expected).abs().max() > 1e-3
+        assert (maps_to_slopes(model(x), mask) - expected).abs().max() > 1e-3
     # the filter round-trips through the state dict (checkpoints hold it)
     fresh = build_predictor(kind, model.config.to_dict(), mask=mask).eval()
     fresh.load_state_dict(model.state_dict())
@@ -215,7 +213,7 @@ def test_lstm_modal_skip_streams_like_the_sequence_and_pads_with_the_oldest_fram
         y0, s = m.step(x[:, 0], m.initial_state(2))
         y1, _ = m.step(x[:, 1], s)
         window = torch.stack([x[:, 0]] * 4 + [x[:, 1]], dim=1)
-        torch.testing.assert_close(_flat(y1, mask), lp.predict(_flat(window, mask)), rtol=0, atol=1e-5)
+        torch.testing.assert_close(maps_to_slopes(y1, mask), lp.predict(maps_to_slopes(window, mask)), rtol=0, atol=1e-5)
 
 
 @pytest.mark.parametrize("bad, message", [

@@ -14,6 +14,7 @@ import pytest
 import torch
 from torch.utils.data import Dataset
 
+from aocompanion.control.base import maps_to_slopes
 from aocompanion.train.checkpoint import CheckpointError, load_checkpoint
 from aocompanion.train.trainer import METRIC_COLUMNS, EpochSampler, TrainConfig, Trainer
 
@@ -307,10 +308,8 @@ def _fit_wave_linear_predictor(data: WaveSamples, modes: int = 40):
 
     mask = data.mask
     n = len(data)
-    frames = data.x.reshape(n, data.history, 2, 16, 16).reshape(n, data.history, 2, -1)[..., mask.reshape(-1)]
-    flat = torch.cat([frames[..., 0, :], frames[..., 1, :]], -1).double()  # [n, H, S]
-    yv = data.y.reshape(n, 2, -1)[..., mask.reshape(-1)]
-    target = torch.cat([yv[:, 0], yv[:, 1]], -1).double()
+    flat = maps_to_slopes(data.x.reshape(n, data.history, 2, 16, 16), mask).double()  # [n, H, S]
+    target = maps_to_slopes(data.y, mask).double()
     _, _, vh = torch.linalg.svd(flat.reshape(-1, flat.shape[-1]), full_matrices=False)
     basis = vh[:modes].T
     a, b = flat @ basis, target @ basis  # [n, H, K], [n, K]
@@ -333,10 +332,8 @@ def test_skip_from_a_linear_predictor_starts_there_keeps_it_fixed_and_resumes(tm
     assert trainer.model_config["skip"] == "modal" and trainer.model_config["modes"] == lp.n_modes
     start = trainer.evaluate(val)
     modes, taps = lp.map_filter(train.mask)
-    pred = lp.predict(torch.cat([(f := val.x.reshape(32, 20, 2, 256)[..., train.mask.reshape(-1)])[..., 0, :],
-                                 f[..., 1, :]], -1))
-    yv = val.y.reshape(32, 2, -1)[..., train.mask.reshape(-1)]
-    linear_l1 = float((pred - torch.cat([yv[:, 0], yv[:, 1]], -1)).abs().sum(1).mean())
+    pred = lp.predict(maps_to_slopes(val.x.reshape(32, 20, 2, 16, 16), train.mask))
+    linear_l1 = float((pred - maps_to_slopes(val.y, train.mask)).abs().sum(1).mean())
     assert start == pytest.approx(linear_l1, rel=1e-4)
     assert linear_l1 < 0.5 * _identity_l1(val)  # the linear predictor is far better than persistence
     result = trainer.fit()

@@ -35,6 +35,13 @@ def slopes_to_maps(slopes: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return flat.reshape(out.shape)
 
 
+def maps_to_slopes(maps: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """[..., 2, n, n] maps -> [..., n_slopes] vectors on ``mask`` [n, n] (x block then y block;
+    the inverse of ``slopes_to_maps``)."""
+    flat = maps.reshape(*maps.shape[:-2], -1)[..., mask.to(torch.bool).reshape(-1)]
+    return torch.cat([flat[..., 0, :], flat[..., 1, :]], dim=-1)
+
+
 @dataclass(frozen=True)
 class ControlContext:
     """What a controller may know about the system it drives.
@@ -70,9 +77,7 @@ class ControlContext:
 
     def maps_to_slopes(self, maps: torch.Tensor) -> torch.Tensor:
         """[..., 2, n_sub, n_sub] maps -> [..., n_slopes] vectors (x block then y block)."""
-        mask = self.valid_subapertures.reshape(-1)
-        flat = maps.reshape(*maps.shape[:-2], -1)[..., mask]
-        return torch.cat([flat[..., 0, :], flat[..., 1, :]], dim=-1)
+        return maps_to_slopes(maps, self.valid_subapertures)
 
 
 @dataclass
