@@ -56,6 +56,21 @@ def rms_timeseries(ds: xr.Dataset, ax=None, title: str = "", switch_frame: int |
     return ax
 
 
+def rms_by_magnitude(ds: xr.Dataset, title: str = "magnitude {magnitude:g}", vlines=None,
+                     side_by_side: bool = False):
+    """One ``rms_timeseries`` panel per value of ``ds.magnitude``, stacked (sharing the frame
+    axis) or side by side; ``title`` is formatted with ``magnitude``. Returns the figure."""
+    n = ds.sizes["magnitude"]
+    if side_by_side:
+        fig, axes = plt.subplots(1, n, figsize=(6.5 * n, 3.9), squeeze=False)
+    else:
+        fig, axes = plt.subplots(n, 1, figsize=(7, 3.25 * n), sharex=True, squeeze=False)
+    for ax, mag in zip(axes.ravel(), ds.magnitude.values):
+        rms_timeseries(ds.sel(magnitude=mag), ax=ax, title=title.format(magnitude=float(mag)), vlines=vlines)
+    fig.tight_layout()
+    return fig
+
+
 def strehl_vs(ds: xr.Dataset, x: str, ax=None, title: str = "", shade=None, xlabel: str | None = None,
               vline=None, percent: bool = True):
     """Mean K Strehl ± standard deviation over ``sim`` vs coordinate ``x`` per controller.

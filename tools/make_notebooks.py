@@ -284,10 +284,8 @@ print("checks passed:", NAME)''')
            "`quick` preset all four networks are built on the linear MMSE predictor (`02_training`), so "
            "what differs between `x` and `x_noprior` is the residual network on top of it.",
            "ds = E.prior_effect(controllers, preset, magnitudes=(12.0, 16.0), progress=progress)",
-           '''fig, axes = plt.subplots(1, 2, figsize=(13, 3.9))
-for ax, m in zip(axes, ds.magnitude.values):
-    plots.rms_timeseries(ds.sel(magnitude=m), ax=ax, title=f"Prior effect, magnitude {m:g} (mean of {ds.sizes['sim']} runs)")
-fig.tight_layout()''',
+           '''fig = plots.rms_by_magnitude(ds, title=f"Prior effect, magnitude {{magnitude:g}} (mean of {ds.sizes['sim']} runs)",
+                             side_by_side=True)''',
            '''s = ds.strehl_k.mean("sim").to_series().unstack("controller")
 print("mean K Strehl (%) over frames 100..:")
 print((100 * s).round(1).to_string())
@@ -324,10 +322,7 @@ print("paper: > 55 % relative gain at magnitude 16 (full scale)")''',
            "magnitude 8 — classical 85.7 %, dense 85.8 %, LSTM 86.1 %; faint — classical 42.4 %, dense "
            "65.5 %, LSTM 63.0 %.",
            "ds = E.single_runs(controllers, preset, progress=progress)",
-           '''fig, axes = plt.subplots(2, 1, figsize=(7, 6.5), sharex=True)
-for ax, mag in zip(axes, ds.magnitude.values):
-    plots.rms_timeseries(ds.sel(magnitude=mag), ax=ax, title=f"magnitude {mag:g}")
-fig.tight_layout()''',
+           'fig = plots.rms_by_magnitude(ds)',
            '''paper = E.PAPER["single_runs"]
 for mag, key in zip(ds.magnitude.values, ("mag8", "faint")):
     ours = {c: round(100 * float(ds.strehl_k.sel(controller=c, magnitude=mag)), 1) for c in ds.controller.values}
@@ -359,19 +354,13 @@ fig.tight_layout()''',
            "(grey dashed lines); the models were trained on constant winds.",
            "ds = E.changing_wind(controllers, preset, progress=progress)",
            '''changes = json.loads(ds.attrs["wind_change_frames"])
-fig, axes = plt.subplots(2, 1, figsize=(7, 6.5), sharex=True)
-for ax, mag in zip(axes, ds.magnitude.values):
-    plots.rms_timeseries(ds.sel(magnitude=mag), ax=ax, title=f"magnitude {mag:g}, wind changes every 50 frames", vlines=changes)
-fig.tight_layout()''',
+fig = plots.rms_by_magnitude(ds, title="magnitude {magnitude:g}, wind changes every 50 frames", vlines=changes)''',
            '''print((100 * ds.strehl_k).round(1).to_dataframe().unstack("controller"))''')
 
     figure("16_more_layers", "A six-layer atmosphere (paper Fig. 10)",
            "The test atmosphere has six layers (0–15 km) while the models were trained on three.",
            "ds = E.more_layers(controllers, preset, progress=progress)",
-           '''fig, axes = plt.subplots(2, 1, figsize=(7, 6.5), sharex=True)
-for ax, mag in zip(axes, ds.magnitude.values):
-    plots.rms_timeseries(ds.sel(magnitude=mag), ax=ax, title=f"magnitude {mag:g}, 6 layers")
-fig.tight_layout()''',
+           'fig = plots.rms_by_magnitude(ds, title="magnitude {magnitude:g}, 6 layers")',
            '''print((100 * ds.strehl_k).round(1).to_dataframe().unstack("controller"))''')
 
     figure("17_outer_scale", "Strehl vs outer scale (paper Fig. 11)",
