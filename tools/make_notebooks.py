@@ -180,10 +180,11 @@ print("checks passed:", NAME)''')
                  "each network starts as this predictor and learns a residual on top of it "
                  "(`TrainPreset.linear_skip`; the `paper` preset keeps the paper's skip, the newest frame)."),
               code('''import time
+from aocompanion.cli import main as aoc
 from aocompanion.config import preset as system_preset
 from aocompanion.sim.loop import AOSystem
 from aocompanion.data.samples import TrainingSamples
-from aocompanion.control.linear import fit_from_samples, system_phase_metric
+from aocompanion.control.linear import system_phase_metric
 from aocompanion.train.presets import train_preset
 system = AOSystem.cached(system_preset("gemini"))
 store = paths.campaign_store(preset)
@@ -191,16 +192,13 @@ seconds = {}
 lin_path = paths.model_dir(preset, "linear", create=True) / "linear.pt"
 if not lin_path.exists():
     t = time.perf_counter()
-    tr, va = TrainingSamples(store, split="train"), TrainingSamples(store, split="val")
-    linear = fit_from_samples(tr, va, system.context, phase=system_phase_metric(system))
-    linear.save(lin_path)
+    assert aoc(["fit-linear", "--data", str(store), "--out", str(lin_path)]) == 0
     seconds["linear"] = time.perf_counter() - t
 print("linear predictor:", lin_path)
 linear_skip = train_preset(preset).linear_skip
 print("networks' skip connection:", "the linear predictor" if linear_skip else "the newest input frame (paper)")'''),
               md("## The networks"),
-              code('''from aocompanion.cli import main as aoc
-for name, args in models.items():
+              code('''for name, args in models.items():
     out = paths.model_dir(preset, name)
     t = time.perf_counter()
     rc = aoc(["train", *args, "--data", str(store), "--out", str(out), "--preset", preset, "--resume"]
