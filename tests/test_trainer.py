@@ -16,7 +16,8 @@ from torch.utils.data import Dataset
 
 from aocompanion.control.base import maps_to_slopes
 from aocompanion.train.checkpoint import CheckpointError, load_checkpoint
-from aocompanion.train.trainer import METRIC_COLUMNS, EpochSampler, TrainConfig, Trainer
+from aocompanion.train import trainer as trainer_module
+from aocompanion.train.trainer import METRIC_COLUMNS, EpochSampler, TrainConfig, Trainer, native_bf16
 
 
 class WaveSamples(Dataset):
@@ -176,14 +177,15 @@ def _assert_same_state(a: dict, b: dict):
         assert torch.equal(a[k], b[k]), k
 
 
-def test_resume_after_kill_is_bit_identical(tmp_path):
-    straight = _small_trainer(tmp_path / "straight")
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_resume_after_kill_is_bit_identical(tmp_path, precision):
+    straight = _small_trainer(tmp_path / "straight", precision=precision)
     straight.fit()
     # "kill" inside epoch 2 (72 samples = 5 steps per epoch), then resume in a new trainer
-    first = _small_trainer(tmp_path / "killed", checkpoint_every=2)
+    first = _small_trainer(tmp_path / "killed", checkpoint_every=2, precision=precision)
     assert first.fit(stop_after_steps=7).stopped_early
     torch.manual_seed(1234)  # the resumed run must not depend on the process's RNG
-    resumed = _small_trainer(tmp_path / "killed")
+    resumed = _small_trainer(tmp_path / "killed", precision=precision)
     resumed.fit(resume=True)
     assert resumed.step == straight.step == 15
     _assert_same_state(straight.model.state_dict(), resumed.model.state_dict())
@@ -204,6 +206,57 @@ def test_resume_after_kill_is_bit_identical(tmp_path):
                 "kind", "model_config", "mask", "scale_arcsec"):
         assert key in ck, key
     assert ck["epoch"] == 3 and ck["scale_arcsec"] == 0.25 and ck["mask"].dtype == torch.bool
+    assert ck["precision"] == precision and ck["train_config"]["precision"] == precision
+    assert all(v.dtype == torch.float32 for v in ck["model"].values() if v.is_floating_point())
+
+
+def test_bf16_runs_the_forward_passes_in_bf16_on_float32_weights(tmp_path):
+    """precision='bf16': the predictor's and the discriminator's layers compute in bf16 while
+    training (seen by forward hooks; the validation pass stays float32), the master weights and Adam's moments stay float32, the losses are
+    finite float32 numbers, and the result differs from, but stays near, the fp32 run's."""
+    seen: dict[str, set] = {"head": set(), "disc": set()}
+    runs = {}
+    for precision in ("fp32", "bf16"):
+        t = _small_trainer(tmp_path / precision, precision=precision)
+        assert t.precision == precision
+        # training-mode calls only: evaluate() runs the float32 weights without autocast
+        hooks = [t.model.head.register_forward_hook(
+                     lambda m, i, o: m.training and seen["head"].add((precision, o.dtype))),
+                 t.disc.fc.register_forward_hook(lambda m, i, o: seen["disc"].add((precision, o.dtype)))]
+        t.config = TrainConfig(**{**t.config.to_dict(), "epochs": 1})
+        rows = t.fit().history
+        for h in hooks:
+            h.remove()
+        assert all(math.isfinite(rows[0][k]) for k in ("train_l1", "train_adv", "disc_loss", "val_l1"))
+        runs[precision] = t
+    for part in ("head", "disc"):
+        assert seen[part] == {("fp32", torch.float32), ("bf16", torch.bfloat16)}, part
+    bf = runs["bf16"]
+    assert all(p.dtype == torch.float32 for p in [*bf.model.parameters(), *bf.disc.parameters()])
+    assert all(v.dtype == torch.float32 for st in bf.opt_p.state_dict()["state"].values()
+               for v in st.values() if v.is_floating_point() and v.dim() > 0)
+    assert bf.model.body[0].convs[0].weight.is_contiguous(memory_format=torch.channels_last)
+    w32 = torch.cat([p.detach().flatten() for p in runs["fp32"].model.parameters()])
+    w16 = torch.cat([p.detach().flatten() for p in bf.model.parameters()])
+    assert not torch.equal(w32, w16)
+    assert float((w32 - w16).norm() / w32.norm()) < 0.05
+
+
+def test_resume_refuses_another_precision_and_auto_follows_the_cpu(tmp_path, monkeypatch):
+    trainer = _small_trainer(tmp_path, precision="fp32")
+    trainer.config = TrainConfig(**{**trainer.config.to_dict(), "epochs": 1})
+    trainer.fit()
+    with pytest.raises(CheckpointError, match="precision 'fp32'.*--precision fp32"):
+        _small_trainer(tmp_path, precision="bf16").fit(resume=True)
+    # auto: bf16 exactly where the CPU has native bf16 (AMX-BF16 / AVX512-BF16 flags)
+    assert _small_trainer(tmp_path / "a", precision="auto").precision == ("bf16" if native_bf16() else "fp32")
+    monkeypatch.setattr(trainer_module, "_cpu_flags", lambda: frozenset({"avx2", "avx512f"}))
+    assert not native_bf16("cpu")
+    auto = _small_trainer(tmp_path / "b", precision="auto")
+    assert auto.precision == "fp32" and auto.memory_format == torch.contiguous_format
+    if torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        monkeypatch.setattr(trainer_module, "_cpu_flags", lambda: frozenset({"avx512f", "amx_bf16"}))
+        assert _small_trainer(tmp_path / "c", precision="auto").precision == "bf16"
 
 
 def test_prior_real_target_trains_the_discriminator_on_targets_and_guards_resume(tmp_path):
@@ -264,6 +317,7 @@ def test_epoch_sampler_is_a_function_of_seed_and_epoch():
     (dict(gamma=float("nan")), "TrainConfig.gamma"),
     (dict(l1_reduction="max"), "TrainConfig.l1_reduction"),
     (dict(prior_real="noise"), "TrainConfig.prior_real"),
+    (dict(precision="fp16"), r"TrainConfig.precision must be one of \('fp32', 'bf16', 'auto'\)"),
     (dict(discriminator=(8, 4)), "non-decreasing"),
 ])
 def test_invalid_train_config(kw, message):

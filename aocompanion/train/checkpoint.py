@@ -14,7 +14,9 @@ it loads with ``torch.load(weights_only=True)`` (no pickled code is executed on 
   already consumed on this rank), ``partial`` (running sums of the current epoch's metrics),
   ``rng`` (python / numpy / torch / cuda generator states), ``sampler`` (seed, epoch,
   position), ``history_rows`` (metrics of completed epochs), ``best_val``,
-  ``train_config`` (dict).
+  ``train_config`` (dict), ``precision`` ('fp32' | 'bf16': the precision the run actually
+  trained in, ``train_config["precision"]`` resolved; absent in checkpoints written before
+  mixed precision, which were all fp32). The weights are float32 in either precision.
 
 Writes are atomic (temporary file + ``os.replace``) so a kill during a save leaves the
 previous checkpoint intact.

@@ -33,6 +33,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-4)")
     parser.add_argument("--max-steps-per-epoch", type=int, default=None,
                         help="cap optimiser steps per epoch (default: the preset's)")
+    parser.add_argument("--precision", choices=("fp32", "bf16", "auto"), default="auto",
+                        help="training arithmetic: bf16 autocast with float32 master weights, fp32, or "
+                             "auto (default): bf16 where the CPU/GPU has native bf16 (AMX-BF16, "
+                             "AVX512-BF16), else fp32; a resumed run must use its checkpoint's")
     parser.add_argument("--seed", type=int, default=0, help="initialisation and sample-order seed")
     parser.add_argument("--checkpoint-every", type=int, default=200,
                         help="also write last.pt every N steps inside an epoch (0: epoch ends only)")
@@ -75,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
         num_workers=args.workers,
         progress=not args.no_progress,
         skip_from=args.skip_from,
+        precision=args.precision,
     )
     info = train.describe() if hasattr(train, "describe") else {"store": str(args.data)}
     info["preset"] = args.preset
@@ -82,6 +87,6 @@ def run(args: argparse.Namespace) -> int:
     result = trainer.fit(resume=args.resume)
     if trainer.rank == 0 and result.history:
         last = result.history[-1]
-        print(f"{args.model} ({args.preset}): {len(result.history)} epochs, train L1 {last['train_l1']:.4g}, "
+        print(f"{args.model} ({args.preset}, {trainer.precision}): {len(result.history)} epochs, train L1 {last['train_l1']:.4g}, "
               f"val L1 {last['val_l1']:.4g}, best {result.best_val:.4g} -> {args.out}")
     return 0

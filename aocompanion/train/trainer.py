@@ -21,6 +21,19 @@ Determinism and resume: the epoch's sample order is a pure function of (seed, ep
 and the loader runs in the main process by default, so a run that is killed and resumed from
 ``last.pt`` reaches bit-identical weights on CPU.
 
+Mixed precision (``precision``): ``"bf16"`` runs the forward passes of the predictor and the
+discriminator under ``torch.autocast(dtype=torch.bfloat16)``; the weights, Adam's moments, the
+gradients that Adam sees and every loss stay float32 ("fp32 master weights"), so no
+GradScaler is needed (bf16 has float32's exponent range). On the CPU the networks and batches
+are then also kept channels_last, the layout in which oneDNN runs its bf16 (AMX / AVX512-BF16)
+convolutions fastest. ``"fp32"`` is the trainer as it was before mixed precision, contiguous
+layout included, so it reproduces earlier fp32 checkpoints bit for bit. ``"auto"`` (default)
+resolves to bf16 where the hardware has native bf16 arithmetic (:func:`native_bf16`), else
+fp32; the checkpoint records the resolved precision and a resume in another one is refused
+(bf16 and fp32 runs of the same seed diverge in the last bits from the first step). The
+validation L1 (:meth:`Trainer.evaluate`) is always computed in float32, i.e. it is the L1 of
+the float32 weights as a controller runs them.
+
 Scale-out: under ``torchrun`` (``WORLD_SIZE > 1``) the process group is initialised (gloo on
 CPU, nccl on CUDA), the predictor and the discriminator are wrapped in
 ``DistributedDataParallel``, each rank reads its shard of every epoch's permutation, metrics
@@ -29,7 +42,9 @@ are all-reduced and only rank 0 writes files.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import functools
 import logging
 import math
 import os
@@ -57,6 +72,7 @@ from aocompanion.train.checkpoint import (
 log = logging.getLogger(__name__)
 
 PRIOR_REAL = ("input", "target")
+PRECISIONS = ("fp32", "bf16", "auto")
 METRIC_COLUMNS = ("epoch", "train_l1", "train_adv", "disc_loss", "disc_acc", "val_l1", "seconds",
                   "samples_per_s")
 
@@ -92,6 +108,10 @@ class TrainConfig:
         'modal') to use as the model's skip connection (``skip='modal'``, see
         :mod:`aocompanion.models.modal_filter`): the model starts as that predictor and learns a
         residual. ``None``: the skip of ``model`` (the paper's newest frame by default).
+    precision : ``"fp32"``, ``"bf16"`` (bf16 autocast of the forward passes, float32 master
+        weights and losses; module docstring) or ``"auto"``: bf16 where the device has native
+        bf16 arithmetic (:func:`native_bf16`), else fp32. What ``"auto"`` became is
+        :attr:`Trainer.precision` and is stored in the checkpoint.
     """
 
     kind: str = "dense"
@@ -111,6 +131,7 @@ class TrainConfig:
     num_workers: int = 0
     progress: bool = True
     skip_from: str | None = None
+    precision: str = "auto"
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
@@ -129,6 +150,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.gamma must be a finite number >= 0, got {self.gamma!r}")
         if self.prior_real not in PRIOR_REAL:
             raise ValueError(f"TrainConfig.prior_real must be one of {PRIOR_REAL}, got {self.prior_real!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.l1_reduction not in ("sum", "mean"):
             raise ValueError(f"TrainConfig.l1_reduction must be 'sum' or 'mean', got {self.l1_reduction!r}")
         if self.max_steps_per_epoch is not None and (
@@ -205,6 +228,52 @@ class EpochSampler(Sampler[int]):
         return {"seed": self.seed, "epoch": self.epoch, "position": self.position}
 
 
+@functools.lru_cache(maxsize=None)
+def _cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags from /proc/cpuinfo (empty where there is none, e.g. macOS)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def native_bf16(device: str | torch.device = "cpu") -> bool:
+    """Whether ``device`` does bf16 arithmetic natively, i.e. bf16 training can be faster.
+
+    CUDA: ``torch.cuda.is_bf16_supported()``. CPU: oneDNN must have bf16 kernels
+    (``torch.ops.mkldnn._is_mkldnn_bf16_supported()``, which is already true on AVX-512 CPUs
+    that only emulate bf16 by float32 conversion) *and* the CPU must have AMX-BF16 or
+    AVX512-BF16 (/proc/cpuinfo flags ``amx_bf16`` / ``avx512_bf16``); without them bf16 runs
+    but is slower than float32.
+    """
+    device = torch.device(device)
+    if device.type == "cuda":
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    if device.type != "cpu":
+        return False
+    try:
+        mkldnn = torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        mkldnn = False
+    return mkldnn and bool({"amx_bf16", "avx512_bf16"} & _cpu_flags())
+
+
+def resolve_precision(precision: str, device: str | torch.device = "cpu") -> str:
+    """``"fp32"`` or ``"bf16"``: ``precision`` with ``"auto"`` decided by :func:`native_bf16`."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
+    if precision == "bf16" and not native_bf16(device):
+        log.warning("precision='bf16' on %s without native bf16 arithmetic: it runs, probably slower "
+                    "than fp32", device)
+    return precision
+
+
 def _dist_info() -> tuple[bool, int, int]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -277,10 +346,16 @@ class Trainer:
         self.model = build_predictor(config.kind, model_cfg, mask=self.mask)
         if skip_filter is not None:
             self.model.skip.load_filter(*skip_filter)
-        self.model = self.model.to(self.device)
+        self.precision = resolve_precision(config.precision, self.device)
+        # channels_last only with bf16 on the CPU: oneDNN's bf16 convolutions want it, and the
+        # fp32 path stays exactly as before (same kernels, same bits as older checkpoints).
+        self.memory_format = (torch.channels_last if self.precision == "bf16" and self.device.type == "cpu"
+                              else torch.contiguous_format)
+        self.model = self.model.to(self.device, memory_format=self.memory_format)
         self.model_config = self.model.config.to_dict()
         self.disc_config = DiscriminatorConfig(channels=config.discriminator, n_sub=n_sub)
-        self.disc = Discriminator(self.disc_config).to(self.device) if config.prior else None
+        self.disc = (Discriminator(self.disc_config).to(self.device, memory_format=self.memory_format)
+                     if config.prior else None)
         self.opt_p = torch.optim.Adam(self.model.parameters(), lr=config.lr, betas=config.betas)
         self.opt_d = (torch.optim.Adam(self.disc.parameters(), lr=config.lr, betas=config.betas)
                       if self.disc is not None else None)
@@ -323,11 +398,23 @@ class Trainer:
         return lp.map_filter(self.mask)
 
     # --- the math ------------------------------------------------------------------------
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        """bf16 autocast of what runs inside it when training in bf16, else nothing."""
+        if self.precision != "bf16":
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+
     def _predict(self, net: nn.Module, x: torch.Tensor) -> torch.Tensor:
         if self.config.kind == "lstm":
             b, c, h, w = x.shape
-            x = x.view(b, c // 2, 2, h, w)
+            x = x.reshape(b, c // 2, 2, h, w)
         return net(x)
+
+    def _batch(self, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A loader batch on the device, in the training memory format."""
+        x = x.to(self.device, non_blocking=True).contiguous(memory_format=self.memory_format)
+        y = y.to(self.device, non_blocking=True).contiguous(memory_format=self.memory_format)
+        return x, y
 
     def _l1(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         # Outside the mask both are zero (the model masks its output, the data is zero
@@ -343,7 +430,11 @@ class Trainer:
 
     def _train_step(self, x: torch.Tensor, y: torch.Tensor) -> dict[str, float]:
         cfg = self.config
-        pred = self._predict(self.model_ddp, x)
+        # Forward passes under autocast (bf16: convolutions and matmuls in bf16 on float32
+        # master weights); every loss is computed outside it, in float32.
+        with self._autocast():
+            pred = self._predict(self.model_ddp, x)
+        pred = pred.float()
         l1 = self._l1(pred, y)
         out = {"l1": float(l1.detach()), "adv": math.nan, "dloss": math.nan, "dcorrect": math.nan}
         if self.disc is None:
@@ -353,7 +444,9 @@ class Trainer:
             # frozen: only d adv / d pred is needed, so no gradient for D is computed (nor
             # synchronised across ranks).
             self.disc.requires_grad_(False)
-            adv = F.binary_cross_entropy_with_logits(self.disc(pred), torch.ones(len(x), device=x.device))
+            with self._autocast():
+                logits_p = self.disc(pred)
+            adv = F.binary_cross_entropy_with_logits(logits_p.float(), torch.ones(len(x), device=x.device))
             self.disc.requires_grad_(True)
             loss = l1 + cfg.gamma * adv
             out["adv"] = float(adv.detach())
@@ -366,7 +459,9 @@ class Trainer:
             fake = pred.detach()
             # One call on [real; fake]: DDP wants one forward per backward, and without
             # batch normalisation this equals two separate calls.
-            logits = self.disc_ddp(torch.cat([real, fake], dim=0))
+            with self._autocast():
+                logits = self.disc_ddp(torch.cat([real, fake], dim=0))
+            logits = logits.float()
             labels = torch.cat([torch.ones(len(x), device=x.device), torch.zeros(len(x), device=x.device)])
             per = F.binary_cross_entropy_with_logits(logits, labels, reduction="none")
             d_loss = per[: len(x)].mean() + per[len(x):].mean()
@@ -379,7 +474,12 @@ class Trainer:
 
     @torch.no_grad()
     def evaluate(self, data: Dataset | None = None) -> float:
-        """Mean L1 (the training reduction) of the predictor on ``data`` (default: val)."""
+        """Mean L1 (the training reduction) of the predictor on ``data`` (default: val).
+
+        Always in float32, whatever the training precision: the L1 of the float32 master
+        weights, run as a controller runs them (no autocast), so fp32 and bf16 runs compare
+        directly and best.pt is chosen on what will be deployed.
+        """
         data = data if data is not None else self.val_data
         if data is None or len(data) == 0:
             return math.nan
@@ -422,6 +522,7 @@ class Trainer:
             "train_config": self.config.to_dict(),
             "data": self.data_info,
             "world_size": self.world,
+            "precision": self.precision,
         }
 
     def _save(self, name: str) -> Path | None:
@@ -451,6 +552,12 @@ class Trainer:
         if self.disc is not None and saved_real != self.config.prior_real:
             raise CheckpointError(f"checkpoint {path} was trained with prior_real={saved_real!r}, "
                                   f"this run has prior_real={self.config.prior_real!r}")
+        saved_precision = ck.get("precision", "fp32")  # checkpoints before mixed precision: fp32
+        if saved_precision != self.precision:
+            raise CheckpointError(f"checkpoint {path} was trained in precision {saved_precision!r}, this run "
+                                  f"trains in {self.precision!r} (precision={self.config.precision!r}); a run "
+                                  f"resumes only in its own precision: pass --precision {saved_precision}, or "
+                                  f"train into another output directory")
         if int(ck.get("world_size", 1)) != self.world and int(ck.get("position", 0)) != 0:
             raise CheckpointError(f"checkpoint {path} stopped inside an epoch with world size "
                                   f"{ck.get('world_size')}; resume it with the same number of processes")
@@ -464,7 +571,8 @@ class Trainer:
         self.history_rows = [dict(r) for r in ck["history_rows"]]
         self.best_val = float(ck["best_val"])
         set_rng_state(ck["rng"])
-        log.info("resumed %s at epoch %d, step %d, position %d", path, self.epoch, self.step, self.position)
+        log.info("resumed %s at epoch %d, step %d, position %d (%s)", path, self.epoch, self.step, self.position,
+                 self.precision)
 
     # --- metrics files -------------------------------------------------------------------
     def _write_metrics(self) -> None:
@@ -504,7 +612,7 @@ class Trainer:
             bar = _progress(steps_left, f"epoch {self.epoch + 1}/{cfg.epochs}", bar_enabled)
             t0 = time.perf_counter() - self.partial["seconds"]
             for x, y in self.loader:
-                x, y = x.to(self.device, non_blocking=True), y.to(self.device, non_blocking=True)
+                x, y = self._batch(x, y)
                 m = self._train_step(x, y)
                 b = len(x)
                 self.step += 1
