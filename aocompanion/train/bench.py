@@ -1,0 +1,158 @@
+"""``aoc bench train``: training throughput of the full adversarial step, per precision.
+
+What is timed is :meth:`Trainer._train_step` itself — the predictor's L1 + gamma x adversarial
+step and the discriminator's step, each with its Adam update, batch 32 — on a batch already in
+the trainer's memory format (the data loader is not timed). Every (model, width) is measured
+with one :class:`~aocompanion.train.trainer.Trainer` per precision:
+
+- ``fp32``: the trainer's float32 path (contiguous layout);
+- ``bf16``: bf16 autocast of the forward passes on float32 master weights, channels_last on
+  the CPU (:mod:`aocompanion.train.trainer`);
+
+for the dense CNN and the ConvLSTM at the widths of :data:`aocompanion.models.bench.WIDTHS`
+("paper" and "quick", the paper's skip connection), with the discriminator of the same
+training preset (paper 64-128-256-512, quick 16-32-64-128). Inputs are random normalised
+maps (masked to the 16x16 pupil): throughput does not depend on the values.
+
+Timing: ``warmup`` steps per trainer, then repetitions in which the precisions take turns
+(fp32 step, bf16 step, fp32 step, ...), so a load change on a shared machine hits both alike
+and their ratio stays meaningful; each step is timed with ``time.perf_counter`` (with a
+``cuda.synchronize`` on CUDA). The number of repetitions adapts to the step time (at least
+``min_reps``, about ``budget_s`` seconds per (model, width)). Reported per precision: the
+median step time in ms and ``samples_per_s`` = batch / median; per (model, width)
+``bf16_speedup`` = bf16 samples/s / fp32 samples/s. ``_meta`` gives the CPU model (lscpu
+"Model name"), torch's thread count, whether the device has native bf16, the batch and the
+timing settings. ``quick``: the quick widths only, fewer repetitions (for tests, ~10 s).
+"""
+
+from __future__ import annotations
+
+import logging
+import platform
+import statistics
+import subprocess
+import tempfile
+import time
+
+import torch
+from torch.utils.data import Dataset
+
+from aocompanion.models.bench import WIDTHS
+from aocompanion.train.presets import PRESETS
+from aocompanion.train.trainer import TrainConfig, Trainer, native_bf16
+
+log = logging.getLogger(__name__)
+
+BATCH = 32
+PRECISIONS = ("fp32", "bf16")
+MODELS = ("dense", "lstm")
+
+
+class _RandomSamples(Dataset):
+    """``n`` random (inputs [2T, n_sub, n_sub], target [2, n_sub, n_sub]) pairs on a disc mask,
+    of order 1 like normalised slopes; carries what :class:`Trainer` reads from a data set."""
+
+    def __init__(self, n: int, history: int = 20, n_sub: int = 16, seed: int = 0) -> None:
+        g = torch.Generator().manual_seed(seed)
+        c = torch.arange(n_sub) - (n_sub - 1) / 2
+        yy, xx = torch.meshgrid(c, c, indexing="ij")
+        self.mask = xx**2 + yy**2 <= (n_sub / 2) ** 2
+        self.x = torch.randn(n, 2 * history, n_sub, n_sub, generator=g) * self.mask
+        self.y = torch.randn(n, 2, n_sub, n_sub, generator=g) * self.mask
+        self.scale_arcsec, self.history, self.lead = 0.1, history, 2
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+    def __getitem__(self, i: int):
+        return self.x[i], self.y[i]
+
+
+def cpu_model() -> str:
+    """The CPU's model name (lscpu "Model name", else /proc/cpuinfo, else platform)."""
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10, check=True).stdout
+        for line in out.splitlines():
+            if line.strip().startswith("Model name:"):
+                return line.split(":", 1)[1].strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _trainer(kind: str, width: str, precision: str, device: torch.device, data: Dataset, out_dir: str) -> Trainer:
+    cfg = TrainConfig(kind=kind, model=WIDTHS[width][kind].to_dict(),
+                      discriminator=PRESETS[width].discriminator.channels, epochs=1, batch_size=BATCH,
+                      progress=False, precision=precision, seed=0)
+    return Trainer(cfg, data, None, out_dir, device=str(device))
+
+
+def _measure(kind: str, width: str, device: torch.device, *, warmup: int, min_reps: int, max_reps: int,
+             budget_s: float) -> dict:
+    """{precision: {samples_per_s, step_ms_p50, reps}, bf16_speedup} for one model and width."""
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    data = _RandomSamples(BATCH, history=WIDTHS[width][kind].history)
+    with tempfile.TemporaryDirectory(prefix="aoc-bench-train-") as tmp:
+        trainers = {p: _trainer(kind, width, p, device, data, tmp) for p in PRECISIONS}
+        x0, y0 = data.x, data.y
+        batches = {p: t._batch(x0, y0) for p, t in trainers.items()}
+
+        def step(p: str) -> float:
+            sync()
+            t0 = time.perf_counter()
+            trainers[p]._train_step(*batches[p])
+            sync()
+            return time.perf_counter() - t0
+
+        first = {p: [step(p) for _ in range(warmup)][-1] for p in PRECISIONS}
+        reps = int(min(max_reps, max(min_reps, budget_s // max(sum(first.values()), 1e-9))))
+        times: dict[str, list[float]] = {p: [] for p in PRECISIONS}
+        for _ in range(reps):
+            for p in PRECISIONS:  # take turns: a load change hits both precisions alike
+                times[p].append(step(p))
+    out: dict = {}
+    for p in PRECISIONS:
+        med = statistics.median(times[p])
+        out[p] = {"samples_per_s": round(BATCH / med, 2), "step_ms_p50": round(med * 1e3, 3), "reps": reps}
+    out["bf16_speedup"] = round(out["bf16"]["samples_per_s"] / out["fp32"]["samples_per_s"], 3)
+    log.info("%s %s %s: fp32 %.1f, bf16 %.1f samples/s (x%.2f)", device, kind, width,
+             out["fp32"]["samples_per_s"], out["bf16"]["samples_per_s"], out["bf16_speedup"])
+    return out
+
+
+def bench_train(quick: bool = False, device: str | None = None) -> dict:
+    """Training samples/s per device -> model -> width -> precision (module docstring).
+
+    quick : quick widths only and fewer repetitions (well under a minute on 2 CPU cores).
+    device : 'cpu' or 'cuda' (default: the CPU, and CUDA when present).
+    """
+    devices = [torch.device(device)] if device else [torch.device("cpu")] + (
+        [torch.device("cuda")] if torch.cuda.is_available() else [])
+    widths = ("quick",) if quick else tuple(WIDTHS)
+    timing = (dict(warmup=2, min_reps=3, max_reps=5, budget_s=2.0) if quick
+              else dict(warmup=3, min_reps=5, max_reps=25, budget_s=20.0))
+    result: dict = {
+        "_meta": {
+            "cpu_model": cpu_model(),
+            "threads": torch.get_num_threads(),
+            "torch": torch.__version__,
+            "batch": BATCH,
+            "native_bf16": {str(d): native_bf16(d) for d in devices},
+            "widths": list(widths),
+            "step": "Trainer._train_step: predictor L1 + gamma x adversarial and discriminator, each with Adam",
+            "timing": {**timing, "statistic": "median step time; precisions take turns"},
+        },
+    }
+    for dev in devices:
+        per_dev = result.setdefault(str(dev), {})
+        for kind in MODELS:
+            for width in widths:
+                per_dev.setdefault(kind, {})[width] = _measure(kind, width, dev, **timing)
+    return result

@@ -1,0 +1,35 @@
+"""``aoc bench train``: output structure of the training-throughput benchmark (issue 11 §3)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+from aocompanion.train.bench import cpu_model
+from aocompanion.train.trainer import native_bf16
+
+
+def test_bench_train_quick_structure():
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = subprocess.run([sys.executable, "-m", "aocompanion.cli", "bench", "train", "--quick", "--json",
+                          "--device", "cpu"], capture_output=True, text=True, check=True, env=env, timeout=300)
+    res = json.loads(out.stdout)
+    assert set(res) == {"_meta", "cpu"}
+    meta = res["_meta"]
+    assert meta["cpu_model"] == cpu_model() and meta["cpu_model"] != "unknown"
+    assert meta["threads"] == 1 and meta["batch"] == 32 and meta["widths"] == ["quick"]
+    assert meta["native_bf16"] == {"cpu": native_bf16("cpu")}
+    assert set(res["cpu"]) == {"dense", "lstm"}
+    for kind, per_width in res["cpu"].items():
+        assert set(per_width) == {"quick"}, kind
+        entry = per_width["quick"]
+        assert set(entry) == {"fp32", "bf16", "bf16_speedup"}, kind
+        for precision in ("fp32", "bf16"):
+            m = entry[precision]
+            assert m["samples_per_s"] > 0 and m["reps"] >= 3
+            # samples/s is the batch over the median step time
+            assert abs(m["samples_per_s"] * m["step_ms_p50"] / 1e3 - 32) < 0.05, (kind, precision)
+        ratio = entry["bf16"]["samples_per_s"] / entry["fp32"]["samples_per_s"]
+        assert abs(entry["bf16_speedup"] - ratio) < 1e-2 * ratio, kind
