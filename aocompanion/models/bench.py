@@ -1,33 +1,51 @@
 """``aoc bench infer``: batch-1 inference latency of the predictors (the loop's real-time budget).
 
 For the dense CNN (one forward pass on [1, 40, 16, 16]) and one ConvLSTM step (frame + state),
-at paper and quick widths, per runtime:
+at paper and quick widths, per runtime, precision and thread count of
+:mod:`aocompanion.models.runtime` (entries named ``<runtime>-<precision>-<threads>t``, e.g.
+``openvino-bf16-1t``): eager fp32/bf16, TorchScript fp32, ONNX Runtime fp32/int8 (static QDQ,
+calibrated on random inputs), OpenVINO fp32/bf16 when it is installed, each at 1 thread and at
+all cores; inductor (``torch.compile``) fp32/bf16 at 1 thread, not with ``quick`` (each
+compilation takes 5-30 s). Every call is the :class:`~aocompanion.models.runtime.CompiledPredictor`
+the closed loop uses: float32 CPU tensors in, new float32 tensors out, conversions included.
+The entries ``eager``, ``torchscript`` and ``onnxruntime`` of earlier versions remain: fp32 at
+all cores (the same measurement as the matching ``-<cores>t`` entry).
 
-- ``eager``: the PyTorch module under ``torch.inference_mode`` (CPU: channels_last weights
-  and inputs, which oneDNN runs faster for these shapes);
-- ``torchscript``: traced, ``torch.jit.freeze``-d and ``optimize_for_inference``-d;
-- ``onnxruntime``: the exported ONNX model, all graph optimisations, intra-op threads = the
-  torch thread count (CPU only; the CUDA provider is used when onnxruntime has it).
+Each entry: p50 and p99 in ms; GFLOP/s = analytic FLOPs of the convolutions (``dense_flops`` /
+``lstm_step_flops``) / p50; ``max_abs_dev`` and ``rel_rms_dev``, the output's deviation from
+eager fp32 on one random input (max |Δ| in normalised slope units; RMS(Δ) / RMS(fp32 output)):
+the open-loop cost of a reduced precision (the closed-loop one is
+``aocompanion.control.learned.closed_loop_parity``). ``best``: the entry of lowest p99, with its
+runtime, precision and threads. Weights are random (latency does not depend on their values).
 
-Each timing: warm-up calls, then ``reps`` timed calls (``time.perf_counter``; on CUDA with a
-synchronisation after each call); p50 and p99 in ms; GFLOP/s = analytic FLOPs of the
-convolutions (see ``dense_flops`` / ``lstm_step_flops``) / p50. Weights are random: latency
-does not depend on their values. The output nests device -> model -> width -> runtime ->
-{p50_ms, p99_ms, gflop_s}, plus a ``_meta`` entry (threads, reps, FLOPs per call).
+Timing: all predictors are built first, then timed in interleaved rounds (each round times every
+entry ``reps / rounds`` times after ``warmup / rounds`` untimed calls), so that a burst of load
+from another process falls on all of them alike. With ``realtime`` (default) the timing thread
+runs under ``SCHED_FIFO`` when the OS permits, as a real-time controller's thread would; worker
+threads of the 2-thread entries keep the normal policy. ``_meta`` records the policy used, the
+CPU model, the thread counts, the load average before and after, and entries that could not run.
+
+Output: device -> model -> width -> entry -> {...}, plus ``_meta``.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import subprocess
 import time
-import warnings
 
 import numpy as np
 import torch
 
 from aocompanion.models.convlstm import ConvLSTMPredictor, LSTMConfig, lstm_step_flops
 from aocompanion.models.dense import DenseCNN, DenseConfig, dense_flops
+from aocompanion.models.runtime import (
+    RuntimeSpec,
+    compile_predictor,
+    export_module,
+    unavailable_reason,
+)
 
 log = logging.getLogger(__name__)
 
@@ -36,9 +54,85 @@ WIDTHS = {
     # must match aocompanion.train.presets "quick"
     "quick": {"dense": DenseConfig(width=16, blocks=3, layers=3), "lstm": LSTMConfig(encoder=16, predictor=8)},
 }
+LEGACY = ("eager", "torchscript", "onnxruntime")  # fp32 at all cores, the entries before runtime.py
 
 
-def _time(fn, reps: int, warmup: int, sync=None) -> tuple[float, float]:
+def cpu_model() -> str:
+    """The CPU's model name (lscpu "Model name", else /proc/cpuinfo "model name", else '')."""
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10, check=True).stdout
+        for line in out.splitlines():
+            if line.strip().startswith("Model name:"):
+                return line.split(":", 1)[1].strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
+
+
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _specs(quick: bool, cores: int, device: str) -> list[RuntimeSpec]:
+    if device != "cpu":
+        return []
+    threads = sorted({1, cores})
+    specs = []
+    for t in threads:
+        specs += [RuntimeSpec("eager", "fp32", t), RuntimeSpec("eager", "bf16", t),
+                  RuntimeSpec("torchscript", "fp32", t), RuntimeSpec("onnxruntime", "fp32", t),
+                  RuntimeSpec("onnxruntime", "int8", t), RuntimeSpec("openvino", "fp32", t),
+                  RuntimeSpec("openvino", "bf16", t)]
+    if not quick:
+        specs += [RuntimeSpec("inductor", "fp32", 1), RuntimeSpec("inductor", "bf16", 1)]
+    return specs
+
+
+def _build(kind: str, width: str):
+    torch.manual_seed(0)
+    cfg = WIDTHS[width][kind]
+    model = DenseCNN(cfg) if kind == "dense" else ConvLSTMPredictor(cfg)
+    torch.nn.init.normal_(model.head.weight, std=0.05)  # not the zero head: full compute
+    model.eval()
+    _, example, _, _ = export_module(model, kind)
+    g = torch.Generator().manual_seed(1)
+    inputs = tuple(torch.randn(t.shape, generator=g) * (1.0 if i == 0 else 0.3) for i, t in enumerate(example))
+    flops = dense_flops(cfg) if kind == "dense" else lstm_step_flops(cfg)
+    return model, inputs, flops
+
+
+class _Scheduler:
+    """SCHED_FIFO for the calling thread while timing, when asked and permitted."""
+
+    def __init__(self, realtime: bool) -> None:
+        self.policy = "SCHED_OTHER"
+        self.enabled = False
+        if realtime and hasattr(os, "sched_setscheduler"):
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+                self.enabled, self.policy = True, "SCHED_FIFO"
+            except (OSError, PermissionError) as err:
+                log.info("SCHED_FIFO not permitted (%s): timing under SCHED_OTHER", err)
+
+    def __enter__(self):
+        if self.enabled:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        return self
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def _time_block(fn, reps: int, warmup: int, sync=None) -> np.ndarray:
     for _ in range(warmup):
         fn()
     if sync:
@@ -50,84 +144,82 @@ def _time(fn, reps: int, warmup: int, sync=None) -> tuple[float, float]:
         if sync:
             sync()
         times[i] = time.perf_counter() - t0
-    return float(np.percentile(times, 50) * 1e3), float(np.percentile(times, 99) * 1e3)
+    return times
 
 
-def _build(kind: str, width: str, device: torch.device):
-    torch.manual_seed(0)
-    cfg = WIDTHS[width][kind]
-    if kind == "dense":
-        model = DenseCNN(cfg)
-        torch.nn.init.normal_(model.head.weight, std=0.05)  # not the zero head: full compute
-        inputs = (torch.randn(1, 2 * cfg.history, cfg.n_sub, cfg.n_sub),)
-        flops = dense_flops(cfg)
-        module = model
-    else:
-        from aocompanion.train.export import LSTMStep
-
-        model = ConvLSTMPredictor(cfg)
-        inputs = (torch.randn(1, 2, cfg.n_sub, cfg.n_sub),
-                  *(s + 0.1 for s in model.initial_state(1)))
-        flops = lstm_step_flops(cfg)
-        module = LSTMStep(model)
-    return module.eval().to(device), tuple(t.to(device) for t in inputs), flops
+def _deviation(out: tuple[torch.Tensor, ...], ref: tuple[torch.Tensor, ...]) -> dict:
+    d = torch.cat([(a.float() - b).reshape(-1) for a, b in zip(out, ref)])
+    r = torch.cat([b.reshape(-1) for b in ref])
+    return {"max_abs_dev": float(d.abs().max()), "rel_rms_dev": float(d.pow(2).mean().sqrt() / r.pow(2).mean().sqrt())}
 
 
-def _runtimes(kind: str, width: str, device: torch.device, reps: int, warmup: int) -> dict:
-    from aocompanion.train.export import export_module, to_onnx_bytes
-
-    module, inputs, flops = _build(kind, width, device)
-    sync = torch.cuda.synchronize if device.type == "cuda" else None
-    out: dict[str, dict] = {}
-
-    def record(name, fn):
-        try:
-            p50, p99 = _time(fn, reps, warmup, sync)
-        except Exception as err:  # a runtime that cannot run this model here: say so, go on
-            log.warning("%s %s %s %s failed: %s", device, kind, width, name, err)
-            out[name] = {"error": f"{type(err).__name__}: {err}"}
-            return
-        out[name] = {"p50_ms": round(p50, 4), "p99_ms": round(p99, 4),
-                     "gflop_s": round(flops / (p50 * 1e-3) / 1e9, 2)}
-
+def _cpu_entries(kind: str, width: str, specs: list[RuntimeSpec], reps: int, warmup: int, rounds: int,
+                 sched: _Scheduler, errors: list[str]) -> dict:
+    model, inputs, flops = _build(kind, width)
     with torch.inference_mode():
-        if device.type == "cpu":
-            cl_module = module.to(memory_format=torch.channels_last)
-            cl_inputs = tuple(t.contiguous(memory_format=torch.channels_last) for t in inputs)
-            record("eager", lambda: cl_module(*cl_inputs))
-        else:
-            record("eager", lambda: module(*inputs))
-    module = module.to(memory_format=torch.contiguous_format)
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+        ref = export_module(model, kind)[0](*inputs)
+    ref = (ref,) if isinstance(ref, torch.Tensor) else tuple(ref)
+    g = torch.Generator().manual_seed(2)
+    calibration = [tuple(torch.randn(t.shape, generator=g) * t.std() for t in inputs) for _ in range(8)]
+    built: dict[str, tuple[RuntimeSpec, object]] = {}
+    out: dict[str, dict] = {}
+    for spec in specs:
+        reason = unavailable_reason(spec)
+        if reason:
+            errors.append(f"cpu {kind} {width} {spec.label}: {reason}")
+            continue
         try:
-            ts = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(module, inputs, check_trace=False)))
-            record("torchscript", lambda: ts(*inputs))
-        except Exception as err:
-            out["torchscript"] = {"error": f"{type(err).__name__}: {err}"}
-
-    try:
-        import onnxruntime as ort
-    except ImportError:
-        return out
-    providers = ["CUDAExecutionProvider"] if device.type == "cuda" else ["CPUExecutionProvider"]
-    if providers[0] not in ort.get_available_providers():
-        return out
-    cpu_module = module.cpu()
-    m, example, names, outs = export_module(cpu_module.model if kind == "lstm" else cpu_module, kind)
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.intra_op_num_threads = torch.get_num_threads()
-    so.inter_op_num_threads = 1
-    sess = ort.InferenceSession(to_onnx_bytes(m, example, names, outs), so, providers=providers)
-    feed = {n: t.detach().cpu().numpy() for n, t in zip(names, inputs)}
-    record("onnxruntime", lambda: sess.run(None, feed))
+            torch.set_num_threads(spec.threads)
+            pred = compile_predictor(model, spec, calibration=calibration if spec.precision == "int8" else None)
+            got = pred(*inputs)
+        except Exception as err:  # a runtime that cannot run this model here: say so, go on
+            log.warning("cpu %s %s %s failed: %s", kind, width, spec.label, err)
+            errors.append(f"cpu {kind} {width} {spec.label}: {type(err).__name__}: {err}")
+            continue
+        built[spec.label] = (spec, pred)
+        out[spec.label] = {"runtime": spec.runtime, "precision": spec.precision, "threads": spec.threads,
+                           **{k: float(f"{v:.3g}") for k, v in _deviation(got, ref).items()}}
+    times: dict[str, list[np.ndarray]] = {label: [] for label in built}
+    per_round, warm_round = max(1, reps // rounds), max(1, warmup // rounds)
+    for _ in range(rounds):
+        for label, (spec, pred) in built.items():
+            # the thread count is set outside the timed calls, so _Threads inside does nothing
+            torch.set_num_threads(spec.threads)
+            with sched:
+                times[label].append(_time_block(lambda: pred(*inputs), per_round, warm_round))
+    for label, chunks in times.items():
+        t = np.concatenate(chunks)
+        p50, p99 = float(np.percentile(t, 50) * 1e3), float(np.percentile(t, 99) * 1e3)
+        out[label].update({"p50_ms": round(p50, 4), "p99_ms": round(p99, 4),
+                           "gflop_s": round(flops / (p50 * 1e-3) / 1e9, 2)})
+    cores = max((s.threads for s, _ in built.values()), default=1)
+    for name in LEGACY:
+        label = RuntimeSpec(name, "fp32", cores).label
+        if label in out:
+            out[name] = dict(out[label])
+    timed = [(label, e) for label, e in out.items() if label not in LEGACY]
+    if timed:
+        label, e = min(timed, key=lambda item: item[1]["p99_ms"])
+        out["best"] = {"entry": label, **{k: e[k] for k in ("runtime", "precision", "threads", "p50_ms", "p99_ms",
+                                                            "gflop_s", "max_abs_dev", "rel_rms_dev")}}
     return out
 
 
-def bench_infer(quick: bool = False, device: str | None = None) -> dict:
-    """Latency table (module docstring). ``quick``: few repetitions (tests); ``device``:
-    'cpu' or 'cuda' (default: cpu, and cuda when available)."""
+def _cuda_entries(kind: str, width: str, reps: int, warmup: int) -> dict:
+    model, inputs, flops = _build(kind, width)
+    module = export_module(model, kind)[0].cuda()
+    inputs = tuple(t.cuda() for t in inputs)
+    with torch.inference_mode():
+        t = _time_block(lambda: module(*inputs), reps, warmup, torch.cuda.synchronize)
+    p50, p99 = float(np.percentile(t, 50) * 1e3), float(np.percentile(t, 99) * 1e3)
+    return {"eager": {"runtime": "eager", "precision": "fp32", "threads": None, "p50_ms": round(p50, 4),
+                      "p99_ms": round(p99, 4), "gflop_s": round(flops / (p50 * 1e-3) / 1e9, 2)}}
+
+
+def bench_infer(quick: bool = False, device: str | None = None, realtime: bool = True) -> dict:
+    """Latency table (module docstring). ``quick``: few repetitions and no inductor (tests);
+    ``device``: 'cpu' or 'cuda' (default: cpu, and cuda when available; on cuda eager fp32 only);
+    ``realtime``: time under SCHED_FIFO where permitted."""
     if device is None:
         devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     else:
@@ -136,19 +228,30 @@ def bench_infer(quick: bool = False, device: str | None = None) -> dict:
         if device == "cuda" and not torch.cuda.is_available():
             raise ValueError("device 'cuda' requested but CUDA is not available")
         devices = [device]
-    reps, warmup = (20, 5) if quick else (2000, 200)
+    reps, warmup, rounds = (20, 5, 1) if quick else (2000, 200, 4)
     threads = torch.get_num_threads()
-    torch.set_num_threads(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count())
-    result: dict = {"_meta": {"threads": torch.get_num_threads(), "reps": reps, "warmup": warmup,
-                              "batch": 1, "torch": torch.__version__,
+    cores = _cores()
+    sched = _Scheduler(realtime)
+    errors: list[str] = []
+    result: dict = {"_meta": {"threads": cores, "thread_counts": sorted({1, cores}), "reps": reps,
+                              "warmup": warmup, "rounds": rounds, "batch": 1, "torch": torch.__version__,
+                              "cpu_model": cpu_model(), "sched_policy": sched.policy,
+                              "loadavg_before": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
                               "gflop_per_call": {w: {"dense": round(dense_flops(c["dense"]) / 1e9, 4),
                                                      "lstm": round(lstm_step_flops(c["lstm"]) / 1e9, 4)}
                                                  for w, c in WIDTHS.items()}}}
     try:
         for dev in devices:
-            d = torch.device(dev)
-            result[dev] = {kind: {width: _runtimes(kind, width, d, reps, warmup) for width in WIDTHS}
-                           for kind in ("dense", "lstm")}
+            if dev == "cpu":
+                specs = _specs(quick, cores, dev)
+                result[dev] = {kind: {width: _cpu_entries(kind, width, specs, reps, warmup, rounds, sched, errors)
+                                      for width in WIDTHS} for kind in ("dense", "lstm")}
+            else:
+                torch.set_num_threads(cores)
+                result[dev] = {kind: {width: _cuda_entries(kind, width, reps, warmup) for width in WIDTHS}
+                               for kind in ("dense", "lstm")}
     finally:
         torch.set_num_threads(threads)
+    result["_meta"]["loadavg_after"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    result["_meta"]["not_run"] = errors
     return result

@@ -24,51 +24,19 @@ from __future__ import annotations
 import json
 import logging
 import os
-import warnings
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from aocompanion.models.convlstm import ConvLSTMPredictor
+# The export interface lives with the runtimes (models/runtime.py), which the closed loop and
+# ``aoc bench infer`` use without reaching into train; re-exported here for existing callers.
+from aocompanion.models.runtime import OPSET, LSTMStep, export_module, to_onnx_bytes  # noqa: F401
 from aocompanion.train.checkpoint import predictor_from_checkpoint, resolve_checkpoint
 
 log = logging.getLogger(__name__)
 
 FORMATS = ("torchscript", "onnx")
-OPSET = 17
-
-
-class LSTMStep(nn.Module):
-    """The ConvLSTM's streaming step with the state as separate tensors (export-friendly).
-
-    With the modal skip the state also holds the last ``history`` frames; the exported step
-    takes that full history, which is what every step after the first one carries."""
-
-    def __init__(self, model: ConvLSTMPredictor) -> None:
-        super().__init__()
-        self.model = model
-
-    def forward(self, frame, *state):
-        prediction, state = self.model.step(frame, tuple(state))
-        return (prediction, *state)
-
-
-def export_module(model: nn.Module, kind: str) -> tuple[nn.Module, tuple[torch.Tensor, ...], list[str], list[str]]:
-    """(module to export, example inputs, input names, output names) for a batch-1 call."""
-    n = model.config.n_sub
-    if kind == "dense":
-        example = (torch.zeros(1, 2 * model.config.history, n, n),)
-        return model, example, ["x"], ["prediction"]
-    if kind == "lstm":
-        state = model.initial_state(1)
-        names = ["h_enc", "c_enc", "h_pred", "c_pred"]
-        if len(state) == 5:
-            state = (*state[:4], torch.zeros(1, model.config.history, 2, n, n))
-            names.append("frames")
-        example = (torch.zeros(1, 2, n, n), *state)
-        return LSTMStep(model).eval(), example, ["frame", *names], ["prediction", *[f"{s}_out" for s in names]]
-    raise ValueError(f"model kind must be 'dense' or 'lstm', got {kind!r}")
 
 
 def to_torchscript(module: nn.Module, example: tuple[torch.Tensor, ...], freeze: bool = True):
@@ -76,23 +44,6 @@ def to_torchscript(module: nn.Module, example: tuple[torch.Tensor, ...], freeze:
     with torch.no_grad():
         traced = torch.jit.trace(module.eval(), example, check_trace=False)
         return torch.jit.freeze(traced) if freeze else traced
-
-
-def to_onnx_bytes(module: nn.Module, example: tuple[torch.Tensor, ...], input_names: list[str],
-                  output_names: list[str]) -> bytes:
-    """The module as an ONNX model (bytes), batch axis dynamic."""
-    import io
-
-    buf = io.BytesIO()
-    dynamic = {name: {0: "batch"} for name in input_names + output_names}
-    with warnings.catch_warnings(), torch.no_grad():
-        # The legacy exporter warns that it is deprecated in favour of dynamo (which needs
-        # onnxscript); the warning is not actionable here.
-        warnings.simplefilter("ignore")
-        torch.onnx.export(module.eval(), example, buf, dynamo=False, opset_version=OPSET,
-                          input_names=input_names, output_names=output_names, dynamic_axes=dynamic,
-                          do_constant_folding=True)
-    return buf.getvalue()
 
 
 def export(path: str | os.PathLike, fmt: str, out: str | os.PathLike | None = None) -> Path:
