@@ -5,6 +5,13 @@ on normalised 2-channel maps: ``map = slopes_to_maps(pol_slopes) / scale_arcsec`
 their output is turned back with ``maps_to_slopes(prediction * scale_arcsec)``; commands
 are in nm (M: nm per arcsec). Everything runs batched over the B simulations of the loop
 under ``torch.no_grad``.
+
+``runtime`` / ``precision`` / ``threads`` choose the engine that runs the network
+(:mod:`aocompanion.models.runtime`; CPU only): the default eager fp32 calls the module itself,
+bit for bit as before; ``runtime="openvino", precision="bf16", threads=1`` is the fastest batch-1
+engine measured on the AMX machine (``aoc bench infer``). fp32 runtimes stay batch-invariant
+(within 1e-5 of eager); a reduced precision is accepted for the loop when
+:func:`closed_loop_parity` finds its K Strehl within 0.002 of fp32 on paired runs.
 """
 
 from __future__ import annotations
@@ -16,9 +23,10 @@ import torch
 from torch import nn
 
 from aocompanion.control.base import ControlContext, Observation
-from aocompanion.models.history import push_history
 from aocompanion.models.convlstm import ConvLSTMPredictor
 from aocompanion.models.dense import DenseCNN
+from aocompanion.models.history import push_history
+from aocompanion.models.runtime import CompiledPredictor, RuntimeSpec, compile_predictor, full_history_state
 
 log = logging.getLogger(__name__)
 
@@ -28,12 +36,18 @@ class _LearnedController:
 
     latency: int | None = None
 
-    def __init__(self, model: nn.Module, scale_arcsec: float, name: str) -> None:
+    def __init__(self, model: nn.Module, scale_arcsec: float, name: str, runtime: str = "eager",
+                 precision: str = "fp32", threads: int | None = None) -> None:
         if not scale_arcsec > 0:
             raise ValueError(f"scale_arcsec must be > 0, got {scale_arcsec!r}")
         self.model = model.eval()
         self.scale_arcsec = float(scale_arcsec)
         self.name = name
+        self.runtime = RuntimeSpec(runtime, precision, threads)  # validates the three
+        if self.runtime.precision == "int8":
+            raise ValueError("controller precision 'int8' needs calibration data, which a controller "
+                             "does not have; use 'fp32' or 'bf16'")
+        self._compiled: CompiledPredictor | None = None
         self.context: ControlContext | None = None
         self.batch = 0
 
@@ -45,10 +59,16 @@ class _LearnedController:
             raise ValueError(f"controller {self.name!r}: the model was trained on a different "
                              f"valid-subaperture mask than the simulator's "
                              f"({int(self.model.mask.sum())} vs {int(mask.sum())} valid)")
+        if not self.runtime.is_reference and context.device.type != "cpu":
+            raise ValueError(f"controller {self.name!r}: runtime {self.runtime.label!r} runs on the CPU, "
+                             f"the loop is on {context.device}; use runtime='eager', precision='fp32' there")
         self.context = context
         self.batch = int(batch)
         self.model.to(context.device)
         self.M = context.command_matrix.to(device=context.device, dtype=torch.float32)
+        if not self.runtime.is_reference and self._compiled is None:
+            # compiled once per controller; runtimes with static shapes add one per batch size
+            self._compiled = compile_predictor(self.model, self.runtime)
 
     def _to_maps(self, slopes: torch.Tensor) -> torch.Tensor:
         return self.context.slopes_to_maps(slopes.to(torch.float32)) / self.scale_arcsec
@@ -78,8 +98,8 @@ class DenseController(_LearnedController):
     only matters if a dense controller is used from frame 0.
     """
 
-    def __init__(self, model: DenseCNN, scale_arcsec: float, name: str = "dense") -> None:
-        super().__init__(model, scale_arcsec, name)
+    def __init__(self, model: DenseCNN, scale_arcsec: float, name: str = "dense", **runtime) -> None:
+        super().__init__(model, scale_arcsec, name, **runtime)
         self.history = int(model.config.history)
         self.buffer: torch.Tensor | None = None  # [B, T, 2, n, n], newest last
 
@@ -92,7 +112,8 @@ class DenseController(_LearnedController):
         frame = self._to_maps(self._pol(obs))  # [B, 2, n, n]
         self.buffer = push_history(self.buffer, frame, self.history)
         b, t, c, h, w = self.buffer.shape
-        prediction = self.model(self.buffer.reshape(b, t * c, h, w))
+        x = self.buffer.reshape(b, t * c, h, w)
+        prediction = self.model(x) if self._compiled is None else self._compiled(x)[0]
         return self._to_command(prediction)
 
 
@@ -100,8 +121,8 @@ class LSTMController(_LearnedController):
     """ConvLSTM in the loop: one ``step`` per frame with the state carried between calls
     (zero state after ``reset``)."""
 
-    def __init__(self, model: ConvLSTMPredictor, scale_arcsec: float, name: str = "lstm") -> None:
-        super().__init__(model, scale_arcsec, name)
+    def __init__(self, model: ConvLSTMPredictor, scale_arcsec: float, name: str = "lstm", **runtime) -> None:
+        super().__init__(model, scale_arcsec, name, **runtime)
         self.state = None
 
     def reset(self, context: ControlContext, batch: int) -> None:
@@ -111,26 +132,33 @@ class LSTMController(_LearnedController):
     @torch.no_grad()
     def step(self, obs: Observation) -> torch.Tensor:
         frame = self._to_maps(self._pol(obs))
-        prediction, self.state = self.model.step(frame, self.state)
+        if self._compiled is None:
+            prediction, self.state = self.model.step(frame, self.state)
+        else:
+            prediction, *state = self._compiled(frame, *full_history_state(self.model, frame, self.state))
+            self.state = tuple(state)
         return self._to_command(prediction)
 
 
-def controller_from_model(model: nn.Module, scale_arcsec: float, name: str | None = None):
-    """Wrap a predictor module (DenseCNN or ConvLSTMPredictor) as a controller."""
+def controller_from_model(model: nn.Module, scale_arcsec: float, name: str | None = None, **runtime):
+    """Wrap a predictor module (DenseCNN or ConvLSTMPredictor) as a controller.
+
+    runtime : ``runtime=``, ``precision=``, ``threads=`` of the controllers (module docstring)."""
     if isinstance(model, DenseCNN):
-        return DenseController(model, scale_arcsec, name or "dense")
+        return DenseController(model, scale_arcsec, name or "dense", **runtime)
     if isinstance(model, ConvLSTMPredictor):
-        return LSTMController(model, scale_arcsec, name or "lstm")
+        return LSTMController(model, scale_arcsec, name or "lstm", **runtime)
     raise TypeError(f"no controller for a {type(model).__name__}")
 
 
 def load_controller(checkpoint_dir_or_file: str | os.PathLike, kind: str | None = None,
-                    name: str | None = None):
+                    name: str | None = None, **runtime):
     """A controller from a training directory (best.pt, else last.pt) or a checkpoint file.
 
     kind : 'dense' | 'lstm' to check the checkpoint holds that kind (None: any).
     name : the controller's name (default: the kind, with '-noprior' when it was trained
         without the adversarial prior).
+    runtime : ``runtime=``, ``precision=``, ``threads=`` (module docstring).
     """
     from aocompanion.train.checkpoint import CheckpointError, predictor_from_checkpoint, resolve_checkpoint
 
@@ -141,4 +169,49 @@ def load_controller(checkpoint_dir_or_file: str | os.PathLike, kind: str | None 
     if name is None:
         prior = (ck.get("train_config") or {}).get("prior", True)
         name = ck["kind"] if prior else f"{ck['kind']}-noprior"
-    return controller_from_model(model, float(ck["scale_arcsec"]), name)
+    return controller_from_model(model, float(ck["scale_arcsec"]), name, **runtime)
+
+
+def closed_loop_parity(checkpoint_dir_or_file: str | os.PathLike, runtime: str = "openvino",
+                       precision: str = "bf16", threads: int | None = 1, *, cfg=None,
+                       magnitudes: tuple[float, ...] = (8.0, 16.0), sims: int = 4, seed: int = 0,
+                       steps: int = 500, switch_frame: int = 100, gain: float = 0.35) -> dict:
+    """Paired closed loops of a checkpoint's network in eager fp32 and in ``runtime``/``precision``.
+
+    For each magnitude, ``sims`` simulations (Table-1 means of ``cfg``, default the ``gemini``
+    preset; seeds ``seed .. seed+sims-1``, the same noise for both runs) run the POL integrator
+    of ``gain`` until ``switch_frame``, then the learned controller; K Strehl is the
+    long-exposure value over frames ``switch_frame .. steps-1``. Returns ``{"runtime", "precision",
+    "threads", "per_magnitude": {mag: {"strehl_fp32": [..], "strehl_test": [..], "diff": [..]}},
+    "max_abs_diff", "mean_diff"}`` (differences test - fp32, in Strehl units, 0..1).
+    Accepted for the loop when ``max_abs_diff <= 0.002``.
+    """
+    from aocompanion.config import preset as system_preset
+    from aocompanion.control.integrator import POLIntegrator
+    from aocompanion.sim.loop import AOSystem
+    from aocompanion.sim.params import SimParams
+
+    if sims < 1:
+        raise ValueError(f"sims must be >= 1, got {sims!r}")
+    if not 0 <= switch_frame < steps:
+        raise ValueError(f"switch_frame must be in [0, steps) = [0, {steps}), got {switch_frame!r}")
+    cfg = cfg or system_preset("gemini")
+    system = AOSystem.cached(cfg)
+    per_mag: dict[str, dict] = {}
+    for mag in magnitudes:
+        params = SimParams.from_config(cfg, batch=sims, seed=seed, magnitude=float(mag))
+        strehl = {}
+        for label, spec in (("fp32", {}), ("test", dict(runtime=runtime, precision=precision, threads=threads))):
+            ctrl = load_controller(checkpoint_dir_or_file, **spec)
+            ds = system.run(params, ctrl, steps=steps, burn_in=switch_frame, record_frames=[],
+                            warmup=POLIntegrator(gain), switch_frame=switch_frame)
+            strehl[label] = ds.strehl_k.values.astype(float)
+        diff = strehl["test"] - strehl["fp32"]
+        per_mag[f"{float(mag):g}"] = {"strehl_fp32": strehl["fp32"].round(6).tolist(),
+                                      "strehl_test": strehl["test"].round(6).tolist(),
+                                      "diff": diff.round(6).tolist()}
+        log.info("closed-loop parity %s-%s at mag %g: K Strehl diff %s", runtime, precision, mag, diff)
+    diffs = [d for m in per_mag.values() for d in m["diff"]]
+    return {"runtime": runtime, "precision": precision, "threads": threads, "sims": sims, "steps": steps,
+            "switch_frame": switch_frame, "seed": seed, "per_magnitude": per_mag,
+            "max_abs_diff": float(max(abs(d) for d in diffs)), "mean_diff": float(sum(diffs) / len(diffs))}
