@@ -14,7 +14,8 @@ for the dense CNN and the ConvLSTM at the widths of :data:`aocompanion.models.be
 training preset (paper 64-128-256-512, quick 16-32-64-128). Inputs are random normalised
 maps (masked to the 16x16 pupil): throughput does not depend on the values.
 
-Timing: ``warmup`` steps per trainer, then repetitions in which the precisions take turns
+Timing: ``warmup`` steps per trainer (at least 2; fewer than ``warmup`` for slow steps),
+then repetitions in which the precisions take turns
 (fp32 step, bf16 step, fp32 step, ...), so a load change on a shared machine hits both alike
 and their ratio stays meaningful; each step is timed with ``time.perf_counter`` (with a
 ``cuda.synchronize`` on CUDA). The number of repetitions adapts to the step time (at least
@@ -111,8 +112,17 @@ def _measure(kind: str, width: str, device: torch.device, *, warmup: int, min_re
             sync()
             return time.perf_counter() - t0
 
-        first = {p: [step(p) for _ in range(warmup)][-1] for p in PRECISIONS}
-        reps = int(min(max_reps, max(min_reps, budget_s // max(sum(first.values()), 1e-9))))
+        last = {}
+        for p in PRECISIONS:
+            spent = 0.0
+            # at least two warm-up steps (the first one builds oneDNN's primitives), fewer
+            # than ``warmup`` when they would eat more than a quarter of the budget
+            for i in range(warmup):
+                last[p] = step(p)
+                spent += last[p]
+                if i >= 1 and spent > budget_s / 4:
+                    break
+        reps = int(min(max_reps, max(min_reps, budget_s // max(sum(last.values()), 1e-9))))
         times: dict[str, list[float]] = {p: [] for p in PRECISIONS}
         for _ in range(reps):
             for p in PRECISIONS:  # take turns: a load change hits both precisions alike
