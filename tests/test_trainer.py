@@ -326,8 +326,10 @@ def test_invalid_train_config(kw, message):
 
 
 @pytest.mark.slow
-def test_two_process_gloo_run_matches_rank_sharding(tmp_path):
-    """torchrun-like 2-process CPU run: trains, only rank 0 writes, weights agree across ranks."""
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_two_process_gloo_run_matches_rank_sharding(tmp_path, precision):
+    """torchrun-like 2-process CPU run: trains, only rank 0 writes, weights agree across ranks
+    (bf16: channels_last weights, buffers kept in default strides for DDP's broadcast)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -339,7 +341,8 @@ def test_two_process_gloo_run_matches_rank_sharding(tmp_path):
         from aocompanion.train.trainer import TrainConfig, Trainer
         torch.set_num_threads(1)
         cfg = TrainConfig(kind="dense", model=dict(width=4, blocks=2, layers=2),
-                          discriminator=(4, 8, 8, 8), epochs=2, batch_size=8, progress=False)
+                          discriminator=(4, 8, 8, 8), epochs=2, batch_size=8, progress=False,
+                          precision={precision!r})
         t = Trainer(cfg, WaveSamples(40), WaveSamples(8, seed=1), {str(tmp_path / 'out')!r}, device="cpu")
         t.fit()
         w = torch.cat([p.detach().flatten() for p in t.model.parameters()])
@@ -354,6 +357,7 @@ def test_two_process_gloo_run_matches_rank_sharding(tmp_path):
     assert torch.equal(torch.load(tmp_path / "w0.pt"), torch.load(tmp_path / "w1.pt"))
     ck = load_checkpoint(tmp_path / "out" / "last.pt")
     assert ck["epoch"] == 2 and ck["world_size"] == 2 and ck["step"] == 6  # ceil(40 / 2 / 8) per epoch
+    assert ck["precision"] == precision
 
 
 def _fit_wave_linear_predictor(data: WaveSamples, modes: int = 40):

@@ -274,6 +274,24 @@ def resolve_precision(precision: str, device: str | torch.device = "cpu") -> str
     return precision
 
 
+def _to_memory_format(module: nn.Module, memory_format: torch.memory_format) -> nn.Module:
+    """``module`` with its 4-D parameters (convolution weights) in ``memory_format``.
+
+    Buffers keep the default strides: the [1, 1, n, n] output mask and the modal filter's
+    modes are no convolution operands, and DDP's buffer broadcast rejects the strides that
+    channels_last gives a tensor with a single channel ((n n, 1, n, 1): "contiguous" by
+    ``is_contiguous()``, yet seen as overlapping).
+    """
+    if memory_format == torch.contiguous_format:
+        return module
+    module.to(memory_format=memory_format)
+    for m in module.modules():
+        for name, buf in m._buffers.items():
+            if buf is not None and buf.dim() == 4:
+                m._buffers[name] = buf.clone(memory_format=torch.contiguous_format)
+    return module
+
+
 def _dist_info() -> tuple[bool, int, int]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -351,10 +369,10 @@ class Trainer:
         # fp32 path stays exactly as before (same kernels, same bits as older checkpoints).
         self.memory_format = (torch.channels_last if self.precision == "bf16" and self.device.type == "cpu"
                               else torch.contiguous_format)
-        self.model = self.model.to(self.device, memory_format=self.memory_format)
+        self.model = _to_memory_format(self.model.to(self.device), self.memory_format)
         self.model_config = self.model.config.to_dict()
         self.disc_config = DiscriminatorConfig(channels=config.discriminator, n_sub=n_sub)
-        self.disc = (Discriminator(self.disc_config).to(self.device, memory_format=self.memory_format)
+        self.disc = (_to_memory_format(Discriminator(self.disc_config).to(self.device), self.memory_format)
                      if config.prior else None)
         self.opt_p = torch.optim.Adam(self.model.parameters(), lr=config.lr, betas=config.betas)
         self.opt_d = (torch.optim.Adam(self.disc.parameters(), lr=config.lr, betas=config.betas)
