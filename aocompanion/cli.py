@@ -30,6 +30,7 @@ BENCHES: dict[str, str] = {
     "sim": "aocompanion.sim.bench:bench_sim",
     "infer": "aocompanion.models.bench:bench_infer",
     "dataset": "aocompanion.data.bench:bench_dataset",
+    "train": "aocompanion.train.bench:bench_train",
 }
 
 
