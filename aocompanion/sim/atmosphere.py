@@ -26,7 +26,7 @@ import numpy as np
 import scipy.special
 import torch
 
-from . import rng
+from . import kernels, rng
 from ..batching import matmul_right, single_threaded
 
 # stream tags for the counter-based RNG
@@ -288,6 +288,19 @@ class LayeredAtmosphere:
         for k in range(1, 4):
             ph = torch.addcmul(ph, cols[..., k:k + p, :], wy[..., k, None, None])
         return ph
+
+    def _tap_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Catmull–Rom weights [B, L, 4] along x (r0 scaling folded in) and y."""
+        r = (self.shift - self.steps.to(torch.float64)).to(torch.float32)  # [B, L, 2] in [0, 1)
+        return _catmull_rom(1.0 - r[..., 0]) * self.scale[..., None], _catmull_rom(1.0 - r[..., 1])
+
+    def piston_free_phase_nm(self, weight: torch.Tensor) -> torch.Tensor:
+        """[B, n_px, n_px] total OPD over the pupil (nm) minus its piston under the pupil
+        weights ``weight`` [n_px, n_px] (summing to 1): ``phase_nm`` and piston removal in
+        one fused kernel (the loop's path)."""
+        wx, wy = self._tap_weights()
+        return kernels.layer_sum_piston_free(self.screens, wx, wy, weight,
+                                             torch.tensor(self.nm_per_rad, dtype=torch.float32, device=self.device))
 
     def phase_nm(self) -> torch.Tensor:
         """[B, n_px, n_px] total optical path difference over the pupil, nm."""

@@ -42,16 +42,15 @@ class DeformableMirror:
         self.controlled = ctrl.to(self.device)  # [na(y), na(x)]
         self.index = ctrl.reshape(-1).nonzero().squeeze(-1).to(self.device)
         self.n_act = int(self.index.numel())
-        # one-hot scatter matrix so commands -> grid stays a differentiable matmul
-        sel = torch.zeros(self.n_act, na * na)
-        sel[torch.arange(self.n_act), self.index.cpu()] = 1.0
-        self.scatter = sel.to(self.device)
         self.positions_m = torch.stack(torch.meshgrid(xa, xa, indexing="ij"), -1).reshape(-1, 2)[
             self.index.cpu()].to(torch.float32)  # (y, x)
 
     def grid(self, command_nm: torch.Tensor) -> torch.Tensor:
-        """[B, n_act] -> [B, na, na] actuator grid (zeros on uncontrolled actuators)."""
-        return matmul_right(command_nm, self.scatter).reshape(-1, self.n_axis, self.n_axis)
+        """[B, n_act] -> [B, na, na] actuator grid (zeros on uncontrolled actuators); an
+        index copy, differentiable in the commands."""
+        B = command_nm.shape[0]
+        flat = command_nm.new_zeros(B, self.n_axis * self.n_axis).index_copy(1, self.index, command_nm)
+        return flat.reshape(B, self.n_axis, self.n_axis)
 
     def surface_nm(self, command_nm: torch.Tensor) -> torch.Tensor:
         """[B, n_act] commands (nm) -> [B, n_px, n_px] OPD the mirror removes (nm)."""

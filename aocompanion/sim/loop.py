@@ -157,11 +157,10 @@ class AOSystem:
         pol_rec = torch.zeros(B, n_rec, self.n_slopes)
         res_rec = torch.zeros(B, n_rec, self.n_slopes)
         fit_rec = torch.zeros(B, n_rec, self.n_slopes)
-        rms = torch.zeros(B, steps)
-        ol_rms = torch.zeros(B, steps)
-        cmd_rms = torch.zeros(B, steps)
-        cmd_max = torch.zeros(B, steps)
-        strehl_frame = torch.zeros(B, steps)
+        # per-frame metrics stay on the device and are copied once at the end: no host
+        # synchronisation inside the frame loop (it would bind a CUDA run)
+        per_frame = torch.zeros(5, B, steps, device=dev)
+        rms, ol_rms, cmd_rms, cmd_max, strehl_frame = per_frame.unbind(0)
         psf_sum = None
         var_sum = torch.zeros(B, dtype=torch.float64, device=dev)
         psd_acc = PSDAccumulator(cfg, self.pupil, dev) if psd else None
@@ -174,33 +173,32 @@ class AOSystem:
                     atm.set_wind(changes[t].wind_speed_mps, changes[t].wind_dir_deg)
                 if t > 0:
                     atm.advance(cfg.loop.dt_s)
-                phi = sc.remove_piston(atm.phase_nm())
+                phi = atm.piston_free_phase_nm(sc.weight)
                 # s* feeds only the zero-latency oracle and the record: skip it otherwise
                 s_star = self.best_fit_slopes(phi) if delay == 0 or t in rec_pos else None
                 if delay == 0:
                     c = controller.step(Observation(t, None, None, zero_cmd, s_star))
                 else:
                     c = queue.popleft()
-                resid = sc.remove_piston(phi - self.dm.surface_nm(c))
+                resid, rms[:, t], ol_rms[:, t], var_t, strehl_frame[:, t] = sc.residual(phi, self.dm.surface_nm(c))
                 s_res = self.wfs.measure(resid, photons, seeds, t, noise=noise)
                 s_pol = s_res + matmul_right(c, D.T)
                 if delay > 0:
                     queue.append(controller.step(Observation(t, s_pol, s_res, c, s_star)))
-                rms[:, t] = sc.rms_nm(resid).cpu()
-                ol_rms[:, t] = sc.rms_nm(phi).cpu()
-                cmd_rms[:, t] = c.pow(2).mean(-1).sqrt().cpu()
-                cmd_max[:, t] = c.abs().amax(-1).cpu()
+                cmd_rms[:, t] = c.pow(2).mean(-1).sqrt()
+                cmd_max[:, t] = c.abs().amax(-1)
                 if t in rec_pos:
                     i = rec_pos[t]
                     pol_rec[:, i], res_rec[:, i], fit_rec[:, i] = s_pol.cpu(), s_res.cpu(), s_star.cpu()
-                psf = sc.psf_core(resid)
-                h = cfg.science.psf_half_width
-                strehl_frame[:, t] = psf[:, h, h].cpu()
                 if t >= burn_in:
+                    # the PSF core (a matrix Fourier transform) only where it is averaged
+                    psf = sc.psf_core(resid)
                     psf_sum = psf if psf_sum is None else psf_sum + psf
-                    var_sum += ((resid * sc.rad_per_nm) ** 2 * sc.weight).sum((-2, -1)).double()
+                    var_sum += var_t.double()
                     if psd_acc is not None:
                         psd_acc.add(resid)
+        per_frame = per_frame.cpu()
+        rms, ol_rms, cmd_rms, cmd_max, strehl_frame = per_frame.unbind(0)
         seconds = time.perf_counter() - t0
         n_acc = steps - burn_in
         psf_long = (psf_sum / n_acc).cpu()

@@ -8,6 +8,7 @@ import torch
 
 from ..config import SystemConfig
 from ..batching import complex_dft_block, separable_dft_power
+from . import kernels
 
 
 class ScienceCamera:
@@ -37,6 +38,20 @@ class ScienceCamera:
         self.psf_pixel_arcsec = sc.wavelength_m / (sc.padding * cfg.telescope.diameter_m) * 206264.806
         self._norm = 1.0
         self._norm = float(self.psf_core(torch.zeros(1, n, n, device=self.device)).amax())
+        self._rad_per_nm_t = torch.tensor(self.rad_per_nm, dtype=torch.float32, device=self.device)
+        self._centre_norm = float(self.amplitude.sum()) ** 2  # on-axis |sum A|² of a flat wavefront
+
+    def residual(self, phi_nm: torch.Tensor, surface_nm: torch.Tensor):
+        """Residual OPD and the loop's per-frame metrics in one fused pass.
+
+        phi_nm (piston-free) and surface_nm [B, n, n] -> (residual [B, n, n] nm, piston
+        removed; its RMS [B] nm; the RMS of phi [B] nm; residual phase variance [B] rad² at
+        the science wavelength; instantaneous on-axis Strehl [B], the PSF's centre
+        |sum A exp(i phi)|² over that of a flat wavefront, without a Fourier transform).
+        """
+        r, rms, ol, var, centre = kernels.residual_metrics(phi_nm, surface_nm, self.weight, self.amplitude,
+                                                           self._rad_per_nm_t)
+        return r, rms, ol, var, centre / self._centre_norm
 
     def psf_core(self, opd_nm: torch.Tensor) -> torch.Tensor:
         """[B, n, n] residual OPD -> [B, 2h, 2h] PSF core (y, x), diffraction peak = 1."""

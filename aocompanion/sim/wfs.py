@@ -11,8 +11,8 @@ import math
 import torch
 
 from ..config import SystemConfig
-from . import rng
-from ..batching import complex_dft_block, separable_dft_power
+from . import kernels, rng
+from ..batching import complex_dft_block, matmul_right
 from .pupil import subaperture_illumination
 
 ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
@@ -68,6 +68,10 @@ class ShackHartmann:
         self.pixel_x = (torch.arange(self.det) - (self.det - 1) / 2).to(torch.float32).to(self.device)
         self._norm = float((2 * self.p) ** 2 * self.p ** 2 * self.sub ** 2)
         self.rad_per_nm = 2 * math.pi / (w.wavelength_m * 1e9)
+        # scalars of the fused kernels as 0-d tensors: a new value must not recompile them
+        self._norm_t = torch.tensor(self._norm, dtype=torch.float32, device=self.device)
+        self._rad_per_nm_t = torch.tensor(self.rad_per_nm, dtype=torch.float32, device=self.device)
+        self._threshold_t = torch.tensor(w.cog_threshold, dtype=torch.float32, device=self.device)
         # CoG of a truncated, thresholded diffraction spot under-reads a tilt; the factor is
         # calibrated once on a fully illuminated subaperture (what a real SH calibration
         # does), so slopes read true tilt for small signals.
@@ -95,37 +99,29 @@ class ShackHartmann:
     def spots(self, opd_nm: torch.Tensor) -> torch.Tensor:
         """[B, n, n] OPD (nm) -> [B, n_valid, det(x), det(y)] intensity, photons per photon
         incident on a full subaperture (a flat wavefront puts ~0.92 of it on the detector)."""
+        return torch.cat([kernels.spot_images(f, self.pixel_x, self._norm_t) for f in self._fine_fields(opd_nm)])
+
+    def _fine_fields(self, opd_nm: torch.Tensor):
+        """Yield the fine-grid DFT products [b, nv, det*sub, 2*det*sub] (x transform first,
+        then y; [Re ky | Im ky] along the last axis) for blocks of ``SPOT_BLOCK`` simulations."""
         B = opd_nm.shape[0]
-        if B > self.SPOT_BLOCK:
-            return torch.cat([self._spots(opd_nm[i:i + self.SPOT_BLOCK]) for i in range(0, B, self.SPOT_BLOCK)])
-        return self._spots(opd_nm)
-
-    def _spots(self, opd_nm: torch.Tensor) -> torch.Tensor:
-        ph = self._subapertures(opd_nm) * self.rad_per_nm
-        return self._bin(separable_dft_power(self.amplitude, ph, self._dft_block))  # [B, nv, u(x), v(y)]
-
-    def _bin(self, fine: torch.Tensor) -> torch.Tensor:
-        """Sum sub×sub intensity samples into each detector pixel, normalised to photons."""
-        s, d = self.sub, self.det
-        if s > 1:
-            fine = fine.reshape(*fine.shape[:-2], d, s, d, s).sum((-3, -1))
-        return fine / self._norm
+        m = self.det * self.sub
+        for i in range(0, B, self.SPOT_BLOCK):
+            e = kernels.subaperture_field(opd_nm[i:i + self.SPOT_BLOCK], self.valid_index, self.amplitude,
+                                          self._rad_per_nm_t)  # [b, nv, y, (Re x | Im x)]
+            b = e.shape[0]
+            g = matmul_right(e.reshape(b, -1, 2 * self.p), self._dft_block)  # [b, nv*y, (Re kx | Im kx)]
+            g = g.reshape(b, self.n_valid, self.p, 2, m).permute(0, 1, 4, 3, 2).reshape(b, -1, 2 * self.p)
+            yield matmul_right(g, self._dft_block).reshape(b, self.n_valid, m, 2 * m)
 
     def centroid(self, image: torch.Tensor) -> torch.Tensor:
         """Thresholded centre of gravity. [B, nv, u, v] -> slopes [B, 2*nv] arcsec.
 
         A subaperture with no signal above threshold reads 0 (a defined slope, no NaN)."""
-        peak = image.amax(dim=(-2, -1), keepdim=True)
-        img = (image - self.cfg.wfs.cog_threshold * peak).clamp_min(0)
-        tot = img.sum(dim=(-2, -1))
-        cx = (img.sum(dim=-1) * self.pixel_x).sum(-1)
-        cy = (img.sum(dim=-2) * self.pixel_x).sum(-1)
-        ok = tot > 0
-        safe = torch.where(ok, tot, torch.ones_like(tot))
-        cx = torch.where(ok, cx / safe, torch.zeros_like(cx))
-        cy = torch.where(ok, cy / safe, torch.zeros_like(cy))
-        scale = self.pixel_scale_arcsec / self.cog_gain
-        return torch.cat([cx, cy], dim=-1) * scale
+        return kernels.centroid(image, self.pixel_x, self._threshold_t, self._scale_t())
+
+    def _scale_t(self) -> torch.Tensor:
+        return torch.tensor(self.pixel_scale_arcsec / self.cog_gain, dtype=torch.float32, device=self.device)
 
     def geometric_slopes(self, opd_nm: torch.Tensor) -> torch.Tensor:
         """Mean OPD gradient over each valid subaperture, arcsec, [B, 2*nv]."""
@@ -154,7 +150,21 @@ class ShackHartmann:
                 z = rng.normal(rng.stream_key(seeds, _TAG_GEOM, frame), s.shape[-1])
                 s = s + sig[:, None] * z
             return s
-        img = self.spots(opd_nm) * photons.to(torch.float32)[:, None, None, None]
+        photons = photons.to(torch.float32)
+        if noise and seeds is not None and w.photon_noise == "poisson" and w.read_noise_e == 0:
+            # the common case in fused kernels per block: binning, photon counts, CoG
+            keys = rng.stream_key(seeds, _TAG_PHOTON, frame)
+            scale = self._scale_t()
+            out, i = [], 0
+            for f in self._fine_fields(opd_nm):
+                b = f.shape[0]
+                img = kernels.spot_images(f, self.pixel_x, self._norm_t)
+                u = kernels.pixel_uniforms(keys[i:i + b], img)
+                counts = kernels.photon_counts(img, photons[i:i + b], u)
+                out.append(kernels.centroid(counts, self.pixel_x, self._threshold_t, scale))
+                i += b
+            return torch.cat(out)
+        img = self.spots(opd_nm) * photons[:, None, None, None]
         if noise and seeds is not None:
             if w.photon_noise == "poisson":
                 img = rng.poisson(img, rng.stream_key(seeds, _TAG_PHOTON, frame))
@@ -174,7 +184,7 @@ class ShackHartmann:
         ph = (opd[None, :].expand(self.p, self.p) * self.rad_per_nm).to(self.device)
         e = torch.polar(torch.ones_like(ph), ph)
         h = self.dft @ e.T.to(torch.complex64) @ self.dft.T  # [u, v]
-        return self._bin(h.real ** 2 + h.imag ** 2)
+        return kernels.spot_images(torch.cat([h.real, h.imag], dim=-1)[None, None], self.pixel_x, self._norm_t)[0, 0]
 
     def _calibrate_cog_gain(self) -> float:
         t = 0.05
