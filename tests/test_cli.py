@@ -53,6 +53,9 @@ def test_bench_sim_quick_structure():
     assert set(res["frames_per_s"]) == {"1", "64"} and all(v > 0 for v in res["frames_per_s"].values())
     assert res["device"] == "cpu"
     assert "wfs_total_ms" in res["devices"]["cpu"]["parts_ms_per_frame"]["64"]
+    assert set(res["by_magnitude"]) == {"8", "12", "16"}
+    assert all(r["frames_per_s"] > 0 and r["photons_per_subaperture"] > 0 for r in res["by_magnitude"].values())
+    assert res["cpu_model"] and res["torch_threads"] >= 1
 
 
 def test_fit_linear_then_train_on_it_from_the_command_line(tmp_path, capsys):

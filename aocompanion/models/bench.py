@@ -32,11 +32,12 @@ from __future__ import annotations
 
 import logging
 import os
-import subprocess
 import time
 
 import numpy as np
 import torch
+
+from aocompanion.machine import cpu_model
 
 from aocompanion.models.convlstm import ConvLSTMPredictor, LSTMConfig, lstm_step_flops
 from aocompanion.models.dense import DenseCNN, DenseConfig, dense_flops
@@ -55,25 +56,6 @@ WIDTHS = {
     "quick": {"dense": DenseConfig(width=16, blocks=3, layers=3), "lstm": LSTMConfig(encoder=16, predictor=8)},
 }
 LEGACY = ("eager", "torchscript", "onnxruntime")  # fp32 at all cores, the entries before runtime.py
-
-
-def cpu_model() -> str:
-    """The CPU's model name (lscpu "Model name", else /proc/cpuinfo "model name", else '')."""
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10, check=True).stdout
-        for line in out.splitlines():
-            if line.strip().startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.SubprocessError):
-        pass
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return ""
 
 
 def _cores() -> int:

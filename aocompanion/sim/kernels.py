@@ -21,6 +21,7 @@ A compilation failure is logged once and the process continues eagerly.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 from typing import Callable
@@ -36,6 +37,25 @@ log = logging.getLogger(__name__)
 def compile_enabled() -> bool:
     """Whether the hot-path kernels are compiled (``AOC_COMPILE``, default on)."""
     return os.environ.get("AOC_COMPILE", "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+_settings_depth = 0
+
+
+@contextlib.contextmanager
+def compile_settings():
+    """The compiler settings the kernels need (see :class:`_Fused`), for a block of kernel
+    calls: the loop enters it once per run instead of once per call (~20 us each). Scoped,
+    so that other users of ``torch.compile`` in the same process keep their defaults."""
+    global _settings_depth
+    with torch._dynamo.config.patch(automatic_dynamic_shapes=False, automatic_dynamic_local_pgo=False,
+                                    recompile_limit=64, accumulated_recompile_limit=1024), \
+            torch.fx.experimental._config.patch(backed_size_oblivious=True):
+        _settings_depth += 1
+        try:
+            yield
+        finally:
+            _settings_depth -= 1
 
 
 class _Fused:
@@ -67,9 +87,9 @@ class _Fused:
         for i in self.batched:
             torch._dynamo.maybe_mark_dynamic(args[i], 0)
         try:
-            with torch._dynamo.config.patch(automatic_dynamic_shapes=False, automatic_dynamic_local_pgo=False,
-                                            recompile_limit=64, accumulated_recompile_limit=1024), \
-                    torch.fx.experimental._config.patch(backed_size_oblivious=True):
+            if _settings_depth:
+                return self._compiled(*args)
+            with compile_settings():
                 return self._compiled(*args)
         except Exception as err:  # noqa: BLE001 - any backend failure: run eagerly instead
             log.warning("torch.compile of %s failed (%s: %s); running it eagerly",
@@ -193,7 +213,6 @@ def pixel_uniforms(key: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 
     Its own kernel: fused with the Poisson search, the integer hash makes inductor give up
     vectorising the whole loop (measured 25x slower)."""
-    B = key.shape[0]
     n = like[0].numel()
     idx = torch.arange(n, device=key.device, dtype=torch.int32) * rng.GOLDEN
     k32 = (key - (1 << 31)).to(torch.int32)

@@ -28,6 +28,7 @@ from .atmosphere import LayeredAtmosphere
 from ..batching import matmul_right
 from .calibration import Calibration, best_fit_command, calibrate
 from .dm import DeformableMirror
+from . import kernels
 from .params import SimParams
 from .pupil import pupil_transmission
 from .science import PSDAccumulator, ScienceCamera
@@ -167,7 +168,7 @@ class AOSystem:
         sc = self.science
         t0 = time.perf_counter()
         bar = tqdm(range(steps), desc=f"AO loop ({controller.name}, B={B})", disable=not progress, leave=False)
-        with torch.no_grad():
+        with torch.no_grad(), kernels.compile_settings():
             for t in bar:
                 if t in changes:
                     atm.set_wind(changes[t].wind_speed_mps, changes[t].wind_dir_deg)

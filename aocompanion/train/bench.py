@@ -29,15 +29,14 @@ timing settings. ``quick``: the quick widths only, fewer repetitions (for tests,
 from __future__ import annotations
 
 import logging
-import platform
 import statistics
-import subprocess
 import tempfile
 import time
 
 import torch
 from torch.utils.data import Dataset
 
+from aocompanion.machine import cpu_model
 from aocompanion.models.bench import WIDTHS
 from aocompanion.train.presets import PRESETS
 from aocompanion.train.trainer import TrainConfig, Trainer, native_bf16
@@ -67,25 +66,6 @@ class _RandomSamples(Dataset):
 
     def __getitem__(self, i: int):
         return self.x[i], self.y[i]
-
-
-def cpu_model() -> str:
-    """The CPU's model name (lscpu "Model name", else /proc/cpuinfo, else platform)."""
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10, check=True).stdout
-        for line in out.splitlines():
-            if line.strip().startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.SubprocessError):
-        pass
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _trainer(kind: str, width: str, precision: str, device: torch.device, data: Dataset, out_dir: str) -> Trainer:
