@@ -72,17 +72,20 @@ def fft_screens(keys: torch.Tensor, n: int, dx: float, L0_m: float, oversize: in
     f = torch.hypot(fx[None, :], fx[:, None])
     amp = von_karman_psd(f, 1.0, L0_m).sqrt() * df
     amp[0, 0] = 0.0
-    z = rng.normal(rng.stream_key(keys, _TAG_INIT), 2 * m * m, dtype=torch.float64)
+    with torch.no_grad():  # the fused hash (as rng.normal, bit for bit)
+        u = kernels.uniform_f64(rng.stream_key(keys, _TAG_INIT), torch.empty(0, 2 * m * m, device=device))
+    z = torch.special.ndtri(u)
     c = torch.complex(z[:, : m * m], z[:, m * m:]).reshape(-1, m, m) * amp
     screen = torch.fft.ifft2(c).real[:, :n, :n] * (m * m)
     # Subharmonics: 3x3 frequency grids at df/3^p, p = 1..levels, centre excluded.
     x = torch.arange(n, dtype=torch.float64, device=device) * dx
     zs = rng.normal(rng.stream_key(keys, _TAG_SUBHARMONIC), subharmonic_levels * 18, dtype=torch.float64)
     zs = zs.reshape(-1, subharmonic_levels, 9, 2)
-    low = torch.zeros_like(screen)
+    # sum_t a_t (cr_t cos ph_t - ci_t sin ph_t) as one product per screen with a basis
+    # [2T, n*n] (T = 8 per level), instead of 5 full-screen passes per term
+    basis = []
     for p in range(1, subharmonic_levels + 1):
         dfp = df / 3 ** p
-        q = 0
         for i in (-1, 0, 1):
             for j in (-1, 0, 1):
                 if i == 0 and j == 0:
@@ -90,9 +93,9 @@ def fft_screens(keys: torch.Tensor, n: int, dx: float, L0_m: float, oversize: in
                 fpx, fpy = i * dfp, j * dfp
                 a = math.sqrt(float(von_karman_psd(torch.tensor(math.hypot(fpx, fpy)), 1.0, L0_m))) * dfp
                 ph = 2 * math.pi * (fpx * x[None, :] + fpy * x[:, None])
-                cr, ci = zs[:, p - 1, q, 0], zs[:, p - 1, q, 1]
-                low = low + a * (cr[:, None, None] * torch.cos(ph) - ci[:, None, None] * torch.sin(ph))
-                q += 1
+                basis += [a * torch.cos(ph).reshape(-1), -a * torch.sin(ph).reshape(-1)]
+    coef = zs[:, :, :8, :].reshape(zs.shape[0], -1)  # [K, 2T]: (cr, ci) of each term, in basis order
+    low = matmul_right(coef[:, None, :], torch.stack(basis))[:, 0].reshape(-1, n, n)
     low = low - low.mean(dim=(-2, -1), keepdim=True)
     return (screen + low).to(torch.float32)
 

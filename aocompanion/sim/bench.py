@@ -25,6 +25,7 @@ import torch
 
 from ..config import preset
 from ..machine import cpu_model
+from ..control.base import Observation
 from ..control.integrator import POLIntegrator
 from . import kernels
 from .loop import AOSystem
@@ -59,7 +60,9 @@ def _parts(system: AOSystem, B: int, repeats: int) -> dict[str, float]:
     seeds = p.seed.to(dev)
     surface = dm.surface_nm(c)
     resid = sc.residual(phi, surface)[0]
-    M = system.calibration.command_matrix
+    slopes = wfs.measure(resid, photons, seeds, 1)
+    integrator = POLIntegrator()
+    integrator.reset(system.context, B)
     steps = [
         ("atmosphere", lambda: (atm.advance(system.cfg.loop.dt_s), atm.piston_free_phase_nm(sc.weight))),
         ("dm", lambda: dm.surface_nm(c)),
@@ -68,11 +71,10 @@ def _parts(system: AOSystem, B: int, repeats: int) -> dict[str, float]:
         ("wfs_optics", lambda: wfs.spots(resid)),
         ("wfs_total", lambda: wfs.measure(resid, photons, seeds, 1)),
         ("science_psf", lambda: sc.psf_core(resid)),
-        ("integrator", lambda: torch.bmm(wfs.measure(resid, photons, None, 1, noise=False)[:, None],
-                                         M.T.expand(B, *M.T.shape))),
+        ("integrator", lambda: integrator.step(Observation(1, slopes, slopes, c))),
     ]
     out = {}
-    with torch.no_grad():
+    with torch.no_grad(), kernels.compile_settings():  # as inside the loop
         for name, fn in steps:
             fn()
             out[name + "_ms"] = round(1e3 * _median_time(fn, dev, repeats), 3)

@@ -31,8 +31,11 @@ class DeformableMirror:
         pitch = cfg.subaperture_m
         xa = (torch.arange(na, dtype=torch.float64) - (na - 1) / 2) * pitch
         xp = (torch.arange(cfg.n_pupil_px, dtype=torch.float64) + 0.5) * cfg.pixel_scale_m - cfg.telescope.diameter_m / 2
-        self.G = torch.exp(math.log(cfg.dm.coupling) * ((xp[:, None] - xa[None, :]) / pitch) ** 2).to(
-            torch.float32).to(self.device)  # [n_px, na]
+        G = torch.exp(math.log(cfg.dm.coupling) * ((xp[:, None] - xa[None, :]) / pitch) ** 2).to(torch.float32)
+        # Influence far from an actuator falls into float32 denormals, which cost ~100 cycles
+        # per product on x86 (the surface GEMM ran 15x slower); below 1e-30 of the actuator's
+        # peak they change no surface value, so they are set to zero.
+        self.G = torch.where(G < 1e-30, torch.zeros_like(G), G).to(self.device)  # [n_px, na]
         v = valid_subapertures.cpu()
         ctrl = torch.zeros(na, na, dtype=torch.bool)
         ctrl[:-1, :-1] |= v

@@ -105,6 +105,19 @@ def fused(*batched: int) -> Callable[[Callable], _Fused]:
 
 
 # ---------------------------------------------------------------------------- atmosphere
+@fused(0)
+def uniform_f64(key: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """float64 uniforms shaped as ``like`` [K, n] (its values unused), element j of row k
+    the uniform of (key[k], j): bit-identical to ``rng.uniform(key, n, torch.float64)``
+    (integer hashing and an exact conversion), in one pass instead of a dozen over the
+    initial screens' millions of draws."""
+    idx = torch.arange(like.shape[-1], device=key.device, dtype=torch.int32) * rng.GOLDEN
+    k32 = (key - (1 << 31)).to(torch.int32)
+    h = rng.mix32(k32[:, None] ^ idx[None, :])
+    h = rng.mix32(h ^ idx[None, :])
+    return (((h >> 8) & 0xFFFFFF).to(torch.float64) + 0.5) * (1.0 / 16777216.0)
+
+
 @fused(0, 1, 2)
 def layer_sum_piston_free(screens: torch.Tensor, wx: torch.Tensor, wy: torch.Tensor,
                           weight: torch.Tensor, nm_per_rad: torch.Tensor) -> torch.Tensor:
