@@ -282,6 +282,7 @@ def test_bench_dataset_reports_rates():
     out = bench_dataset(quick=True, device="cpu", simulator=SIM)
     assert out["sims_per_minute"] > 0 and out["projected_paper_hours_cpu"] > 0
     assert out["frames_measured"] < out["frames_per_sim"] == 500
+    assert out["single_process"]["first_chunk_s"] > 0 and out["single_process"]["chunk_s"] > 0
     json.dumps(out)
 
 

@@ -3,7 +3,8 @@
 Measures, for the ``quick`` campaign preset (SPEC §3 timing: 500 frames per simulation):
 
 - ``single_process``: one chunk simulated in this process with one torch thread (what one Dask
-  worker does), after the AOSystem is built (its calibration time is reported separately);
+  worker does), after the AOSystem is built and a first chunk has compiled the loop's kernels
+  (calibration and first-chunk times are reported separately);
 - ``cluster``: the whole path — a LocalCluster of one worker per core generating a campaign into
   a temporary store, end to end (worker start-up and their calibration included, cluster
   start-up reported separately);
@@ -78,12 +79,14 @@ def bench_dataset(quick: bool = False, device: str | None = None, simulator: Any
             t0 = time.perf_counter()
             simulator.valid_mask(cfg)  # builds (and caches) the AOSystem: calibration
             calibration_s = time.perf_counter() - t0
-            dt = _time_chunk(cfg, campaign, simulator, "cpu")
+            # the first chunk of a process also compiles the loop's fused kernels
+            first = _time_chunk(cfg, campaign, simulator, "cpu", 0)
+            dt = _time_chunk(cfg, campaign, simulator, "cpu", 1)
         finally:
             torch.set_num_threads(threads)
         single = 60.0 * campaign.sims_per_chunk / dt * rescale
-        out["single_process"] = {"calibration_s": round(calibration_s, 3), "chunk_s": round(dt, 3),
-                                 "sims_per_minute": round(single, 3)}
+        out["single_process"] = {"calibration_s": round(calibration_s, 3), "first_chunk_s": round(first, 3),
+                                 "chunk_s": round(dt, 3), "sims_per_minute": round(single, 3)}
         from distributed import Client, LocalCluster
 
         quiet_distributed()
