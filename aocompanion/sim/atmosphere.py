@@ -246,8 +246,11 @@ class LayeredAtmosphere:
         b_idx = sel // self.L
         l_idx = sel % self.L
         count = self.n_extruded.view(-1, 2)[sel, axis]
-        keys = rng.stream_key(self.seeds[b_idx], l_idx, _TAG_EXTRUDE, axis, count)
-        w = rng.normal(keys, n)  # [n_sel, n]
+        keys = kernels.stream_key4(self.seeds[b_idx], l_idx, torch.full_like(l_idx, _TAG_EXTRUDE),
+                                   torch.full_like(l_idx, axis), count)
+        # as rng.normal(keys, n), bit for bit: fused hash, then the float64 quantile
+        u = kernels.uniform_f64(keys, torch.empty(0, n, device=self.device))
+        w = torch.special.ndtri(u).to(torch.float32)  # [n_sel, n]
         sub = flat.index_select(0, sel)
         L0_sel = self.L0[b_idx]
         new = torch.empty(sel.numel(), n, device=self.device)

@@ -105,6 +105,14 @@ def fused(*batched: int) -> Callable[[Callable], _Fused]:
 
 
 # ---------------------------------------------------------------------------- atmosphere
+@fused(0, 1, 2, 3, 4)
+def stream_key4(seed: torch.Tensor, w1: torch.Tensor, w2: torch.Tensor, w3: torch.Tensor,
+                w4: torch.Tensor) -> torch.Tensor:
+    """``rng.stream_key(seed, w1, w2, w3, w4)`` for int64 tensors [K], bit for bit, in one
+    kernel (the screens' extrusion draws keys every frame: ~60 tiny operations eagerly)."""
+    return rng.stream_key(seed, w1, w2, w3, w4)
+
+
 @fused(0)
 def uniform_f64(key: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     """float64 uniforms shaped as ``like`` [K, n] (its values unused), element j of row k
