@@ -50,7 +50,7 @@ def test_dark_pixel_reads_no_photons_where_the_hash_is_all_ones():
     float32 uniform was exactly 1.0 there and the sampler returned its iteration cap, 63
     photons, in a pixel expecting 1e-4."""
     key = rng.stream_key(torch.tensor([2], dtype=torch.int64), 21, 7)
-    h = rng._hash_bits(key, 1 << 20)[0]
+    h = rng.hash_bits(key, 1 << 20)[0]
     assert int((h[577938] >> 8) & 0xFFFFFF) == 0xFFFFFF  # the case is really in the stream
     counts = rng.poisson(torch.full((1, 1 << 20), 1e-4), key)
     assert float(counts.max()) <= 1.0

@@ -119,11 +119,7 @@ def uniform_f64(key: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     the uniform of (key[k], j): bit-identical to ``rng.uniform(key, n, torch.float64)``
     (integer hashing and an exact conversion), in one pass instead of a dozen over the
     initial screens' millions of draws."""
-    idx = torch.arange(like.shape[-1], device=key.device, dtype=torch.int32) * rng.GOLDEN
-    k32 = (key - (1 << 31)).to(torch.int32)
-    h = rng.mix32(k32[:, None] ^ idx[None, :])
-    h = rng.mix32(h ^ idx[None, :])
-    return (((h >> 8) & 0xFFFFFF).to(torch.float64) + 0.5) * (1.0 / 16777216.0)
+    return rng.uniform_from_bits(rng.hash_bits(key, like.shape[-1]), torch.float64)
 
 
 @fused(0, 1, 2)
@@ -171,17 +167,22 @@ def residual_metrics(phi: torch.Tensor, surface: torch.Tensor, weight: torch.Ten
 
 
 # ---------------------------------------------------------------------------- WFS
+def subapertures(field: torch.Tensor, p: int, valid_index: torch.Tensor) -> torch.Tensor:
+    """[B, n, n] -> [B, n_valid, p, p]: the p×p blocks of the valid subapertures (row-major
+    indices ``valid_index``), y then x inside each."""
+    B, n, _ = field.shape
+    ns = n // p
+    s = field.reshape(B, ns, p, ns, p).permute(0, 1, 3, 2, 4).reshape(B, ns * ns, p, p)
+    return s.index_select(1, valid_index)
+
+
 @fused(0)
 def subaperture_field(opd_nm: torch.Tensor, valid_index: torch.Tensor, amplitude: torch.Tensor,
                       rad_per_nm: torch.Tensor) -> torch.Tensor:
     """OPD [B, n, n] nm -> the subapertures' fields [B, n_valid, p, 2p] as [Re | Im] along
     the last axis (y, x inside a subaperture), ready for the real DFT product.
     amplitude [n_valid, p, p]."""
-    B, n, _ = opd_nm.shape
-    p = amplitude.shape[-1]
-    ns = n // p
-    s = opd_nm.reshape(B, ns, p, ns, p).permute(0, 1, 3, 2, 4).reshape(B, ns * ns, p, p)
-    ph = s.index_select(1, valid_index) * rad_per_nm
+    ph = subapertures(opd_nm, amplitude.shape[-1], valid_index) * rad_per_nm
     return torch.cat([amplitude * torch.cos(ph), amplitude * torch.sin(ph)], dim=-1)
 
 
@@ -234,12 +235,7 @@ def pixel_uniforms(key: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 
     Its own kernel: fused with the Poisson search, the integer hash makes inductor give up
     vectorising the whole loop (measured 25x slower)."""
-    n = like[0].numel()
-    idx = torch.arange(n, device=key.device, dtype=torch.int32) * rng.GOLDEN
-    k32 = (key - (1 << 31)).to(torch.int32)
-    h = rng.mix32(k32[:, None] ^ idx[None, :])
-    h = rng.mix32(h ^ idx[None, :])
-    return rng.uniform_from_bits(h).reshape(like.shape)
+    return rng.uniform_from_bits(rng.hash_bits(key, like[0].numel())).reshape(like.shape)
 
 
 @fused(0, 1, 2)

@@ -18,7 +18,6 @@ _MASK32 = 0xFFFFFFFF
 _M1 = 0x7FEB352D
 _M2 = 0x2C1B3C6D
 _GOLDEN = 0x1E3779B9  # < 2**31 variant of the golden-ratio constant
-GOLDEN = _GOLDEN
 
 
 def _mix32(x: torch.Tensor) -> torch.Tensor:
@@ -31,21 +30,10 @@ def _mix32(x: torch.Tensor) -> torch.Tensor:
     return x
 
 
-def _mix32_inplace(x: torch.Tensor) -> torch.Tensor:
-    """The same round on an int32 buffer, in place (large tensors; int32 products wrap mod
-    2**32 exactly as the int64-and-mask form). Logical shifts are arithmetic shifts masked."""
-    t = torch.empty_like(x)
-    torch.bitwise_right_shift(x, 16, out=t).bitwise_and_(0xFFFF)
-    x.bitwise_xor_(t).mul_(_M1)
-    torch.bitwise_right_shift(x, 15, out=t).bitwise_and_(0x1FFFF)
-    x.bitwise_xor_(t).mul_(_M2)
-    torch.bitwise_right_shift(x, 16, out=t).bitwise_and_(0xFFFF)
-    return x.bitwise_xor_(t)
-
-
 def mix32(x: torch.Tensor) -> torch.Tensor:
-    """The round of :func:`_mix32_inplace`, out of place (for kernels ``torch.compile`` fuses);
-    bit-identical to it."""
+    """The round of :func:`_mix32` on int32 tensors (large ones): int32 products wrap mod
+    2**32 exactly as the int64-and-mask form; logical shifts are arithmetic shifts masked.
+    Out of place, so that ``torch.compile`` fuses it."""
     x = x ^ ((x >> 16) & 0xFFFF)
     x = x * _M1
     x = x ^ ((x >> 15) & 0x1FFFF)
@@ -65,37 +53,31 @@ def stream_key(seed: torch.Tensor, *words: int | torch.Tensor) -> torch.Tensor:
     return k
 
 
-def _hash_bits(key: torch.Tensor, n: int) -> torch.Tensor:
+def hash_bits(key: torch.Tensor, n: int) -> torch.Tensor:
     """32 hashed bits (int32) per (key, index), shape [*key.shape, n]."""
-    idx = torch.arange(n, device=key.device, dtype=torch.int32).mul_(_GOLDEN)
-    k32 = key.to(torch.int64).sub(1 << 31).to(torch.int32)  # same 32 bits, int32 range
-    h = (k32.unsqueeze(-1) ^ idx).contiguous()
-    _mix32_inplace(h)
-    h.bitwise_xor_(idx)
-    return _mix32_inplace(h)
+    idx = torch.arange(n, device=key.device, dtype=torch.int32) * _GOLDEN
+    k32 = (key.to(torch.int64) - (1 << 31)).to(torch.int32)  # same 32 bits, int32 range
+    h = mix32(k32.unsqueeze(-1) ^ idx)
+    return mix32(h ^ idx)
 
 
-def uniform(key: torch.Tensor, n: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """Uniform numbers strictly inside (0, 1), shape [*key.shape, n]; element i depends only
-    on (key, i).
+def uniform_from_bits(h: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Uniforms strictly inside (0, 1) from hashed int32 bits.
 
     float64: the 24 high bits, (h + 0.5) / 2**24. float32: the 23 high bits,
     (h + 0.5) / 2**23, whose largest value 1 - 2**-24 is exactly representable; 24 bits in
     float32 would round (2**24 - 0.5) / 2**24 up to exactly 1.0, and an inverse-CDF
     sampler fed u = 1 never stops searching.
     """
-    h = _hash_bits(key, n)
     if dtype == torch.float64:
-        h.bitwise_right_shift_(8).bitwise_and_(0xFFFFFF)
-        return h.to(dtype).add_(0.5).mul_(1.0 / 16777216.0)
-    h.bitwise_right_shift_(9).bitwise_and_(0x7FFFFF)
-    return h.to(dtype).add_(0.5).mul_(1.0 / 8388608.0)
+        return (((h >> 8) & 0xFFFFFF).to(dtype) + 0.5) * (1.0 / 16777216.0)
+    return (((h >> 9) & 0x7FFFFF).to(dtype) + 0.5) * (1.0 / 8388608.0)
 
 
-def uniform_from_bits(h: torch.Tensor) -> torch.Tensor:
-    """float32 uniforms in (0, 1) from hashed int32 bits (the float32 branch of
-    :func:`uniform`, out of place so that ``torch.compile`` can fuse it)."""
-    return (((h >> 9) & 0x7FFFFF).to(torch.float32) + 0.5) * (1.0 / 8388608.0)
+def uniform(key: torch.Tensor, n: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Uniform numbers strictly inside (0, 1), shape [*key.shape, n]; element i depends
+    only on (key, i) (see :func:`uniform_from_bits` for the bits kept)."""
+    return uniform_from_bits(hash_bits(key, n), dtype)
 
 
 def normal(key: torch.Tensor, n: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
