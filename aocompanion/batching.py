@@ -41,17 +41,24 @@ def complex_dft_block(w: torch.Tensor) -> torch.Tensor:
     return torch.cat([torch.cat([wr, wi], 1), torch.cat([-wi, wr], 1)], 0).contiguous()
 
 
-def separable_dft_power(amplitude: torch.Tensor, phase_rad: torch.Tensor, block: torch.Tensor) -> torch.Tensor:
-    """|W E Wᵀ|² for the field E = amplitude · exp(i · phase) [B, ..., n, n] (y, x), W [m, n]
+def separable_dft(e: torch.Tensor, block: torch.Tensor) -> torch.Tensor:
+    """W E Wᵀ for a field E given as e = [Re E | Im E] [B, ..., n, 2n] (y, x), W [m, n]
     complex given as ``block = complex_dft_block(W.T)`` [2n, 2m]: two real GEMMs per leading
-    index, the x transform first. Returns [B, ..., m, m] indexed (kx, ky)."""
-    e = torch.cat([amplitude * torch.cos(phase_rad), amplitude * torch.sin(phase_rad)], dim=-1)
+    index, the x transform first. Returns [B, ..., m(kx), 2m] as [Re | Im] along ky."""
     m = block.shape[1] // 2
     g = matmul_right(e, block)  # [B, ..., y, (re kx | im kx)]
     *lead, ny, _ = g.shape
     nl = len(lead)
     g = g.reshape(*lead, ny, 2, m).permute(*range(nl), nl + 2, nl + 1, nl).reshape(*lead, m, 2 * ny)
-    f = matmul_right(g, block)  # [B, ..., kx, (re ky | im ky)]
+    return matmul_right(g, block)  # [B, ..., kx, (re ky | im ky)]
+
+
+def separable_dft_power(amplitude: torch.Tensor, phase_rad: torch.Tensor, block: torch.Tensor) -> torch.Tensor:
+    """|W E Wᵀ|² for the field E = amplitude · exp(i · phase) [B, ..., n, n] (y, x) (see
+    :func:`separable_dft`). Returns [B, ..., m, m] indexed (kx, ky)."""
+    e = torch.cat([amplitude * torch.cos(phase_rad), amplitude * torch.sin(phase_rad)], dim=-1)
+    f = separable_dft(e, block)
+    m = f.shape[-1] // 2
     fr, fi = f[..., :m], f[..., m:]
     return fr * fr + fi * fi
 

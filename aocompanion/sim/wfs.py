@@ -12,7 +12,7 @@ import torch
 
 from ..config import SystemConfig
 from . import kernels, rng
-from ..batching import complex_dft_block, matmul_right
+from ..batching import complex_dft_block, separable_dft
 from .pupil import subaperture_illumination
 
 ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
@@ -85,9 +85,7 @@ class ShackHartmann:
     # ------------------------------------------------------------------ geometry
     def _subapertures(self, field: torch.Tensor) -> torch.Tensor:
         """[B, n, n] -> [B, n_valid, p, p] (y, x inside each subaperture)."""
-        B = field.shape[0]
-        s = field.reshape(B, self.n_sub, self.p, self.n_sub, self.p).permute(0, 1, 3, 2, 4)
-        return s.reshape(B, self.n_sub * self.n_sub, self.p, self.p)[:, self.valid_index]
+        return kernels.subapertures(field, self.p, self.valid_index)
 
     # ------------------------------------------------------------------ optics
     # Simulations per block of the spot computation: the intermediate arrays of 8
@@ -104,15 +102,10 @@ class ShackHartmann:
     def _fine_fields(self, opd_nm: torch.Tensor):
         """Yield the fine-grid DFT products [b, nv, det*sub, 2*det*sub] (x transform first,
         then y; [Re ky | Im ky] along the last axis) for blocks of ``SPOT_BLOCK`` simulations."""
-        B = opd_nm.shape[0]
-        m = self.det * self.sub
-        for i in range(0, B, self.SPOT_BLOCK):
+        for i in range(0, opd_nm.shape[0], self.SPOT_BLOCK):
             e = kernels.subaperture_field(opd_nm[i:i + self.SPOT_BLOCK], self.valid_index, self.amplitude,
                                           self._rad_per_nm_t)  # [b, nv, y, (Re x | Im x)]
-            b = e.shape[0]
-            g = matmul_right(e.reshape(b, -1, 2 * self.p), self._dft_block)  # [b, nv*y, (Re kx | Im kx)]
-            g = g.reshape(b, self.n_valid, self.p, 2, m).permute(0, 1, 4, 3, 2).reshape(b, -1, 2 * self.p)
-            yield matmul_right(g, self._dft_block).reshape(b, self.n_valid, m, 2 * m)
+            yield separable_dft(e, self._dft_block)
 
     def centroid(self, image: torch.Tensor) -> torch.Tensor:
         """Thresholded centre of gravity. [B, nv, u, v] -> slopes [B, 2*nv] arcsec.
