@@ -196,6 +196,7 @@ class LayeredAtmosphere:
         self.n_px, self.dx, self.margin = n_px, dx_m, margin_px
         self.n = n_px + 2 * margin_px
         self.nm_per_rad = r0_wavelength_m * 1e9 / (2 * math.pi)
+        self._nm_per_rad_t = torch.tensor(self.nm_per_rad, dtype=torch.float32, device=self.device)
         B = int(seeds.shape[0])
         L = int(cn2_fractions.shape[0])
         self.B, self.L = B, L
@@ -281,11 +282,7 @@ class LayeredAtmosphere:
         is not along an axis (measured), cubic keeps it within a few per cent.
         """
         m, p = self.margin, self.n_px
-        r = (self.shift - self.steps.to(torch.float64)).to(torch.float32)  # [B, L, 2] in [0, 1)
-        # The phase at pupil pixel x is the screen at x - r: between x-1 (t=0) and x (t=1).
-        wx = _catmull_rom(1.0 - r[..., 0])  # [B, L, 4] for x-2, x-1, x, x+1
-        wy = _catmull_rom(1.0 - r[..., 1])
-        wx = wx * self.scale[..., None]  # fold the r0 scaling into the weights
+        wx, wy = self._tap_weights()
         s = self.screens[..., m - 2:m + p + 1, :]
         cols = s[..., m - 2:m - 2 + p] * wx[..., 0, None, None]
         for k in range(1, 4):
@@ -296,7 +293,9 @@ class LayeredAtmosphere:
         return ph
 
     def _tap_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Catmull–Rom weights [B, L, 4] along x (r0 scaling folded in) and y."""
+        """Catmull–Rom weights [B, L, 4] for pixels x-2, x-1, x, x+1 along x (the r0 scaling
+        folded in) and along y: the phase at pupil pixel x is the screen at x - r, between
+        x-1 (t=0) and x (t=1)."""
         r = (self.shift - self.steps.to(torch.float64)).to(torch.float32)  # [B, L, 2] in [0, 1)
         return _catmull_rom(1.0 - r[..., 0]) * self.scale[..., None], _catmull_rom(1.0 - r[..., 1])
 
@@ -305,8 +304,7 @@ class LayeredAtmosphere:
         weights ``weight`` [n_px, n_px] (summing to 1): ``phase_nm`` and piston removal in
         one fused kernel (the loop's path)."""
         wx, wy = self._tap_weights()
-        return kernels.layer_sum_piston_free(self.screens, wx, wy, weight,
-                                             torch.tensor(self.nm_per_rad, dtype=torch.float32, device=self.device))
+        return kernels.layer_sum_piston_free(self.screens, wx, wy, weight, self._nm_per_rad_t)
 
     def phase_nm(self) -> torch.Tensor:
         """[B, n_px, n_px] total optical path difference over the pupil, nm."""
