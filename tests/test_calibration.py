@@ -37,14 +37,59 @@ def test_fitting_error_coefficient(gemini):
     assert max(coeffs) / min(coeffs) < 1.15
 
 
-def test_oracle_strehl_matches_marechal(gemini):
-    """Oracle run (zero lag, no noise): long-exposure K Strehl vs exp(-sigma²) within 0.03."""
+def _fft_long_exposure_strehl(pupil: np.ndarray, residuals_nm: list[np.ndarray], wavelength_nm: float,
+                              padding: int) -> float:
+    """Independent long-exposure Strehl: numpy FFT of pupil amplitude · exp(i phi) on a grid
+    zero-padded ``padding``×, |.|² averaged over the frames, peak over the unaberrated peak
+    (the zero-frequency sample of the same pupil's FFT)."""
+    a = np.sqrt(pupil.astype(np.float64))
+    m = padding * a.shape[0]
+    psf = np.zeros((m, m))
+    for r in residuals_nm:
+        psf += np.abs(np.fft.fft2(a * np.exp(2j * np.pi * r / wavelength_nm), s=(m, m))) ** 2
+    psf /= len(residuals_nm)
+    return float(psf.max() / np.abs(np.fft.fft2(a, s=(m, m))[0, 0]) ** 2)
+
+
+def test_oracle_strehl_matches_an_independent_fft_psf(gemini, monkeypatch):
+    """The loop's long-exposure K Strehl (``strehl_k``) of an oracle run against the peak of
+    the time-averaged PSF that numpy's FFT makes of the very residual phases the loop imaged
+    (recorded as they enter the science camera), at 2.2 um written out here (SPEC §1), not
+    read from the configuration.
+
+    Same sampling (2× padding: the MFT's pixels are the central ones of that FFT): within
+    1e-4 — float32 products and sums of the MFT over 128² pupil pixels against float64
+    (1e-7 measured); a wrong wavelength (2.0 instead of 2.2 um moves S by ~0.02), pupil
+    weighting or normalisation is far outside. 4× padding: within 2e-3 — the oracle's long-exposure PSF
+    peaks on the axis, a sample of both grids, so finer sampling finds no higher peak.
+    Maréchal exp(-sigma²) stays as the SPEC §5 cross-check (0.03: it is not the same number)."""
+    from aocompanion.sim.science import ScienceCamera
+
+    residuals = []
+    original = ScienceCamera.psf_core
+
+    def spy(self, opd_nm):
+        residuals.append(opd_nm.detach().double().cpu().numpy())
+        return original(self, opd_nm)
+
+    monkeypatch.setattr(ScienceCamera, "psf_core", spy)
     p = SimParams.from_config(gemini.cfg, batch=2, seed=3)
-    ds = gemini.run(p, Oracle(), steps=120, burn_in=20, record_frames=[])
-    s, m = ds.strehl_k.values, ds.strehl_marechal.values
-    print("oracle Strehl", np.round(s, 4), "Marechal", np.round(m, 4), "rms", ds.rms_nm.values[:, 20:].mean(1))
-    assert np.all(np.abs(s - m) < 0.03)
-    assert np.all(s > 0.85)
+    ds = gemini.run(p, Oracle(), steps=60, burn_in=20, record_frames=[])
+    monkeypatch.undo()
+    assert len(residuals) == 40  # one PSF per frame after burn-in
+    pupil = gemini.pupil.double().cpu().numpy()
+    s_sim, s_mar = ds.strehl_k.values, ds.strehl_marechal.values
+    assert gemini.cfg.science.padding == 2
+    for b in range(2):
+        frames = [r[b] for r in residuals]
+        s2 = _fft_long_exposure_strehl(pupil, frames, 2200.0, 2)
+        s4 = _fft_long_exposure_strehl(pupil, frames, 2200.0, 4)
+        print(f"sim {b}: strehl_k {s_sim[b]:.5f}, numpy FFT 2x {s2:.5f} (diff {s_sim[b] - s2:+.1e}), "
+              f"4x {s4:.5f}, Marechal {s_mar[b]:.4f}")
+        assert abs(s_sim[b] - s2) < 1e-4
+        assert abs(s_sim[b] - s4) < 2e-3
+        assert abs(s_sim[b] - s_mar[b]) < 0.03
+    assert np.all(s_sim > 0.85)
 
 
 def test_command_matrix_inverts_the_kept_modes(gemini):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import csv
 import math
 import os
@@ -97,27 +98,134 @@ def test_lstm_training_loss_falls_tenfold(tmp_path):
     assert math.isnan(result.history[-1]["disc_acc"])  # --no-prior: no discriminator
 
 
-def test_prior_is_wired_discriminator_learns_and_steers_the_predictor(tmp_path):
-    """D is trained every step (finite loss and accuracy recorded each epoch), and the
-    adversarial term changes P's weights relative to gamma 0 from the same start. (That D's
-    accuracy then returns toward 0.5 is the next test's, with a pre-trained D and a held-out
-    accuracy: the running per-epoch mean over 4 steps here is too noisy for it.)"""
-    data = WaveSamples(128, omegas=(0.8,))
-    runs = {}
-    for gamma in (0.0, 5.0):
-        cfg = TrainConfig(kind="dense", model=dict(width=8, blocks=2, layers=2), discriminator=DISC,
-                          epochs=6, lr=3e-3, gamma=gamma, progress=False)
-        trainer = Trainer(cfg, data, None, tmp_path / f"g{gamma}")
+class NoisyMaps(Dataset):
+    """Static smooth slope maps seen through white noise: every frame is the same smooth
+    field (plane waves of long wavelength) plus independent Gaussian noise of std ``sigma``
+    per slope, the target included. The target's noise is unpredictable, so the L1-optimal
+    prediction is the smooth field alone — over-smoothed against the real (noisy) POL maps,
+    as a predictor trained on faint-star data is."""
+
+    def __init__(self, n=128, history=4, lead=2, sigma=0.5, seed=0, n_sub=16):
+        g = torch.Generator().manual_seed(seed)
+        c = torch.arange(n_sub) - (n_sub - 1) / 2
+        yy, xx = torch.meshgrid(c, c, indexing="ij")
+        self.mask = xx**2 + yy**2 <= (n_sub / 2) ** 2
+        k = torch.randn(n, 2, 2, 1, 1, 1, generator=g) * 0.3
+        amp = 0.5 + torch.rand(n, 2, 1, 1, 1, generator=g)
+        phase = torch.rand(n, 2, 1, 1, 1, generator=g) * 2 * math.pi
+        smooth = amp * torch.sin(k[:, :, 0] * xx + k[:, :, 1] * yy + phase)  # [n, 2, 1, n_sub, n_sub]
+        frames = smooth + sigma * torch.randn(n, 2, history + lead, n_sub, n_sub, generator=g)
+        frames = (frames * self.mask).permute(0, 2, 1, 3, 4)  # [n, frames, 2, n_sub, n_sub]
+        self.x = frames[:, :history].reshape(n, 2 * history, n_sub, n_sub).contiguous()
+        self.y = frames[:, history - 1 + lead].contiguous()
+        self.scale_arcsec, self.history, self.lead = 0.25, history, lead
+
+    def __len__(self):
+        return len(self.x)
+
+    def __getitem__(self, i):
+        return self.x[i], self.y[i]
+
+
+def _roughness(maps: torch.Tensor, mask: torch.Tensor) -> float:
+    """Mean squared difference between neighbouring valid slopes: the maps' high-frequency power."""
+    dx = (maps[..., :, 1:] - maps[..., :, :-1])[..., mask[:, 1:] & mask[:, :-1]]
+    dy = (maps[..., 1:, :] - maps[..., :-1, :])[..., mask[1:, :] & mask[:-1, :]]
+    return float(torch.cat([dx.flatten(), dy.flatten()]).pow(2).mean())
+
+
+def _smoothing_trainer(tmp_path, data, *, prior: bool, gamma: float = 5.0, epochs: int = 6, seed: int = 0,
+                       batch_size: int = 16, lr: float = 3e-3) -> Trainer:
+    """A small dense predictor whose skip is the mean of the input frames: it starts
+    over-smoothed (half the noise std of a real map)."""
+    cfg = TrainConfig(kind="dense", model=dict(width=8, blocks=2, layers=2, skip="linear"), discriminator=DISC,
+                      epochs=epochs, batch_size=batch_size, lr=lr, gamma=gamma, prior=prior,
+                      l1_reduction="mean", precision="fp32", progress=False, seed=seed)
+    trainer = Trainer(cfg, data, None, tmp_path)
+    with torch.no_grad():
+        w = trainer.model.skip.weight
+        w.zero_()
+        for k in range(data.history):
+            w[0, 2 * k] = w[1, 2 * k + 1] = 1.0 / data.history
+    return trainer
+
+
+def test_prior_pulls_over_smoothed_predictions_toward_the_real_maps(tmp_path):
+    """What the prior is for (paper §3): D learns what real POL maps look like and the
+    adversarial term pulls the predictions toward them. On ``NoisyMaps`` the predictor
+    starts over-smoothed (high-frequency power 0.31 of the real maps', the newest input
+    frames) and L1 alone smooths further (0.10 after 9 epochs: the target's noise is
+    unpredictable). With the prior (gamma 5; L1 per slope, so that the two terms are of one
+    order), from the same start and in the same sample order, the predictions get rougher,
+    toward the real maps: 0.81 (0.75, 0.56, 0.72 for seeds 1–3 of this set-up; without
+    the prior 0.09–0.10). Held: rougher than at the start, >= 3× the no-prior roughness,
+    and closer to the real maps' (log ratio). Broken priors fail it: D's labels swapped ends
+    at 0.07–0.11 (seeds 0–3), P's adversarial gradient detached equals the no-prior run, the
+    adversarial term's sign flipped diverges (issue-15 mutation table). Also: D is trained
+    (finite loss and accuracy every epoch). ~6 s on one thread."""
+    torch.set_num_threads(1)  # the fixture restores the count; one thread: bitwise the same runs
+    data, held = NoisyMaps(128), NoisyMaps(128, seed=100)
+    real = _roughness(held.x[:, -2:], held.mask)
+    end, start = {}, {}
+    for prior in (False, True):
+        trainer = _smoothing_trainer(tmp_path / f"prior{prior}", data, prior=prior, epochs=9)
         with torch.no_grad():
-            trainer.model.head.bias.fill_(0.5)  # start from outputs D can tell apart
-        runs[gamma] = (trainer, trainer.fit().history)
-    rows = runs[5.0][1]
-    print("\nD accuracy per epoch (gamma 5):", [round(r["disc_acc"], 2) for r in rows])
-    assert all(0.0 <= r["disc_acc"] <= 1.0 and math.isfinite(r["disc_loss"]) for r in rows)
-    assert all(math.isfinite(r["train_adv"]) for r in rows)
-    w0 = runs[0.0][0].model.head.weight
-    w5 = runs[5.0][0].model.head.weight
-    assert not torch.equal(w0, w5)
+            start[prior] = _roughness(trainer.model(held.x), held.mask) / real
+        rows = trainer.fit().history
+        with torch.no_grad():
+            end[prior] = _roughness(trainer.model(held.x), held.mask) / real
+        if prior:
+            print("\nD accuracy per epoch:", [round(r["disc_acc"], 2) for r in rows])
+            assert all(0.0 <= r["disc_acc"] <= 1.0 and math.isfinite(r["disc_loss"]) for r in rows)
+            assert all(math.isfinite(r["train_adv"]) for r in rows)
+    print(f"roughness / real maps': start {start[True]:.3f}; end without prior {end[False]:.3f}, "
+          f"with {end[True]:.3f}")
+    assert start[True] == start[False] < 0.4
+    assert end[False] < start[False]  # L1 alone smooths further
+    assert end[True] > start[True]  # the prior pushes the other way, toward the real maps
+    assert end[True] >= 3 * end[False]
+    assert abs(math.log(end[True])) < abs(math.log(end[False]))  # closer to the real maps
+
+
+def test_one_prior_step_moves_d_and_p_the_right_way(tmp_path):
+    """The mechanics of one optimiser step of the trainer, from the same state with gamma 0
+    and gamma 50. D is first trained alone (30 steps, labels written out here: real = newest
+    input frame, fake = P's prediction) so that it tells them apart. Then one step: D's
+    step widens the gap between its mean logits on the real maps and on the predictions it
+    was shown; P's adversarial term moves P's output up the logit of the D it saw (D
+    before its step), i.e. toward "real" — with gamma 0 P's step is the L1 step alone, so the
+    difference between the two runs is the adversarial term's."""
+    torch.set_num_threads(1)  # the fixture restores the count; one thread: bitwise the same runs
+    data = NoisyMaps(32, seed=7)
+    real = data.x[:, -2:]
+    labels = torch.cat([torch.ones(len(real)), torch.zeros(len(real))])
+    runs = {}
+    for gamma in (0.0, 50.0):
+        trainer = _smoothing_trainer(tmp_path / f"g{gamma}", data, prior=True, gamma=gamma, epochs=1,
+                                     batch_size=32, lr=1e-2)
+        with torch.no_grad():
+            fake = trainer.model(data.x)
+        for _ in range(30):
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(
+                trainer.disc(torch.cat([real, fake])), labels)
+            trainer.opt_d.zero_grad()
+            loss.backward()
+            trainer.opt_d.step()
+        d0, p0 = copy.deepcopy(trainer.disc), copy.deepcopy(trainer.model)
+        trainer.fit()
+        assert trainer.step == 1
+        runs[gamma] = (trainer, d0, p0)
+    trainer, d0, p0 = runs[50.0]
+    with torch.no_grad():
+        fake = p0(data.x)
+        gap0 = float(d0(real).mean() - d0(fake).mean())
+        gap1 = float(trainer.disc(real).mean() - trainer.disc(fake).mean())
+        toward_real = float((d0(trainer.model(data.x)) - d0(runs[0.0][0].model(data.x))).mean())
+    print(f"\nD's real-fake logit gap {gap0:.4f} -> {gap1:.4f} in its step; P's adversarial step moves "
+          f"D's logit of P's output by {toward_real:+.4f}")
+    assert gap0 > 0.5  # the pre-trained D tells real from fake
+    assert gap1 > gap0 + 0.1
+    assert toward_real > 0.1
 
 
 def _disc_accuracy(trainer: Trainer, data: WaveSamples) -> float:

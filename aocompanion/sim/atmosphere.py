@@ -1,8 +1,9 @@
 """Multi-layer frozen-flow von Kármán atmosphere with never-repeating phase screens.
 
 Each layer of each simulation owns an N×N screen (N = pupil pixels + 2·margin) in the pupil's
-own axes. The screen's content translates with the wind; sub-pixel motion is bilinear
-interpolation, whole-pixel motion adds a new column or row on the upwind side by the
+own axes. The screen's content translates with the wind; sub-pixel motion is separable
+Catmull–Rom cubic interpolation (``layer_phase_rad``: bilinear would lower the structure
+function), whole-pixel motion adds a new column or row on the upwind side by the
 Assémat et al. (2006) extrusion: the new pixels are drawn from their von Kármán covariance
 conditioned on a stencil of existing pixels (``X = A Z + B w``). The screen therefore never
 repeats and the wind may point anywhere and change during a run. Initial screens are FFT
