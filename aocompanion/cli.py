@@ -3,6 +3,12 @@
 Each subcommand lives in the module that owns its work and exposes
 ``add_arguments(parser)`` and ``run(args) -> int``; benchmarks expose a function returning a
 JSON-serialisable dict. Modules are imported lazily so ``aoc --help`` stays fast.
+
+Every failure ends in one line on stderr, ``aoc <command>: <message>``, never a traceback
+(``-v`` shows it): exit 2 for bad input (a value out of range, a missing, damaged or
+protected file; argparse's own errors included), 1 for a failure of the work itself, 130 on
+Ctrl-C with the command that resumes. A subcommand module may set ``RESUME``: ``"again"``
+(the same command resumes) or ``"--resume"`` (the same command with that flag).
 """
 
 from __future__ import annotations
@@ -11,6 +17,7 @@ import argparse
 import importlib
 import json
 import logging
+import shlex
 import sys
 
 # subcommand -> (module, one-line help)
@@ -34,18 +41,66 @@ BENCHES: dict[str, str] = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a bad argument in one line, ``aoc <command>: <message>``
+    (exit 2), instead of the usage block followed by the error."""
+
+    def error(self, message: str):  # noqa: D401 - argparse's hook
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _bad_input_types() -> tuple[type, ...]:
+    """Exceptions that mean the user's input is wrong (exit 2); imported here, lazily,
+    because their modules pull in zarr and torch."""
+    types: list[type] = [ValueError, argparse.ArgumentTypeError, FileNotFoundError, FileExistsError,
+                         NotADirectoryError, IsADirectoryError, PermissionError]
+    for module, name in (("aocompanion.data.store", "StoreError"),
+                         ("aocompanion.train.checkpoint", "CheckpointError")):
+        try:
+            types.append(getattr(importlib.import_module(module), name))
+        except (ImportError, AttributeError):  # pragma: no cover - a partial install
+            pass
+    return tuple(types)
+
+
+def one_line(err: BaseException) -> str:
+    """An exception's message on one line (its lines joined), or its type when it has none."""
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    if any(line.startswith("Original Traceback") for line in lines):
+        # re-raised by a torch DataLoader worker: the worker's traceback, then "module.Type: message"
+        lines = [lines[-1].split(": ", 1)[-1]]
+    text = "; ".join(lines)
+    if isinstance(err, OSError) and err.filename is not None and err.strerror:
+        text = f"{err.strerror}: {err.filename}"
+    if isinstance(err, KeyError) and err.args:
+        text = f"missing key {err.args[0]!r}"
+    return text or type(err).__name__
+
+
+def _resume_command(argv: list[str], how: str | None) -> str | None:
+    if how == "again":
+        return "aoc " + shlex.join(argv)
+    if how == "--resume":
+        return "aoc " + shlex.join(argv if "--resume" in argv else [*argv, "--resume"])
+    return None
+
+
 def _bench(args: argparse.Namespace) -> int:
     module, func = BENCHES[args.name].split(":")
     fn = getattr(importlib.import_module(module), func)
+    if args.device is not None:
+        from aocompanion.device import resolve_device
+
+        resolve_device(args.device)
     result = fn(quick=args.quick, device=args.device)
     print(json.dumps(result, indent=None if args.json else 2))
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="aoc", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="aoc", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for name, (module, help_) in COMMANDS.items():
         p = sub.add_parser(name, help=help_)
         p.set_defaults(_module=module)
@@ -65,15 +120,38 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args, extra = build_parser().parse_known_args(argv)
+    except SystemExit as stop:  # argparse: --help (0) or a bad argument (2, already printed)
+        return int(stop.code or 0)
+    if extra:  # reported by the subcommand, whose name the top-level parser would leave out
+        print(f"aoc {args.command}: unrecognized arguments: {' '.join(extra)} (see aoc {args.command} --help)",
+              file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-    if hasattr(args, "_run"):
-        return args._run(args)
+    name = f"aoc {args.command}" + (f" {args.name}" if args.command == "bench" else "")
     if getattr(args, "_missing", None):
-        print(f"aoc {args.command}: not available ({args._missing})", file=sys.stderr)
+        print(f"{name}: not available ({args._missing})", file=sys.stderr)
         return 2
-    return int(importlib.import_module(args._module).run(args) or 0)
+    module = None
+    try:
+        if hasattr(args, "_run"):
+            return int(args._run(args) or 0)
+        module = importlib.import_module(args._module)
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        resume = _resume_command(argv, getattr(module, "RESUME", None))
+        print(f"{name}: interrupted" + (f"; to resume, run: {resume}" if resume else ""), file=sys.stderr)
+        return 130
+    except Exception as err:
+        if args.verbose:
+            raise
+        bad = isinstance(err, _bad_input_types())
+        kind = "" if bad or isinstance(err, (OSError, RuntimeError)) else f"{type(err).__name__}: "
+        print(f"{name}: {kind}{one_line(err)}", file=sys.stderr)
+        return 2 if bad else 1
 
 
 if __name__ == "__main__":

@@ -308,8 +308,9 @@ def test_real_simulator_one_vs_two_workers(client, tmp_path):
     g1, g2, g0 = (zarr.open_group(str(p), mode="r") for p in (one, two, here))
     for name in CHUNK_ARRAYS + (FLAG, "valid_mask"):
         np.testing.assert_array_equal(g1[name][:], g2[name][:], err_msg=name)
-        # In this process the atmosphere's extrusion matrices may come from a multi-threaded
-        # BLAS (Dask workers run single-threaded BLAS): equal to float32 rounding, not bitwise.
+        # Every chunk runs on one torch thread here too, and calibration and extrusion matrices
+        # are built single-threaded (bitwise equal on a 2-core machine); only float32 rounding is
+        # required, for parts of an AOSystem built earlier in this process with more threads.
         np.testing.assert_allclose(g0[name][:], g1[name][:], rtol=1e-4, atol=1e-4, err_msg=name)
     # chunk 1 re-simulated directly: the store holds exactly what the simulator returns
     system = AOSystem.cached(CFG)

@@ -1,4 +1,11 @@
-"""``aoc dataset-info PATH [--json]``: what a campaign store holds and what is missing."""
+"""``aoc dataset-info PATH [--json] [--verify]``: what a campaign store holds and what is missing.
+
+``--verify`` reads every written chunk and checks it against the SHA-256 recorded when it was
+written (:mod:`aocompanion.data.integrity`); chunks of a store written before chunk hashes are
+decoded instead and reported *unverifiable* when they decode cleanly. Exit status: 0, 1 when a
+damaged chunk is found (each is listed on stdout; ``--json`` gives them under ``verify``), 2 when
+the store cannot be opened at all.
+"""
 
 from __future__ import annotations
 
@@ -14,23 +21,54 @@ import numpy as np
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("path", help="campaign store (zarr)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--verify", action="store_true",
+                        help="read every chunk and check it against its recorded hash; exit 1 if any is damaged")
 
 
-def store_info(path: str) -> dict[str, Any]:
-    """A JSON-able description of the campaign store at ``path`` (raises StoreError if broken)."""
+def _read_per_chunk(g, name: str, store, dtype, fill) -> tuple[np.ndarray, list[int]]:
+    """Array ``name`` read whole, or chunk by chunk when that fails: (values, unreadable chunks);
+    an unreadable chunk's values are ``fill``."""
+    from aocompanion.data.store import _quiet_zarr
+
+    try:
+        with _quiet_zarr():
+            return np.asarray(g[name][:], dtype=dtype), []
+    except Exception:
+        pass
+    c = store.campaign
+    out = np.full(g[name].shape, fill, dtype=dtype)
+    bad = []
+    for k in range(c.n_chunks):
+        sl = c.chunk_slice(k)
+        try:
+            with _quiet_zarr():
+                out[sl] = np.asarray(g[name][sl], dtype=dtype)
+        except Exception:
+            bad.append(k)
+    return out, bad
+
+
+def store_info(path: str, verify: bool = False) -> dict[str, Any]:
+    """A JSON-able description of the campaign store at ``path`` (raises StoreError if broken);
+    ``verify``: also read and check every chunk (the ``verify`` entry)."""
     import zarr
 
+    from aocompanion.data.integrity import StoreIntegrity, verify_store
     from aocompanion.data.store import _quiet_zarr, open_store, store_bytes
 
     store = open_store(path)
     c = store.campaign
     with _quiet_zarr():
         g = zarr.open_group(str(path), mode="r")
-        in_lock = np.asarray(g["in_lock"][:], dtype=bool)
         magnitude = np.asarray(g["magnitude"][:], dtype=np.float64)
-        photons = np.asarray(g["photons_per_subap"][:], dtype=np.float64)
         attrs = dict(g.attrs)
-    w = store.written
+    # A damaged chunk must not stop the description: its statistics are left out and it is named.
+    in_lock, bad_lock = _read_per_chunk(g, "in_lock", store, bool, False)
+    photons, bad_photons = _read_per_chunk(g, "photons_per_subap", store, np.float64, np.nan)
+    unreadable = sorted(set(bad_lock) | set(bad_photons))
+    w = store.written.copy()
+    for k in unreadable:
+        w[c.chunk_slice(k)] = False
     lo = math.floor(c.distributions.magnitude_low)
     hi = math.ceil(c.distributions.magnitude_high)
     bins = []
@@ -44,10 +82,10 @@ def store_info(path: str) -> dict[str, Any]:
         })
     n_written_windows = int(w.sum()) * c.n_windows
     n_in = int(in_lock[w].sum())
-    return {
+    info = {
         "path": str(path),
         "n_sims": c.n_sims,
-        "n_written": int(w.sum()),
+        "n_written": int(store.written.sum()),
         "n_windows": c.n_sims * c.n_windows,
         "windows_per_sim": c.n_windows,
         "frames_per_window": c.window_frames,
@@ -66,22 +104,48 @@ def store_info(path: str) -> dict[str, Any]:
         "aocompanion_version": store.version,
         "normalisation": json.loads(attrs.get("aoc_normalisation") or "{}"),
         "campaign": c.to_dict(),
+        "chunk_hashes": StoreIntegrity(path, c).enabled,
+        "unreadable_chunks": unreadable,  # left out of the lock statistics
     }
+    if verify:
+        info["verify"] = verify_store(store).to_json()
+    return info
 
 
 def run(args: argparse.Namespace) -> int:
     from aocompanion.data.store import StoreError
 
     try:
-        info = store_info(args.path)
+        info = store_info(args.path, verify=args.verify)
     except StoreError as err:
         if args.json:
             print(json.dumps({"path": args.path, "error": str(err)}))
-        print(f"aoc dataset-info: {err}", file=sys.stderr)
-        return 2
+        raise
+    verify = info.get("verify")
+    status = 0 if verify is None or verify["ok"] else 1
     if args.json:
         print(json.dumps(info))
-        return 0
+    else:
+        _print_text(info)
+    if status:
+        first = verify["damaged"][0]
+        print(f"aoc dataset-info: {info['path']}: {len(verify['damaged_chunks'])} damaged chunk(s) "
+              f"{verify['damaged_chunks'][:20]}"
+              + (" and damaged static arrays" if any(p["chunk"] is None for p in verify["damaged"]) else "")
+              + f"; first: {_problem_text(first)}; resuming the `aoc dataset` run that made the store rewrites "
+                f"damaged chunks", file=sys.stderr)
+    return status
+
+
+def _problem_text(p: dict[str, Any]) -> str:
+    if p["chunk"] is None:
+        return f"array {p['array']!r}: {p['reason']}"
+    first, last = p["sims"]
+    who = f"simulation {first}" if first == last else f"simulations {first}-{last}"
+    return f"array {p['array']!r}, chunk {p['chunk']} ({who}): {p['reason']}"
+
+
+def _print_text(info: dict[str, Any]) -> None:
     state = "complete" if info["complete"] else f"{len(info['missing'])} missing"
     print(f"{info['path']}: {info['n_written']}/{info['n_sims']} simulations written ({state}), "
           f"{info['n_windows']} windows of {info['frames_per_window']} frames starting at {info['window_starts']}")
@@ -95,4 +159,15 @@ def run(args: argparse.Namespace) -> int:
         ph = "-" if b["photons_per_subap_mean"] is None else f"{b['photons_per_subap_mean']:.3g}"
         print(f"  mag [{b['magnitude_low']:g}, {b['magnitude_high']:g}) ({ph} photons/subap/frame): "
               f"{b['n_out_of_lock']}/{b['n_windows']} windows out of lock")
-    return 0
+    if info["unreadable_chunks"]:
+        print(f"unreadable chunks (left out above): {info['unreadable_chunks']}")
+    verify = info.get("verify")
+    if verify is None:
+        print("chunk hashes: " + ("recorded (--verify reads every chunk and checks it)" if info["chunk_hashes"]
+                                  else "none (written before chunk hashes; `aoc dataset` on it adds them)"))
+        return
+    n_done = info["n_chunks"] - len(verify["not_written"])
+    print(f"verify: {verify['n_intact']}/{n_done} written chunks intact, {len(verify['damaged_chunks'])} damaged, "
+          f"{len(verify['unverifiable'])} unverifiable (written before chunk hashes; decoded cleanly)")
+    for p in verify["damaged"]:
+        print(f"  damaged: {_problem_text(p)}")

@@ -3,22 +3,36 @@
 The unit of work is one chunk of ``campaign.sims_per_chunk`` simulations: a task draws the
 chunk's parameters (from the campaign seed and the simulation indices only), runs them as one
 batch on the simulator, cuts the recorded frames into windows, flags the windows in lock and
-writes the chunk to the store (data first, done flag last; see :mod:`aocompanion.data.store`).
+writes the chunk to the store (data first, then its hashes, done flag last; see
+:mod:`aocompanion.data.store`).
 
 Tasks run on a ``dask.distributed`` cluster: by default a ``LocalCluster`` of one single-threaded
-worker process per core (torch is also limited to one thread per worker, so the workers do
-not oversubscribe the cores and every chunk runs with the same floating-point reduction order
-whatever the number of workers; Dask's nanny also starts workers with single-threaded BLAS); ``scheduler=ADDRESS`` sends the same tasks to an existing
-cluster (whose workers must see ``path``, e.g. on a shared file system); ``workers=0`` runs the
-chunks in this process, one after the other.
+worker process per core (torch is also limited to one thread per task, so the workers do not
+oversubscribe the cores); ``scheduler=ADDRESS`` sends the same tasks to an existing cluster
+(whose workers must see ``path``, e.g. on a shared file system); ``workers=0`` runs the chunks in
+this process, one after the other.
 
-Reproducibility: chunks computed by Dask workers are bitwise identical whatever the number of
-workers, the order or an interruption. ``workers=0`` agrees with them to float32 rounding only
-(~1e-6 relative): the simulator's atmosphere builds its extrusion matrices with numpy/scipy
-LAPACK, whose results depend on the BLAS thread count of the process (multi-threaded here,
-single-threaded in workers). Resume a campaign the way it was started for bitwise identity. Like any code that starts a LocalCluster (worker
-processes are spawned and re-import the main module), a script calling :func:`generate` must
-guard its entry point with ``if __name__ == "__main__":``; ``aoc dataset`` does.
+Reproducibility: every chunk runs with one torch thread (``torch_threads=1``), in a Dask worker
+and in this process alike, and the thread-sensitive factorisations (the calibration's SVD and
+inverse, the atmosphere's extrusion matrices: ``torch.linalg`` solve / eigh) run under
+:func:`aocompanion.batching.single_threaded` whatever the caller's thread count; the valid mask
+of a new store is computed single-threaded too. So a chunk's bytes do not depend on the number
+of workers, on the order of the chunks or on an interruption (``tests/test_store.py``, bitwise),
+and ``workers=0`` gives the same bytes as the Dask workers (measured on the real simulator:
+bitwise equal with 2 torch threads in this process; the test requires only float32 rounding).
+``torch_threads=None`` (leave the thread count) gives that up, as may an ``AOSystem`` the caller
+built earlier in this process with several threads (its pupil, DFT and influence matrices).
+Like any code that starts a LocalCluster (worker processes are spawned and re-import the main
+module), a script calling :func:`generate` must guard its entry point with
+``if __name__ == "__main__":``; ``aoc dataset`` does.
+
+Integrity and concurrency: :func:`generate` holds the store's writer lock (a second writer stops
+at once, naming the pid holding it: :mod:`aocompanion.data.lock`); before running anything it
+reads every flagged chunk back and checks it against its recorded hashes
+(:mod:`aocompanion.data.integrity`), and rewrites the damaged ones — those only, with the same
+bytes an undamaged run wrote. Ctrl-C stops the run with a single ``KeyboardInterrupt`` in this
+process: the worker processes are started with SIGINT blocked (so the terminal's Ctrl-C does not
+make each of them print a traceback) and the cluster is closed with distributed's logging off.
 
 In lock (SPEC §1 faint end). A window is flagged in lock when its mean residual RMS is below
 ``campaign.lock_ratio`` (default 0.5) times its mean open-loop RMS, both finite. Why this bound,
@@ -33,19 +47,22 @@ exactly the threshold sits. Non-finite RMS counts as out of lock.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
+import signal
+import threading
 import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
 from aocompanion.data.campaign import Campaign, DrawnParameters
-from aocompanion.data.store import CampaignStore, create_or_resume, write_chunk
+from aocompanion.data.store import CampaignStore, StoreError, create_or_resume, invalidate_chunk, write_chunk
 
 log = logging.getLogger(__name__)
 
@@ -226,6 +243,8 @@ class GenerateReport:
     seconds: float
     n_workers: int
     failed_chunks: list[int] = field(default_factory=list)
+    damaged_chunks: list[int] = field(default_factory=list)  # found damaged and rewritten (or retried)
+    adopted_chunks: list[int] = field(default_factory=list)  # unhashed chunks that passed, now hashed
 
     @property
     def sims_per_minute(self) -> float:
@@ -259,8 +278,42 @@ def prepare(path: str | os.PathLike, campaign: Campaign, cfg: Any,
     """Create the store (or open it to resume) without simulating anything."""
     simulator = simulator or AOSimulator()
     _check_layers(campaign, cfg)
-    # The mask needs a calibrated system: only build one when the store is new.
-    return create_or_resume(path, campaign, cfg.to_json(), lambda: simulator.valid_mask(cfg))
+    # The mask needs a calibrated system: only build one when the store is new, and on one
+    # thread, as the workers build theirs (see the module docstring).
+    def mask():
+        from aocompanion.batching import single_threaded
+
+        with single_threaded():
+            return simulator.valid_mask(cfg)
+
+    return create_or_resume(path, campaign, cfg.to_json(), mask)
+
+
+def check_and_repair(store: CampaignStore) -> tuple[list[int], list[int]]:
+    """Read every flagged chunk of ``store`` back and check it (its hashes; decoding for a chunk
+    written before hashes); mark the damaged ones not written, so that they are redone, and
+    record hashes for the unhashed ones that pass. Returns (damaged, adopted) chunk indices.
+
+    A damaged static array (mask, coordinates) cannot be rewritten chunk by chunk: StoreError.
+    """
+    from aocompanion.data.integrity import StoreIntegrity, verify_store
+
+    report = verify_store(store)
+    if report.static:
+        raise StoreError(f"{store.path}: {report.static[0].describe()}; the arrays written when the store was "
+                         f"created cannot be rewritten by resuming: remove the store and generate it again")
+    integ = StoreIntegrity(store.path, store.campaign)
+    for k, problems in sorted(report.damaged.items()):
+        log.warning("%s: %s: rewriting chunk %d", store.path, "; ".join(p.describe() for p in problems), k)
+        invalidate_chunk(store.path, store.campaign, k)
+    for k in report.unverifiable:
+        integ.write_record(k, adopted=True)
+    if report.unverifiable:
+        log.warning("%s was written before chunk hashes: %d chunks decoded cleanly and are hashed from now on",
+                    store.path, len(report.unverifiable))
+    if not integ.enabled:
+        integ.initialise(adopted=True)
+    return sorted(report.damaged), list(report.unverifiable)
 
 
 def generate(path: str | os.PathLike, campaign: Campaign, cfg: Any, *, simulator: Simulator | None = None,
@@ -276,18 +329,32 @@ def generate(path: str | os.PathLike, campaign: Campaign, cfg: Any, *, simulator
     torch_threads : torch intra-op threads per task (1: see the module docstring; None: leave).
 
     Raises :class:`CampaignIncomplete` if chunks failed (the rest are written);
-    ``KeyboardInterrupt`` stops the run, cancels pending chunks and leaves the store resumable.
+    ``KeyboardInterrupt`` stops the run, cancels pending chunks and leaves the store resumable;
+    :class:`aocompanion.data.lock.StoreLockedError` if another process is writing the store.
     """
-    from tqdm.auto import tqdm
+    from aocompanion.data.lock import writer_lock
 
     simulator = simulator or AOSimulator()
     # Absolute: the workers of an existing cluster do not share this process's working directory.
     path = str(Path(path).resolve())
+    with writer_lock(path):
+        return _generate(path, campaign, cfg, simulator, workers, scheduler, client, device, torch_threads,
+                         progress)
+
+
+def _generate(path, campaign, cfg, simulator, workers, scheduler, client, device, torch_threads,
+              progress) -> GenerateReport:
+    from tqdm.auto import tqdm
+
     store = prepare(path, campaign, cfg, simulator)
+    damaged, adopted = check_and_repair(store)
+    if damaged:
+        store = store.refresh()
     missing = store.missing_chunks
     done_before = int(store.written.sum())
     report = GenerateReport(path=path, n_sims=campaign.n_sims, chunks_run=0, sims_run=0,
-                            already_done_sims=done_before, seconds=0.0, n_workers=0)
+                            already_done_sims=done_before, seconds=0.0, n_workers=0,
+                            damaged_chunks=damaged, adopted_chunks=adopted)
     if not missing:
         log.info("%s is complete (%d simulations), nothing to do", path, campaign.n_sims)
         return report
@@ -342,11 +409,68 @@ def generate(path: str | os.PathLike, campaign: Campaign, cfg: Any, *, simulator
     return report
 
 
+@contextlib.contextmanager
+def _sigint_blocked():
+    """Block SIGINT in this thread while the cluster's worker processes start.
+
+    A Ctrl-C in a terminal goes to the whole process group: every worker process would get it
+    too and print its own KeyboardInterrupt traceback (~35 lines each) above the one line that
+    matters. The signal mask is inherited by the threads started here (the cluster's event
+    loop, which later spawns and restarts the workers) and kept across the workers' exec, so
+    the workers never receive SIGINT: the driver handles it and closes them. A Ctrl-C while
+    the cluster starts is held pending and delivered when the block ends.
+
+    multiprocessing's resource tracker, started on the first queue a nanny makes, blocks and
+    then *unblocks* SIGINT in the thread that starts it (which would undo the block in the
+    event loop's thread): start it first, here, so that later starts are no-ops.
+    """
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    with contextlib.suppress(Exception):
+        from multiprocessing import resource_tracker
+
+        resource_tracker.ensure_running()
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _silence_distributed() -> Callable[[], None]:
+    """Turn distributed's (and tornado's, asyncio's) loggers off; returns the function that
+    turns them back on. Shutting down after Ctrl-C, their warnings about cancelled tasks and
+    closed comms are noise."""
+    names = ["distributed", "tornado", "asyncio"] + [n for n in logging.root.manager.loggerDict
+                                                      if n.startswith(("distributed.", "tornado."))]
+    saved = []
+    for name in names:
+        logger = logging.getLogger(name)
+        saved.append((logger, logger.level))
+        logger.setLevel(logging.CRITICAL + 1)
+        for handler in logger.handlers:
+            saved.append((handler, handler.level))
+            handler.setLevel(logging.CRITICAL + 1)
+
+    def restore() -> None:
+        for obj, level in saved:
+            obj.setLevel(level)
+
+    return restore
+
+
+def _silence_worker() -> None:
+    """On a worker of our own cluster, about to be closed (``client.run``)."""
+    _silence_distributed()
+
+
 def _run_on_dask(path, campaign, cfg, missing, simulator, device, torch_threads, workers, scheduler,
                  client, account, failed, report) -> None:
     from distributed import Client, LocalCluster, as_completed
 
     cluster = own_client = None
+    restore_logging = None
     try:
         if client is None:
             if scheduler is not None:
@@ -354,10 +478,11 @@ def _run_on_dask(path, campaign, cfg, missing, simulator, device, torch_threads,
             else:
                 n = workers if workers is not None else min(default_workers(), len(missing))
                 quiet_distributed()
-                cluster = LocalCluster(n_workers=max(1, n), threads_per_worker=1, processes=True,
-                                       dashboard_address=":0",  # any free port: never clash
-                                       silence_logs=logging.WARNING)
-                own_client = client = Client(cluster)
+                with _sigint_blocked():
+                    cluster = LocalCluster(n_workers=max(1, n), threads_per_worker=1, processes=True,
+                                           dashboard_address=":0",  # any free port: never clash
+                                           silence_logs=logging.WARNING)
+                    own_client = client = Client(cluster)
         report.n_workers = len(client.scheduler_info().get("workers", {}))
         log.info("running %d chunks on %d Dask workers (scheduler %s, dashboard %s)", len(missing),
                  report.n_workers, client.scheduler.address, client.dashboard_link)
@@ -374,13 +499,30 @@ def _run_on_dask(path, campaign, cfg, missing, simulator, device, torch_threads,
                     err = fut.exception()
                     log.error("chunk %d failed: %r", k, err)
                     failed[k] = err
-        except BaseException:
-            # Interrupted (Ctrl-C): stop handing out chunks; chunks being written are either
-            # finished (flag set) or redone on resume.
-            client.cancel(list(futures))
+        except BaseException as err:
+            # Interrupted (Ctrl-C) or broken: stop handing out chunks; chunks being written are
+            # either finished (flag set) or redone on resume.
+            if isinstance(err, KeyboardInterrupt):
+                restore_logging = _silence_distributed()
+                if cluster is not None:
+                    # our own workers too, so that cancelling their tasks says nothing
+                    with contextlib.suppress(Exception):
+                        client.run(_silence_worker)
+            with contextlib.suppress(Exception):
+                client.cancel(list(futures))
             raise
+    except KeyboardInterrupt:
+        # Ctrl-C anywhere here (the cluster starting included): one line, from aoc, and no more.
+        if restore_logging is None:
+            restore_logging = _silence_distributed()
+        raise
     finally:
+        quiet = restore_logging is not None
         if own_client is not None:
-            own_client.close()
+            with contextlib.suppress(Exception) if quiet else contextlib.nullcontext():
+                own_client.close()
         if cluster is not None:
-            cluster.close()
+            with contextlib.suppress(Exception) if quiet else contextlib.nullcontext():
+                cluster.close()
+        if restore_logging is not None:
+            restore_logging()

@@ -24,6 +24,18 @@ training split's selected windows (all frames, both axes). It is computed once p
 definition and stored in the store's ``aoc_normalisation`` attribute (when the store is
 complete — an incomplete store's scale would change as chunks arrive, so it is then computed but
 not stored). The validation and test splits use the training split's scale.
+
+Integrity (:mod:`aocompanion.data.integrity`): the dataset never trains on a damaged chunk. When
+it opens a store it reads every written chunk's integrity record and checks that the slopes'
+chunk files are there with their recorded sizes (a stat each: a deleted or truncated chunk is
+found before any work) and the small arrays it reads at once (``in_lock``, ``valid_mask``) by
+their hashes. The first time it decodes a chunk of slopes it checks the files' SHA-256 (one more
+pass over bytes the decode reads anyway: a flipped bit is found before it becomes a 3e38 input)
+and, after decoding, that the windows it will use are finite; a chunk decoded again after
+leaving the cache is not hashed again (a decode error is still named). Any failure — hash,
+decode, missing file, non-finite values — raises :class:`~aocompanion.data.store.StoreError`
+naming the store, the array, the chunk and its simulations. A store written before chunk hashes
+gets the checks that need none (missing files, decoding, finite values).
 """
 
 from __future__ import annotations
@@ -38,6 +50,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from aocompanion.data.integrity import SLOPES, ChunkProblem, StoreIntegrity, damaged_error
 from aocompanion.data.store import _quiet_zarr, open_store, read_attr_json, update_attr_json
 
 log = logging.getLogger(__name__)
@@ -125,10 +138,19 @@ class TrainingSamples(Dataset):
 
         self._group = None
         self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._integrity = StoreIntegrity(self.path, c)
+        self._verified: set[int] = set()  # chunks whose hash and values were checked (once each)
+        self._records = self._check_at_open(store.done_chunks)
         g = self._zarr()
-        self._mask_np = np.asarray(g["valid_mask"][:], dtype=bool)
+        try:
+            with _quiet_zarr():
+                self._mask_np = np.asarray(g["valid_mask"][:], dtype=bool)
+        except Exception as err:
+            raise damaged_error(self.path, ChunkProblem("valid_mask", f"cannot be decoded ({err})")) from err
         self.mask = torch.from_numpy(self._mask_np.copy())
-        in_lock = np.asarray(g["in_lock"][:], dtype=bool)
+        in_lock = self._read_in_lock(g, store.done_chunks)
+        self._in_lock = in_lock
+        self._written = store.written
 
         parts = split_simulations(c.n_sims, self.split_fractions, self.split_seed)
         self.split_sims = {k: v[store.written[v]] for k, v in parts.items()}
@@ -137,6 +159,62 @@ class TrainingSamples(Dataset):
         self.scale_arcsec = self._scale(self._select_windows(self.split_sims["train"], in_lock))
         log.info("%s %s: %d simulations, %d windows, %d samples, scale %.4g arcsec", self.path.name, split,
                  len(self.sims), len(self.windows), len(self), self.scale_arcsec)
+
+    # --- integrity ----------------------------------------------------------------------
+    def _check_at_open(self, done: list[int]) -> dict[int, dict | None]:
+        """Records of the written chunks; StoreError on the first problem found by stats (slopes)
+        and hashes (in_lock, valid_mask): see the module docstring."""
+        integ = self._integrity
+        records, problems = {}, []
+        for k in done:
+            records[k] = record = integ.read_record(k)  # raises, naming the chunk, when unreadable
+            if record is None and not integ.enabled:  # written before chunk hashes
+                for name in SLOPES:
+                    key = integ.chunk_key(name, integ.chunk_index(name, k))
+                    if not (self.path / key).is_file():
+                        problems.append(integ.problem(k, name, f"its chunk file {key} is missing"))
+                continue
+            problems += integ.check_chunk(k, record, names=SLOPES, hash_bytes=False)
+            problems += integ.check_chunk(k, record, names=("in_lock",), hash_bytes=True)
+        problems += integ.check_static([integ.chunk_key("valid_mask", (0, 0))])
+        if problems:
+            raise damaged_error(self.path, problems[0], len({p.chunk for p in problems}) - 1)
+        return records
+
+    def _read_in_lock(self, g, done: list[int]) -> np.ndarray:
+        try:
+            with _quiet_zarr():
+                return np.asarray(g["in_lock"][:], dtype=bool)
+        except Exception:
+            pass
+        for k in done:  # find the chunk that fails, to name it
+            try:
+                with _quiet_zarr():
+                    np.asarray(g["in_lock"][self.campaign.chunk_slice(k)])
+            except Exception as err:
+                raise damaged_error(self.path, self._integrity.problem(
+                    k, "in_lock", f"cannot be decoded ({type(err).__name__}: {err})")) from err
+        with _quiet_zarr():
+            return np.asarray(g["in_lock"][:], dtype=bool)
+
+    def _check_finite(self, k: int, name: str, values: np.ndarray) -> None:
+        """The windows of chunk ``k`` that any split uses must be finite."""
+        sl = self.campaign.chunk_slice(k)
+        use = np.repeat(self._written[sl, None], self.campaign.n_windows, axis=1)
+        if self.in_lock_only:
+            use &= self._in_lock[sl]
+        used = values[use]
+        if np.isfinite(used).all():
+            return
+        finite = np.isfinite(values).reshape(values.shape[0], values.shape[1], -1).all(axis=-1)
+        bad = np.argwhere(use & ~finite)
+        sim, w = int(bad[0][0]) + sl.start, int(bad[0][1])
+        if self._records.get(k) is not None:
+            raise damaged_error(self.path, self._integrity.problem(
+                k, name, f"holds non-finite values (simulation {sim}, window {w}) exactly as they were written "
+                         f"(the chunk's hash is intact): that simulation diverged"))
+        raise damaged_error(self.path, self._integrity.problem(
+            k, name, f"holds non-finite values (simulation {sim}, window {w})"))
 
     # --- selection ----------------------------------------------------------------------
     def _select_windows(self, sims: np.ndarray, in_lock: np.ndarray) -> np.ndarray:
@@ -186,7 +264,25 @@ class TrainingSamples(Dataset):
             return hit
         g = self._zarr()
         sl = self.campaign.chunk_slice(k)
-        pair = (np.asarray(g["pol_slopes"][sl]), np.asarray(g["best_fit_slopes"][sl]))
+        record = self._records.get(k)
+        first = k not in self._verified
+        if record is not None and first:  # the bytes are those written (before decoding them)
+            problems = self._integrity.check_chunk(k, record, names=SLOPES, hash_bytes=True)
+            if problems:
+                raise damaged_error(self.path, problems[0])
+        arrays = []
+        for name in SLOPES:
+            try:
+                with _quiet_zarr():
+                    value = np.asarray(g[name][sl])
+            except Exception as err:  # zstd / codec / I/O errors
+                raise damaged_error(self.path, self._integrity.problem(
+                    k, name, f"cannot be decoded ({type(err).__name__}: {err})")) from err
+            if first:
+                self._check_finite(k, name, value)
+            arrays.append(value)
+        self._verified.add(k)
+        pair = (arrays[0], arrays[1])
         if cache:
             self._cache[k] = pair
             size = sum(a.nbytes for p in self._cache.values() for a in p)

@@ -22,12 +22,17 @@ Every per-simulation array is chunked along ``sim`` by ``campaign.sims_per_chunk
 along every other dimension, so one campaign chunk is exactly one zarr chunk (one file or
 object) of each array.
 
-Atomicity: a worker writes a chunk's arrays, and only then sets the chunk's ``written`` flag —
-a single zarr chunk, which zarr's local store (write to a temporary file, then rename) and
-object stores (one PUT) replace atomically. A kill at any moment therefore leaves the flag
-either unset (the chunk is redone on resume, overwriting whatever part had been written) or set
-with all its data in place. The store itself is created in a temporary sibling directory and
-renamed into place, so a path holding a store always holds a complete skeleton.
+Atomicity: a worker writes a chunk's arrays, then the chunk's integrity record (the SHA-256 of
+each array's stored chunk file, ``aoc_integrity/chunk-<k>/zarr.json``; see
+:mod:`aocompanion.data.integrity`), and only then sets the chunk's ``written`` flag — a single
+zarr chunk, which zarr's local store (write to a temporary file, then rename) replaces
+atomically. A kill at any moment therefore leaves the flag either unset (the chunk is redone on
+resume, overwriting whatever part had been written) or set with all its data and its record in
+place. Damage after that (a flipped bit, a truncated or deleted file) is found by the record:
+``aoc dataset-info --verify`` lists it, training stops on it naming the chunk, and resuming
+rewrites the damaged chunks. The store itself is created in a temporary sibling directory and
+renamed into place, so a path holding a store always holds a complete skeleton; a writer holds
+the lock file ``<store>.lock`` beside it (:mod:`aocompanion.data.lock`).
 """
 
 from __future__ import annotations
@@ -275,12 +280,30 @@ def open_store(path: str | os.PathLike) -> CampaignStore:
         if shape is not None and arr.chunks[0] != campaign.sims_per_chunk:
             raise StoreError(f"{path}: array {name!r} is chunked by {arr.chunks[0]} simulations, the campaign "
                              f"by {campaign.sims_per_chunk}; the store is broken")
-    try:
-        written = np.asarray(group[FLAG][:], dtype=bool)
-    except Exception as err:
-        raise StoreError(f"{path}: cannot read the chunk-done flags ({err}); the store is broken") from err
+    written = _read_flags(path, group, campaign)
     return CampaignStore(path=path, campaign=campaign, system_config_json=system_json,
                          version=str(attrs.get("aocompanion_version")), written=written)
+
+
+def _read_flags(path: Path, group, campaign: Campaign) -> np.ndarray:
+    """The done flags; a flag chunk that cannot be read counts as not written (warned): its
+    chunk is redone on resume, which rewrites the flag."""
+    try:
+        with _quiet_zarr():
+            return np.asarray(group[FLAG][:], dtype=bool)
+    except Exception:
+        pass
+    written = np.zeros(campaign.n_sims, dtype=bool)
+    bad = []
+    for k in range(campaign.n_chunks):
+        sl = campaign.chunk_slice(k)
+        try:
+            with _quiet_zarr():
+                written[sl] = np.asarray(group[FLAG][sl], dtype=bool)
+        except Exception:
+            bad.append(k)
+    log.warning("%s: the done flags of chunks %s cannot be read (damaged): counted as not written", path, bad)
+    return written
 
 
 def create_or_resume(path: str | os.PathLike, campaign: Campaign, system_config_json: str,
@@ -317,6 +340,11 @@ def create_or_resume(path: str | os.PathLike, campaign: Campaign, system_config_
     try:
         with _quiet_zarr():
             ds.to_zarr(tmp, mode="w-", compute=False, zarr_format=3, consolidated=True, encoding=encoding)
+        from aocompanion.data.integrity import StoreIntegrity
+
+        # The digests of the arrays written now (mask, coordinates) and the marker saying that
+        # this store records chunk hashes.
+        StoreIntegrity(tmp, campaign).initialise()
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -332,7 +360,8 @@ def create_or_resume(path: str | os.PathLike, campaign: Campaign, system_config_
 
 
 def write_chunk(path: str | os.PathLike, campaign: Campaign, k: int, arrays: dict[str, np.ndarray]) -> None:
-    """Write chunk ``k``'s arrays, then set its done flag (see the module docstring).
+    """Write chunk ``k``'s arrays, then its integrity record, then its done flag (see the module
+    docstring).
 
     ``arrays`` maps every name in :data:`CHUNK_ARRAYS` to an array whose first dimension is
     the chunk's simulations, in order.
@@ -352,8 +381,25 @@ def write_chunk(path: str | os.PathLike, campaign: Campaign, k: int, arrays: dic
             if value.shape != (n,) + tuple(arr.shape[1:]):
                 raise ValueError(f"chunk {k}: {name} has shape {value.shape}, expected {(n,) + tuple(arr.shape[1:])}")
             arr[sl] = value
+        from aocompanion.data.integrity import StoreIntegrity
+
+        # The hashes of the bytes just stored, recorded before the flag: a flagged chunk always
+        # has its record, so any later change to its files is seen.
+        StoreIntegrity(path, campaign).write_record(k)
         # Last, and alone in its zarr chunk: the done flag.
         group[FLAG][sl] = np.ones(n, dtype=bool)
+
+
+def invalidate_chunk(path: str | os.PathLike, campaign: Campaign, k: int) -> None:
+    """Mark chunk ``k`` not written (flag first, then its record): it is redone on resume."""
+    import zarr
+
+    from aocompanion.data.integrity import StoreIntegrity
+
+    sl = campaign.chunk_slice(k)
+    with _quiet_zarr():
+        zarr.open_group(str(path), mode="r+")[FLAG][sl] = np.zeros(sl.stop - sl.start, dtype=bool)
+    StoreIntegrity(path, campaign).remove_record(k)
 
 
 def store_bytes(path: str | os.PathLike) -> int:
