@@ -101,11 +101,26 @@ def experiment_preset(name: str, **overrides) -> ExperimentPreset:
 
 
 # ---------------------------------------------------------------------------- controllers
+def _missing(what: str, path, missing: str) -> None:
+    """A controller's file is absent: an error, or (``missing="skip"``, asked for) a warning."""
+    if missing == "skip":
+        log.warning("no %s at %s: skipped (missing='skip')", what, path)
+        return
+    raise FileNotFoundError(f"no {what} at {path}: run 02_training first (aoc reproduce --only 02_training), "
+                            f"or pass missing='skip' to make the figure without it")
+
+
 def standard_controllers(model_dirs: Mapping[str, str] | None = None, gain: float = 0.35,
-                         oracle: bool = True) -> dict[str, ControllerFactory]:
-    """The paper-gain integrator, the oracle and one learned controller per existing model
-    directory (``{"dense": path, "lstm": path, ...}``; missing directories are skipped with a
-    warning, so a figure can be made before every model is trained)."""
+                         oracle: bool = True, missing: str = "error") -> dict[str, ControllerFactory]:
+    """The paper-gain integrator, the oracle and one learned controller per model directory
+    (``{"dense": path, "lstm": path, ...}``).
+
+    missing : ``"error"`` (default): a directory without ``best.pt`` is a FileNotFoundError;
+        ``"skip"``: it is left out with a warning (a figure made before every model is
+        trained, when that is what the user asked for).
+    """
+    if missing not in ("error", "skip"):
+        raise ValueError(f"missing = {missing!r} must be 'error' or 'skip'")
     ctrls: dict[str, ControllerFactory] = {"integrator": lambda p: POLIntegrator(gain)}
     for name, path in (model_dirs or {}).items():
         from pathlib import Path
@@ -115,7 +130,7 @@ def standard_controllers(model_dirs: Mapping[str, str] | None = None, gain: floa
         p = Path(path)
         ckpt = p / "best.pt" if p.is_dir() else p
         if not ckpt.exists():
-            log.warning("no trained model for %r at %s: skipped", name, ckpt)
+            _missing(f"trained model {name!r}", ckpt, missing)
             continue
         ctrls[name] = (lambda p, c=str(ckpt), n=name: _named(load_controller(c), n))
     if oracle:
@@ -124,13 +139,14 @@ def standard_controllers(model_dirs: Mapping[str, str] | None = None, gain: floa
 
 
 def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35, oracle: bool = True,
-                       baselines: bool = True) -> dict[str, ControllerFactory]:
+                       baselines: bool = True, missing: str = "error") -> dict[str, ControllerFactory]:
     """``standard_controllers`` with the models trained for ``preset`` (``paths.model_dir``)
     and, with ``baselines``, the optimised-gain integrator and the linear predictor fitted
-    by ``02_training`` (skipped with a warning where they do not exist yet)."""
+    by ``02_training``; ``missing`` as in :func:`standard_controllers` for each of them."""
     from . import paths
 
-    base = standard_controllers({m: paths.model_dir(preset, m) for m in models}, gain=gain, oracle=False)
+    base = standard_controllers({m: paths.model_dir(preset, m) for m in models}, gain=gain, oracle=False,
+                                missing=missing)
     ctrls = {"integrator": base.pop("integrator")}
     if baselines:
         scan = paths.model_dir(preset, "gain_scan") / "gain_scan.nc"
@@ -140,7 +156,7 @@ def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35
             table = best_gains(xr.load_dataset(scan, engine="h5netcdf"))
             ctrls["integrator_opt"] = lambda p, t=table: OptimisedIntegrator(t, p.magnitude, p.r0_m)
         else:
-            log.warning("no gain scan at %s: optimised integrator skipped", scan)
+            _missing("gain scan (optimised integrator)", scan, missing)
         lin = paths.model_dir(preset, "linear") / "linear.pt"
         if lin.exists():
             from .control.linear import LinearPredictiveController, LinearPredictor
@@ -148,7 +164,7 @@ def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35
             pred = LinearPredictor.load(lin)
             ctrls["linear"] = lambda p, q=pred: LinearPredictiveController(q, name="linear")
         else:
-            log.warning("no linear predictor at %s: skipped", lin)
+            _missing("linear predictor", lin, missing)
     ctrls.update(base)
     if oracle:
         ctrls["oracle"] = lambda p: Oracle()

@@ -43,8 +43,13 @@ def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bo
     for nb in tqdm(nbs, desc=f"notebooks ({preset})", unit="nb", disable=not progress):
         t = time.perf_counter()
         log.info("running %s", nb.name)
-        papermill.execute_notebook(str(nb), str(out_dir / nb.name), parameters={"preset": preset},
-                                   kernel_name="python3", cwd=str(paths.notebooks_dir()), progress_bar=False)
+        try:
+            papermill.execute_notebook(str(nb), str(out_dir / nb.name), parameters={"preset": preset},
+                                       kernel_name="python3", cwd=str(paths.notebooks_dir()), progress_bar=False)
+        except papermill.PapermillExecutionError as err:  # one line: the notebook, the error, where to look
+            raise RuntimeError(f"notebook {nb.name} failed in cell {err.exec_count}: {err.ename}: "
+                               f"{str(err.evalue).splitlines()[0] if err.evalue else ''} "
+                               f"(executed copy: {out_dir / nb.name})") from err
         _record_timing(preset, nb.stem, time.perf_counter() - t)
     log.info("MPLBACKEND=%s", env_backend)
     return write_summary(preset)
@@ -65,12 +70,16 @@ def _fmt(x: float) -> str:
 
 def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
     """Markdown tables of the headline numbers found in ``results/`` (whatever exists)."""
-    import numpy as np
     import xarray as xr
 
     from .experiments import PAPER
 
     res = paths.results_dir(preset)
+    result_names = ("11_strehl_vs_magnitude", "12_single_runs", "13_wind_speed", "14_r0", "17_outer_scale",
+                    "02_training_open_loop")
+    if not any((res / f"{n}.nc").exists() for n in result_names):
+        raise FileNotFoundError(f"no results in {res} to summarise (none of {', '.join(n + '.nc' for n in result_names)}); "
+                                f"run aoc reproduce --preset {preset} first")
     if timings is None and (res / "timings.json").exists():
         timings = json.loads((res / "timings.json").read_text())
     lines = [f"# aocompanion results — preset `{preset}`", ""]
@@ -151,6 +160,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="quick", choices=paths.PRESETS)
     p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="notebooks to run (e.g. 12_single_runs or single_runs)")
     p.add_argument("--summary-only", action="store_true", help="rewrite results/summary.md from existing results")
+
+
+RESUME = "again"  # notebooks whose outputs exist continue where they stopped (02_training resumes)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -18,3 +18,28 @@ def gemini():
     from aocompanion.sim.loop import AOSystem
 
     return AOSystem.cached(preset("gemini"))
+
+
+@pytest.fixture(scope="session")
+def campaign(tmp_path_factory):
+    """A 20-simulation random-walk campaign (and another of another seed), the linear
+    predictor fitted on the first and a smoke dense run on it, made through ``aoc``.
+    Tests must not modify them (copy first)."""
+    from aocompanion.cli import main
+    from aocompanion.config import preset
+    from aocompanion.data.campaign import Campaign
+    from aocompanion.data.generate import RandomWalkSimulator, generate
+
+    d = tmp_path_factory.mktemp("campaign")
+    store = d / "c.zarr"
+    generate(store, Campaign(n_sims=20, seed=3, sims_per_chunk=10), preset("gemini"),
+             simulator=RandomWalkSimulator(), workers=0, progress=False)
+    other = d / "other.zarr"
+    generate(other, Campaign(n_sims=20, seed=4, sims_per_chunk=10), preset("gemini"),
+             simulator=RandomWalkSimulator(), workers=0, progress=False)
+    lin = d / "linear.pt"
+    assert main(["fit-linear", "--data", str(store), "--out", str(lin)]) == 0
+    run = d / "dense"
+    assert main(["train", "--model", "dense", "--data", str(store), "--out", str(run), "--preset", "smoke",
+                 "--max-steps-per-epoch", "2", "--skip-from", str(lin), "--no-progress"]) == 0
+    return {"store": store, "other": other, "linear": lin, "dense": run, "dir": d}

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from aocompanion.config import preset
 from aocompanion.control.linear import system_phase_metric

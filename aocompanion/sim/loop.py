@@ -96,10 +96,25 @@ class AOSystem:
         return matmul_right(best_fit_command(self.calibration, self.dm, self.pupil, opd_nm),
                             self.calibration.interaction_matrix.T)
 
+    # the screens move by extruding one row or column per pixel crossed: beyond this many
+    # pixels per frame a frame costs more than the rest of the loop together
+    MAX_WIND_PX_PER_FRAME = 16.0
+
+    def check_wind(self, wind_speed_mps: torch.Tensor) -> None:
+        """ValueError when a wind moves a screen more than ``MAX_WIND_PX_PER_FRAME`` pixels a frame."""
+        px = float(wind_speed_mps.max()) / self.cfg.pixel_scale_m / self.cfg.loop.frame_rate_hz
+        if px > self.MAX_WIND_PX_PER_FRAME:
+            limit = self.MAX_WIND_PX_PER_FRAME * self.cfg.pixel_scale_m * self.cfg.loop.frame_rate_hz
+            raise ValueError(f"wind_speed_mps = {float(wind_speed_mps.max()):g} moves the screen {px:.3g} pixels per "
+                             f"frame; accepted up to {self.MAX_WIND_PX_PER_FRAME:g} pixels per frame, i.e. "
+                             f"[0, {limit:g}] m/s at {self.cfg.pixel_scale_m:g} m pixels and "
+                             f"{self.cfg.loop.frame_rate_hz:g} Hz")
+
     def atmosphere(self, params: SimParams) -> LayeredAtmosphere:
         a = self.cfg.atmosphere
         if params.n_layers != a.n_layers:
             raise ValueError(f"params have {params.n_layers} layers but the configuration has {a.n_layers}")
+        self.check_wind(params.wind_speed_mps)
         return LayeredAtmosphere(
             n_px=self.cfg.n_pupil_px, dx_m=self.cfg.pixel_scale_m, margin_px=a.screen_margin_px,
             r0_wavelength_m=a.r0_wavelength_m, seeds=params.seed, r0_m=params.r0_m, L0_m=params.L0_m,
@@ -153,6 +168,8 @@ class AOSystem:
         zero_cmd = torch.zeros(B, self.dm.n_act, device=dev)
         queue = collections.deque([zero_cmd] * delay)
         changes = {int(w.frame): w for w in (wind_changes or [])}
+        for w in changes.values():
+            self.check_wind(torch.as_tensor(w.wind_speed_mps, dtype=torch.float64))
 
         n_rec = len(record)
         pol_rec = torch.zeros(B, n_rec, self.n_slopes)

@@ -9,6 +9,14 @@ import torch
 
 from ..config import SystemConfig
 
+# Physical ranges (accepted, both ends included). r0 at its reference wavelength (500 nm):
+# below a centimetre or above a metre no site has it, and the pupil sampling (cm-scale pixels)
+# could not represent it; L0 beyond 10 km is indistinguishable from Kolmogorov over an 8 m
+# pupil, and the screens' lowest frequencies overflow float32 long before 1e12 m (a NaN Strehl).
+R0_RANGE_M = (0.01, 1.0)
+L0_RANGE_M = (1.0, 1.0e4)
+WIND_SPEED_MAX_MPS = 1000.0  # beyond any atmosphere; the per-frame bound is AOSystem's
+
 
 def _as(t, dtype) -> torch.Tensor:
     return torch.as_tensor(t, dtype=dtype).cpu()
@@ -54,14 +62,16 @@ class SimParams:
             t = getattr(self, f)
             if t.ndim != 2 or t.shape[0] != B or t.shape != self.wind_speed_mps.shape:
                 raise ValueError(f"{f} has shape {tuple(t.shape)}, expected ({B}, n_layers)")
-        if not bool((self.r0_m > 0).all() and torch.isfinite(self.r0_m).all()):
-            raise ValueError(f"r0_m must be finite and > 0 (accepted range (0, inf)), got {self.r0_m.tolist()}")
-        if not bool((self.L0_m > 0).all() and torch.isfinite(self.L0_m).all()):
-            raise ValueError(f"L0_m must be finite and > 0 (accepted range (0, inf)), got {self.L0_m.tolist()}")
+        for f, (lo, hi) in (("r0_m", R0_RANGE_M), ("L0_m", L0_RANGE_M)):
+            t = getattr(self, f)
+            if not bool(((t >= lo) & (t <= hi)).all()):  # NaN fails both comparisons
+                raise ValueError(f"{f} must be in [{lo:g}, {hi:g}] m (accepted range), got {t.tolist()}")
         if not bool(torch.isfinite(self.magnitude).all()) or bool((self.magnitude.abs() > 30).any()):
             raise ValueError(f"magnitude must be finite, in [-30, 30], got {self.magnitude.tolist()}")
-        if not bool((self.wind_speed_mps >= 0).all() and torch.isfinite(self.wind_speed_mps).all()):
-            raise ValueError("wind_speed_mps must be finite and >= 0 (accepted range [0, inf))")
+        v = self.wind_speed_mps
+        if not bool(((v >= 0) & (v <= WIND_SPEED_MAX_MPS)).all()):
+            raise ValueError(f"wind_speed_mps must be in [0, {WIND_SPEED_MAX_MPS:g}] m/s (accepted range), "
+                             f"got {v.tolist()}")
         if not bool(torch.isfinite(self.wind_dir_deg).all()):
             raise ValueError("wind_dir_deg must be finite")
 

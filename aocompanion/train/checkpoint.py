@@ -19,11 +19,15 @@ it loads with ``torch.load(weights_only=True)`` (no pickled code is executed on 
   mixed precision, which were all fp32). The weights are float32 in either precision.
 
 Writes are atomic (temporary file + ``os.replace``) so a kill during a save leaves the
-previous checkpoint intact.
+previous checkpoint intact. Every file written since issue 15 carries ``sha256``, a digest of
+its content (:func:`content_digest`), checked on load: ``torch.load`` reads flipped bytes
+inside a tensor without complaint (the zip records' CRCs are not checked), so damaged weights
+would otherwise load silently. Files without it (written before) load with a warning.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import pickle
 import random
@@ -34,6 +38,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from aocompanion.checksum import content_digest
+
+log = logging.getLogger(__name__)
+
 FORMAT = "aocompanion-predictor"
 VERSION = 1
 REQUIRED = ("format", "version", "kind", "model_config", "mask", "scale_arcsec", "model")
@@ -43,11 +51,22 @@ class CheckpointError(RuntimeError):
     """A checkpoint file is missing, truncated, corrupted or not one of ours."""
 
 
+def non_finite_count(state: dict[str, torch.Tensor]) -> tuple[int, int]:
+    """(non-finite values, all values) over the floating-point tensors of a state_dict."""
+    bad = total = 0
+    for t in state.values():
+        if isinstance(t, torch.Tensor) and t.is_floating_point():
+            bad += int((~torch.isfinite(t)).sum())
+            total += t.numel()
+    return bad, total
+
+
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
-    """Atomically write ``payload`` (plus format and version) to ``path``."""
+    """Atomically write ``payload`` (plus format, version and content digest) to ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = {"format": FORMAT, "version": VERSION, **payload}
+    data["sha256"] = content_digest(data)
     tmp = path.with_name(path.name + ".tmp")
     torch.save(data, tmp)
     os.replace(tmp, path)
@@ -75,6 +94,11 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     missing = [k for k in REQUIRED if k not in data]
     if missing:
         raise CheckpointError(f"checkpoint {path} lacks {', '.join(missing)}")
+    if "sha256" not in data:
+        log.warning("checkpoint %s carries no checksum (written before checksums): not verified", path)
+    elif content_digest(data) != data["sha256"]:
+        raise CheckpointError(f"checkpoint {path} is corrupted: its content does not match its sha256 "
+                              f"checksum; restore it from a copy or retrain")
     return data
 
 
@@ -97,7 +121,12 @@ def predictor_from_checkpoint(path: str | os.PathLike) -> tuple[torch.nn.Module,
     directory (best.pt, else last.pt)."""
     from aocompanion.models import build_predictor
 
-    ck = load_checkpoint(resolve_checkpoint(path))
+    path = resolve_checkpoint(path)
+    ck = load_checkpoint(path)
+    bad, total = non_finite_count(ck["model"])
+    if bad:
+        raise CheckpointError(f"checkpoint {path} holds non-finite weights ({bad} of {total} values are "
+                              f"nan or inf): the training that wrote it diverged; it cannot be used")
     model = build_predictor(ck["kind"], ck["model_config"], mask=ck["mask"])
     model.load_state_dict(ck["model"])
     return model.eval(), ck

@@ -7,11 +7,16 @@ Runs as is on one CPU or GPU, and data-parallel under ``torchrun`` with no chang
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import logging
 
+from aocompanion.cli_types import finite_float, non_negative_int, positive_float, positive_int, seed
 from aocompanion.train.presets import PRESETS, train_preset
 
 log = logging.getLogger(__name__)
+
+RESUME = "--resume"  # Ctrl-C: cli.main prints this command with --resume
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -20,29 +25,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="directory for checkpoints and metrics")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="quick",
                         help="network widths and training length (default: quick)")
-    parser.add_argument("--gamma", type=float, default=None, help="adversarial weight (default 5)")
+    parser.add_argument("--gamma", type=finite_float, default=None, help="adversarial weight (default 5)")
     parser.add_argument("--no-prior", action="store_true", help="no discriminator (gamma 0)")
     parser.add_argument("--prior-real", choices=("input", "target"), default="input",
                         help="what the discriminator calls real: the newest input POL frame (paper, "
                              "default) or the best-fit target slopes")
     parser.add_argument("--skip-from", default=None, metavar="LINEAR_PT",
                         help="a fitted linear MMSE predictor (02_training's linear.pt) as the skip "
-                             "connection: the network starts as it and learns a residual")
-    parser.add_argument("--epochs", type=int, default=None, help="epochs (default: the preset's)")
-    parser.add_argument("--batch-size", type=int, default=None, help="batch per process (default 32)")
-    parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-4)")
-    parser.add_argument("--max-steps-per-epoch", type=int, default=None,
+                             "connection: the network starts as it and learns a residual; required by "
+                             "the presets built on it (quick, smoke) unless --paper-skip")
+    parser.add_argument("--paper-skip", action="store_true",
+                        help="the paper's skip (the newest input frame) even where the preset builds on "
+                             "the linear predictor")
+    parser.add_argument("--epochs", type=positive_int, default=None, help="epochs (default: the preset's)")
+    parser.add_argument("--batch-size", type=positive_int, default=None, help="batch per process (default 32)")
+    parser.add_argument("--lr", type=positive_float, default=None, help="Adam learning rate (default 1e-4)")
+    parser.add_argument("--max-steps-per-epoch", type=positive_int, default=None,
                         help="cap optimiser steps per epoch (default: the preset's)")
     parser.add_argument("--precision", choices=("fp32", "bf16", "auto"), default="auto",
                         help="training arithmetic: bf16 autocast with float32 master weights, fp32, or "
                              "auto (default): bf16 where the CPU/GPU has native bf16 (AMX-BF16, "
                              "AVX512-BF16), else fp32; a resumed run must use its checkpoint's")
-    parser.add_argument("--seed", type=int, default=0, help="initialisation and sample-order seed")
-    parser.add_argument("--checkpoint-every", type=int, default=200,
+    parser.add_argument("--seed", type=seed, default=0, help="initialisation and sample-order seed")
+    parser.add_argument("--checkpoint-every", type=non_negative_int, default=200,
                         help="also write last.pt every N steps inside an epoch (0: epoch ends only)")
-    parser.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    parser.add_argument("--workers", type=non_negative_int, default=0, help="DataLoader worker processes")
     parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
-    parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    resume = parser.add_mutually_exclusive_group()
+    resume.add_argument("--resume", action="store_true", help="continue the run in OUT (OUT/last.pt must exist)")
+    resume.add_argument("--resume-if-present", action="store_true",
+                        help="continue the run in OUT if there is one, else start one (for scripts)")
+    resume.add_argument("--overwrite", action="store_true", help="start a new run, replacing the one in OUT")
+    parser.add_argument("--force", action="store_true",
+                        help="resume even though --data is another campaign than the run was trained on")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -56,10 +71,42 @@ def _datasets(store: str, history: int):
     return train, (val if len(val) else None)
 
 
+def campaign_id(store: str) -> str:
+    """A short identity of the campaign in ``store``: sha256 of its configuration (what was
+    simulated: sizes, seed, distributions, timing), not of its path, so a campaign
+    regenerated on another machine is the same campaign."""
+    from aocompanion.data.store import open_store
+
+    text = json.dumps(open_store(store).campaign.to_dict(), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from aocompanion.device import resolve_device
     from aocompanion.train.trainer import TrainConfig, Trainer
 
+    resolve_device(args.device, default="auto")  # a clear error now, not inside the first batch
     preset = train_preset(args.preset)
+    if args.skip_from and args.paper_skip:
+        raise ValueError("--skip-from and --paper-skip exclude each other")
+    if preset.linear_skip and not args.skip_from and not args.paper_skip:
+        raise ValueError(f"--preset {args.preset} builds its networks on the linear MMSE predictor: pass "
+                         f"--skip-from LINEAR_PT (fit one with aoc fit-linear), or --paper-skip for the paper's "
+                         f"newest-frame skip")
+    if not Path(args.data).exists():
+        raise FileNotFoundError(f"--data {args.data}: no campaign store there (make one with aoc dataset)")
+    if args.skip_from and not Path(args.skip_from).is_file():
+        raise FileNotFoundError(f"--skip-from {args.skip_from}: no linear predictor there (aoc fit-linear)")
+    out = Path(args.out)
+    held = [n for n in ("last.pt", "best.pt", "metrics.csv") if (out / n).exists()]
+    if held and not (args.resume or args.resume_if_present or args.overwrite):
+        raise FileExistsError(f"--out {out} already holds a training run ({', '.join(held)}); pass --resume to "
+                              f"continue it, --overwrite to replace it, or another --out")
+    if args.resume and not (out / "last.pt").exists():
+        raise FileNotFoundError(f"--resume: {out / 'last.pt'} does not exist, there is no run to resume; "
+                                f"drop --resume to start a new one")
     model_cfg = preset.model_config(args.model)
     train, val = _datasets(args.data, model_cfg["history"])
     cfg = TrainConfig(
@@ -83,8 +130,10 @@ def run(args: argparse.Namespace) -> int:
     )
     info = train.describe() if hasattr(train, "describe") else {"store": str(args.data)}
     info["preset"] = args.preset
-    trainer = Trainer(cfg, train, val, args.out, device=args.device, data_info=info)
-    result = trainer.fit(resume=args.resume)
+    info["campaign_id"] = campaign_id(args.data)
+    trainer = Trainer(cfg, train, val, args.out, device=args.device, data_info=info, force_data=args.force)
+    result = trainer.fit(resume=True if args.resume else ("if-present" if args.resume_if_present else False),
+                         overwrite=args.overwrite)
     if trainer.rank == 0 and result.history:
         last = result.history[-1]
         print(f"{args.model} ({args.preset}, {trainer.precision}): {len(result.history)} epochs, train L1 {last['train_l1']:.4g}, "

@@ -19,6 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--structure", choices=STRUCTURES, default="modal",
                         help="per-mode filters (default; the only one usable as --skip-from) or the full map")
     parser.add_argument("--system", default="gemini", help="system preset the campaign was simulated with")
+    parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -27,11 +28,15 @@ def run(args: argparse.Namespace) -> int:
     from aocompanion.data.samples import TrainingSamples
     from aocompanion.sim.loop import AOSystem
 
+    from aocompanion.outputs import check_output
+
+    out = check_output(args.out, option="--out", suffixes=(".pt",), overwrite=args.overwrite)
+    if not Path(args.data).exists():
+        raise FileNotFoundError(f"--data {args.data}: no campaign store there (make one with aoc dataset)")
     system = AOSystem.cached(preset(args.system))
     train, val = TrainingSamples(args.data, split="train"), TrainingSamples(args.data, split="val")
     predictor = fit_from_samples(train, val, system.context, phase=system_phase_metric(system),
                                  structure=args.structure)
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     predictor.save(out)
     print(f"linear MMSE predictor ({predictor.structure}, K={predictor.n_modes}, H={predictor.history}, "

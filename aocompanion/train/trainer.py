@@ -64,6 +64,7 @@ from aocompanion.models.discriminator import Discriminator, DiscriminatorConfig
 from aocompanion.train.checkpoint import (
     CheckpointError,
     load_checkpoint,
+    non_finite_count,
     rng_state,
     save_checkpoint,
     set_rng_state,
@@ -75,6 +76,11 @@ PRIOR_REAL = ("input", "target")
 PRECISIONS = ("fp32", "bf16", "auto")
 METRIC_COLUMNS = ("epoch", "train_l1", "train_adv", "disc_loss", "disc_acc", "val_l1", "seconds",
                   "samples_per_s")
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss or the weights became non-finite: training stops, and the last checkpoint
+    written before (a good one) is left as it is."""
 
 
 @dataclass(frozen=True)
@@ -311,14 +317,17 @@ class Trainer:
     scale_arcsec : normalisation of the data (default: ``train_data.scale_arcsec``); stored
         in the checkpoint so the controller can undo it.
     device : 'cpu' / 'cuda' / None (CUDA when present; the local rank's GPU under torchrun).
-    data_info : JSON-able description of the data, stored in the checkpoint.
+    data_info : JSON-able description of the data, stored in the checkpoint; its
+        ``campaign_id`` (when present) identifies the campaign, and a resume on data with
+        another id is refused unless ``force_data``.
     """
 
     def __init__(self, config: TrainConfig, train_data: Dataset, val_data: Dataset | None,
                  out_dir: str | os.PathLike, mask: torch.Tensor | None = None,
                  scale_arcsec: float | None = None, device: str | torch.device | None = None,
-                 data_info: dict | None = None) -> None:
+                 data_info: dict | None = None, force_data: bool = False) -> None:
         self.config = config
+        self.force_data = bool(force_data)
         self.out_dir = Path(out_dir)
         self.train_data, self.val_data = train_data, val_data
         mask = mask if mask is not None else getattr(train_data, "mask", None)
@@ -357,6 +366,8 @@ class Trainer:
             raise ValueError(f"targets must be [2, {n_sub}, {n_sub}], got {list(sample_y.shape)}")
 
         skip_filter = None
+        # what the network's skip connection is, recorded in every checkpoint
+        self.skip_info: dict = {"kind": str(model_cfg.get("skip", "last"))}  # "last": the newest frame
         if config.skip_from is not None:
             skip_filter = self._skip_filter(config.skip_from, int(model_cfg["history"]))
             model_cfg.update(skip="modal", modes=int(skip_filter[1].shape[0]))
@@ -408,6 +419,10 @@ class Trainer:
         if not Path(path).exists():
             raise FileNotFoundError(f"TrainConfig.skip_from: no linear predictor at {path}")
         lp = LinearPredictor.load(path)
+        from aocompanion.checksum import content_digest
+
+        self.skip_info = {"kind": "linear-mmse", "linear_predictor": str(path),
+                          "linear_sha256": content_digest(lp.state_dict())}
         if lp.history != history or lp.lead != self.lead:
             raise ValueError(f"skip_from {path}: the linear predictor has history {lp.history}, lead {lp.lead}; "
                              f"the model and data have history {history}, lead {self.lead}")
@@ -541,10 +556,16 @@ class Trainer:
             "data": self.data_info,
             "world_size": self.world,
             "precision": self.precision,
+            "skip": dict(self.skip_info),
         }
 
     def _save(self, name: str) -> Path | None:
         path = self.out_dir / name
+        bad, total = non_finite_count(self.model.state_dict())
+        if bad:  # never replace a good checkpoint with a diverged one
+            raise TrainingDiverged(f"training diverged at epoch {self.epoch + 1}, step {self.step}: {bad} of "
+                                   f"{total} weights are nan or inf; {path} was not written, the previous "
+                                   f"checkpoint in {self.out_dir} is kept")
         if self.rank == 0:
             save_checkpoint(path, self._payload())
         if self.distributed:
@@ -563,6 +584,13 @@ class Trainer:
                                   f"another output directory, or delete {Path(path).parent} to start over")
         if "opt_p" not in ck or "rng" not in ck:
             raise CheckpointError(f"checkpoint {path} has no training state to resume from")
+        saved_id = (ck.get("data") or {}).get("campaign_id")
+        this_id = self.data_info.get("campaign_id")
+        if saved_id and this_id and saved_id != this_id and not self.force_data:
+            raise CheckpointError(f"checkpoint {path} was trained on campaign {saved_id} "
+                                  f"({(ck.get('data') or {}).get('store')}), this run reads campaign {this_id} "
+                                  f"({self.data_info.get('store')}); resume on the same data, or pass --force "
+                                  f"to continue on this one")
         if (ck.get("discriminator") is None) != (self.disc is None):
             raise CheckpointError(f"checkpoint {path} was trained with prior="
                                   f"{ck.get('discriminator') is not None}, this run has prior={self.disc is not None}")
@@ -607,19 +635,34 @@ class Trainer:
         plot_metrics(self.history_rows, self.out_dir / "metrics.png", title=f"{self.config.kind} predictor")
 
     # --- the loop ------------------------------------------------------------------------
-    def fit(self, resume: bool = False, stop_after_steps: int | None = None) -> TrainResult:
+    def fit(self, resume: bool | str = False, stop_after_steps: int | None = None,
+            overwrite: bool = False) -> TrainResult:
         """Train up to ``config.epochs`` epochs.
 
-        resume : continue from ``out_dir/last.pt`` when it exists.
+        resume : True: continue from ``out_dir/last.pt`` (FileNotFoundError when it does not
+            exist); ``"if-present"``: continue from it when it exists, else start; False:
+            start a new run.
+        overwrite : a new run may replace the checkpoints already in ``out_dir``; without it
+            a new run into a directory holding any is refused (FileExistsError).
         stop_after_steps : stop (as if killed) once this many optimiser steps are done in
             total, after writing last.pt; for tests of resumption.
+
+        Raises :class:`TrainingDiverged` (writing nothing) when the loss or the weights
+        become non-finite.
         """
+        if resume not in (True, False, "if-present"):
+            raise ValueError(f"resume = {resume!r} must be True, False or 'if-present'")
         cfg = self.config
         last = self.out_dir / "last.pt"
+        existing = [n for n in ("last.pt", "best.pt", "metrics.csv") if (self.out_dir / n).exists()]
         if resume and last.exists():
             self.resume_from(last)
-        elif resume:
-            log.warning("--resume: %s does not exist, starting from scratch", last)
+        elif resume is True:
+            raise FileNotFoundError(f"--resume: {last} does not exist, there is no run to resume; "
+                                    f"drop --resume to start a new one")
+        elif existing and not overwrite:
+            raise FileExistsError(f"{self.out_dir} already holds a training run ({', '.join(existing)}); pass "
+                                  f"--resume to continue it, --overwrite to replace it, or another --out")
         self.model.train()
         if self.disc is not None:
             self.disc.train()
@@ -632,6 +675,14 @@ class Trainer:
             for x, y in self.loader:
                 x, y = self._batch(x, y)
                 m = self._train_step(x, y)
+                if not (math.isfinite(m["l1"]) and (self.disc is None or math.isfinite(m["adv"]))):
+                    if bar is not None:
+                        bar.close()
+                    raise TrainingDiverged(
+                        f"training diverged at epoch {self.epoch + 1}, step {self.step + 1}: the loss is "
+                        f"{m['l1'] if not math.isfinite(m['l1']) else m['adv']} (non-finite inputs, or a "
+                        f"learning rate too high); nothing was written, the previous checkpoint in "
+                        f"{self.out_dir} is kept")
                 b = len(x)
                 self.step += 1
                 self.position += b
@@ -666,6 +717,10 @@ class Trainer:
         l1, adv, dloss, dcorrect, n = sums.tolist()
         seconds = self.partial["seconds"]
         val = self.evaluate()
+        if self.val_data is not None and not math.isfinite(val):
+            raise TrainingDiverged(f"training diverged at epoch {self.epoch + 1}: the validation L1 is {val} "
+                                   f"(non-finite validation data, or diverged weights); nothing was written, "
+                                   f"the previous checkpoint in {self.out_dir} is kept")
         row = {
             "epoch": self.epoch + 1,
             "train_l1": l1 / n,
