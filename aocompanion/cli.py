@@ -92,7 +92,12 @@ def _bench(args: argparse.Namespace) -> int:
         from aocompanion.device import resolve_device
 
         resolve_device(args.device)
-    result = fn(quick=args.quick, device=args.device)
+    extra = {}
+    if args.checkpoint is not None:
+        if args.name != "infer":
+            raise ValueError(f"--checkpoint is an option of aoc bench infer, not of aoc bench {args.name}")
+        extra["checkpoint"] = args.checkpoint
+    result = fn(quick=args.quick, device=args.device, **extra)
     print(json.dumps(result, indent=None if args.json else 2))
     return 0
 
@@ -115,6 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true", help="one-line JSON")
     b.add_argument("--quick", action="store_true", help="fewer repetitions (for tests)")
     b.add_argument("--device", default=None, help="cpu or cuda (default: all available)")
+    b.add_argument("--checkpoint", default=None,
+                   help="infer: a trained paper-width dense CNN; adds the closed-loop parity of the winning runtime")
     b.set_defaults(_run=_bench)
     return parser
 

@@ -235,3 +235,33 @@ def test_modal_filter_rejects_wrong_shapes():
         f.load_filter(torch.zeros(3, 2, 16, 16), torch.zeros(3, 5))
     with pytest.raises(ValueError, match="frames must be"):
         f(torch.zeros(1, 5, 2, 16, 16))
+
+
+def test_bench_infer_carries_the_closed_loop_parity_of_its_winner(tmp_path, monkeypatch, gemini):
+    """With a paper-width dense checkpoint, ``bench_infer`` runs the paired closed loop of the
+    winning entry. The winner is forced to eager fp32 (the timing table is stubbed: this test
+    checks the plumbing, the bench's timing has its own test), whose controller is the module
+    bit for bit, so the paired Strehl must agree exactly; a quick-width checkpoint is refused."""
+    from aocompanion.models import bench, build_predictor
+    from aocompanion.train.checkpoint import save_checkpoint
+
+    def ckpt(name, cfg):
+        torch.manual_seed(0)
+        model = build_predictor("dense", cfg.to_dict(), mask=gemini.wfs.valid.cpu())
+        return save_checkpoint(tmp_path / name, {"kind": "dense", "model_config": model.config.to_dict(),
+                                                 "mask": gemini.wfs.valid.cpu(), "scale_arcsec": 0.05,
+                                                 "model": model.state_dict()})
+
+    paper = ckpt("paper.pt", bench.WIDTHS["paper"]["dense"])
+    table = {"eager-fp32-1t": {"runtime": "eager", "precision": "fp32", "threads": 1, "p50_ms": 1.0, "p99_ms": 1.1,
+                               "gflop_s": 1.0}}
+    table["best"] = {"entry": "eager-fp32-1t", **table["eager-fp32-1t"]}
+    monkeypatch.setattr(bench, "_cpu_entries", lambda *a, **k: {k2: dict(v) for k2, v in table.items()})
+    result = bench.bench_infer(quick=True, device="cpu", checkpoint=str(paper))
+    par = result["parity"]
+    assert par["entry"] == "eager-fp32-1t" and par["checkpoint"]["sha256"]
+    assert set(par["per_magnitude"]) == {"8", "16"}
+    for row in par["per_magnitude"].values():
+        assert len(row["diff"]) == 2 and all(d == 0 for d in row["diff"])
+    with pytest.raises(ValueError, match="paper-width"):
+        bench.bench_infer(quick=True, device="cpu", checkpoint=str(ckpt("quick.pt", bench.WIDTHS["quick"]["dense"])))

@@ -198,10 +198,35 @@ def _cuda_entries(kind: str, width: str, reps: int, warmup: int) -> dict:
                       "p99_ms": round(p99, 4), "gflop_s": round(flops / (p50 * 1e-3) / 1e9, 2)}}
 
 
-def bench_infer(quick: bool = False, device: str | None = None, realtime: bool = True) -> dict:
+def bench_infer(quick: bool = False, device: str | None = None, realtime: bool = True,
+                checkpoint: str | None = None, parity_sims: int = 10) -> dict:
     """Latency table (module docstring). ``quick``: few repetitions and no inductor (tests);
     ``device``: 'cpu' or 'cuda' (default: cpu, and cuda when available; on cuda eager fp32 only);
-    ``realtime``: time under SCHED_FIFO where permitted."""
+    ``realtime``: time under SCHED_FIFO where permitted.
+
+    checkpoint : a trained paper-width dense CNN (training directory or file). Then
+        ``parity`` holds the closed-loop cost of the winning CPU entry of the paper-width dense
+        CNN: :func:`aocompanion.control.learned.closed_loop_parity` of that runtime, precision
+        and thread count against eager fp32, ``parity_sims`` paired simulations at magnitudes
+        8 and 16 (with ``quick``: 2 simulations of 120 frames, a smoke check only), and the
+        checkpoint's identity (sha256, model config, campaign, epochs).
+    """
+    ck_info = None
+    if checkpoint is not None:  # checked before an hour of timing, not after
+        from aocompanion.train.checkpoint import predictor_from_checkpoint, resolve_checkpoint
+
+        ck_path = resolve_checkpoint(checkpoint)
+        model, ck = predictor_from_checkpoint(ck_path)
+        paper = WIDTHS["paper"]["dense"]
+        cfg = model.config
+        if ck["kind"] != "dense" or (cfg.width, cfg.blocks, cfg.layers) != (paper.width, paper.blocks, paper.layers):
+            raise ValueError(f"--checkpoint {checkpoint}: the parity is of the paper-width dense CNN "
+                             f"({paper.blocks} blocks x {paper.layers} layers x {paper.width}); this checkpoint "
+                             f"holds a {ck['kind']} model {ck['model_config']}")
+        ck_info = {"path": str(ck_path), "sha256": ck.get("sha256"), "model_config": ck["model_config"],
+                   "skip": ck.get("skip"), "epochs": ck.get("epoch"), "best_val_l1": ck.get("best_val"),
+                   "precision": ck.get("precision"), "data": {k: (ck.get("data") or {}).get(k) for k in
+                                                              ("store", "campaign_id", "n_sims", "preset")}}
     if device is None:
         devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     else:
@@ -236,4 +261,14 @@ def bench_infer(quick: bool = False, device: str | None = None, realtime: bool =
         torch.set_num_threads(threads)
     result["_meta"]["loadavg_after"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     result["_meta"]["not_run"] = errors
+    if ck_info is not None and "cpu" in result:
+        from aocompanion.control.learned import closed_loop_parity
+
+        best = result["cpu"]["dense"]["paper"]["best"]
+        kw = dict(sims=2, steps=120, switch_frame=40) if quick else dict(sims=parity_sims)
+        log.info("closed-loop parity of %s with %s", best["entry"], ck_info["path"])
+        parity = closed_loop_parity(ck_info["path"], runtime=best["runtime"], precision=best["precision"],
+                                    threads=best["threads"], **kw)
+        result["parity"] = {"entry": best["entry"], "p99_ms": best["p99_ms"], "checkpoint": ck_info,
+                            "tolerance_strehl": 0.002, **parity}
     return result
