@@ -91,6 +91,8 @@ class Observation:
     best_fit_slopes : [B, n_slopes] noise-free s*(t) = D F+ Phi(t), arcsec. Privileged
         truth for zero-latency reference controllers (the oracle); the loop computes it only
         for them and for recorded frames, so other controllers may see ``None``.
+    best_fit_command : [B, n_act] F+ Phi(t), nm: the DM's least-squares fit of the phase, the
+        same privileged truth before the interaction and command matrices (``None`` as above).
     """
 
     frame: int
@@ -98,6 +100,7 @@ class Observation:
     residual_slopes: torch.Tensor | None
     command: torch.Tensor
     best_fit_slopes: torch.Tensor | None = None
+    best_fit_command: torch.Tensor | None = None
 
 
 @runtime_checkable

@@ -29,7 +29,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--burn-in", type=non_negative_int, default=100, help="frames excluded from Strehl (default 100)")
     p.add_argument("--seed", type=seed, default=0, help="seed of the first simulation (default 0)")
     p.add_argument("--batch", type=positive_int, default=1, help="simulations, seeds seed..seed+B-1 (default 1)")
-    p.add_argument("--controller", choices=("integrator", "oracle", "open"), default="integrator")
+    p.add_argument("--controller", choices=("integrator", "oracle", "lagged-oracle", "dm-best-fit", "open"),
+                   default="integrator",
+                   help="integrator (POL, default); oracle: M s*(t), no lag, no noise; lagged-oracle: the oracle's "
+                        "command after the loop's delay; dm-best-fit: the DM's least-squares fit F+ Phi(t) (the "
+                        "fitting error); open: no correction")
+    p.add_argument("--no-noise", action="store_true", help="no photon or read noise in the wavefront sensor")
     p.add_argument("--gain", type=finite_float, default=None, help="integrator gain (default 0.35)")
     p.add_argument("--wfs-mode", choices=("diffractive", "geometric"), default=None)
     p.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -41,7 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..control.integrator import POLIntegrator
-    from ..control.reference import OpenLoop, Oracle
+    from ..control.reference import DMBestFit, LaggedOracle, OpenLoop, Oracle
     from ..device import resolve_device
     from ..outputs import check_output
     from .loop import AOSystem
@@ -78,12 +83,13 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"aoc simulate: {err}", file=sys.stderr)
         return 2
-    controller = {"integrator": lambda: POLIntegrator(cfg.loop.gain), "oracle": Oracle, "open": OpenLoop}[args.controller]()
+    controller = {"integrator": lambda: POLIntegrator(cfg.loop.gain), "oracle": Oracle, "lagged-oracle": LaggedOracle,
+                  "dm-best-fit": DMBestFit, "open": OpenLoop}[args.controller]()
     t0 = time.perf_counter()
     system = AOSystem.cached(cfg, device)
     system.check_wind(params.wind_speed_mps)  # before the calibration and the run
     ds = system.run(params, controller, steps=args.steps, burn_in=args.burn_in,
-                    record_frames=None if args.out else [], progress=args.progress)
+                    record_frames=None if args.out else [], progress=args.progress, noise=not args.no_noise)
     seconds = time.perf_counter() - t0
     bad = [v for v in ("strehl_k", "strehl_marechal", "rms_nm") if not bool(torch.isfinite(torch.as_tensor(ds[v].values)).all())]
     if bad:  # a NaN is never a result (and not valid JSON)
@@ -106,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
         "strehl_marechal": pick(ds.strehl_marechal.values),
         "rms_nm": pick(ds.rms_nm.values[:, args.burn_in:].mean(1)),
         "photons_per_subap": pick(ds.photons_per_subap.values),
+        "noise": not args.no_noise,
         "magnitude": args.magnitude,
         "steps": args.steps,
         "burn_in": args.burn_in,

@@ -91,10 +91,13 @@ class AOSystem:
         """Photons per full subaperture per frame at the WFS for R magnitude(s)."""
         return photons_per_subaperture(self.cfg, magnitude)
 
+    def best_fit_command(self, opd_nm: torch.Tensor) -> torch.Tensor:
+        """F+ Phi for OPD maps [B, n, n] -> [B, n_act] nm: the DM's least-squares fit."""
+        return best_fit_command(self.calibration, self.dm, self.pupil, opd_nm)
+
     def best_fit_slopes(self, opd_nm: torch.Tensor) -> torch.Tensor:
         """s* = D F+ Phi for OPD maps [B, n, n] -> [B, n_slopes] arcsec."""
-        return matmul_right(best_fit_command(self.calibration, self.dm, self.pupil, opd_nm),
-                            self.calibration.interaction_matrix.T)
+        return matmul_right(self.best_fit_command(opd_nm), self.calibration.interaction_matrix.T)
 
     # the screens move by extruding one row or column per pixel crossed: beyond this many
     # pixels per frame a frame costs more than the rest of the loop together
@@ -192,10 +195,13 @@ class AOSystem:
                 if t > 0:
                     atm.advance(cfg.loop.dt_s)
                 phi = atm.piston_free_phase_nm(sc.weight)
-                # s* feeds only the zero-latency oracle and the record: skip it otherwise
-                s_star = self.best_fit_slopes(phi) if delay == 0 or t in rec_pos else None
+                # s* feeds only the zero-latency references and the record: skip it otherwise
+                c_star = s_star = None
+                if delay == 0 or t in rec_pos:
+                    c_star = self.best_fit_command(phi)
+                    s_star = matmul_right(c_star, D.T)
                 if delay == 0:
-                    c = controller.step(Observation(t, None, None, zero_cmd, s_star))
+                    c = controller.step(Observation(t, None, None, zero_cmd, s_star, c_star))
                 else:
                     c = queue.popleft()
                 resid, rms[:, t], ol_rms[:, t], var_t, strehl_frame[:, t] = sc.residual(phi, self.dm.surface_nm(c))
