@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 ControllerFactory = Callable[[SimParams], Controller]
 
 # Controllers that run from frame 0 (they are what the others are compared with).
-REFERENCE_CONTROLLERS = ("integrator", "oracle")
+REFERENCE_CONTROLLERS = ("integrator", "oracle", "lagged-oracle", "dm-best-fit")
 
 # Paper reference values (SPEC §6), reported beside ours.
 PAPER = {
@@ -67,6 +67,8 @@ class ExperimentPreset:
     wind_change_every: int = 50
     batch: int = 64
     seed: int = 10_000  # test simulations; training campaigns use other seeds
+    budget_magnitudes: tuple[float, ...] = (6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0)
+    budget_sims: int = 8  # per (magnitude, wind multiplier) point of the error budget
 
     def __post_init__(self) -> None:
         if self.n_sims < 1:
@@ -81,15 +83,15 @@ EXPERIMENT_PRESETS = {
     # seconds per notebook: for tests and nbval only
     "smoke": ExperimentPreset("smoke", n_sims=1, steps=130, sweep_sims=1, magnitudes=(8.0, 16.0),
                               wind_multipliers=(1.0, 5.0), r0_values_m=(0.1, 0.15), L0_values_m=(20.0, 30.0),
-                              L0_sims=1, psd_length_factor=1),
+                              L0_sims=1, psd_length_factor=1, budget_magnitudes=(8.0, 16.0), budget_sims=1),
     # the default of `make reproduce`: ~an hour for everything on 2 CPU cores
     # (sweeps thinned to keep the whole chain near an hour on a shared 2-core machine)
     "quick": ExperimentPreset("quick", n_sims=10, steps=500, sweep_sims=3,
                               magnitudes=(6.0, 8.0, 10.0, 12.0, 14.0, 15.0, 16.0, 18.0),
                               r0_values_m=(0.05, 0.10, 0.15, 0.20), L0_values_m=(10.0, 30.0, 100.0),
-                              L0_sims=3, psd_length_factor=2),
+                              L0_sims=3, psd_length_factor=2, budget_sims=4),
     # the paper's sizes (25 simulations per magnitude, 20x longer PSD runs)
-    "paper": ExperimentPreset("paper", n_sims=25, steps=500, L0_sims=5, psd_length_factor=20),
+    "paper": ExperimentPreset("paper", n_sims=25, steps=500, L0_sims=5, psd_length_factor=20, budget_sims=25),
 }
 
 
@@ -331,6 +333,51 @@ def wind_speed(controllers, preset="quick", cfg=None, **kw):
     ds = _points_to_dims(ds, keys, ["magnitude", "wind_multiplier"], p.sweep_sims)
     ds["wind_multiplier"].attrs.update({"long_name": "factor on the base winds [5, 10, 25] m/s"})
     return ds.drop_vars(["rms_nm", "open_loop_rms_nm", "command_max_nm"])
+
+
+def error_budget(controllers=None, preset="quick", cfg=None, progress: bool = True, **kw):
+    """The error budget (:mod:`aocompanion.error_budget`) on a grid of magnitudes
+    (``budget_magnitudes``) and wind multipliers (``wind_multipliers`` on the base winds),
+    ``budget_sims`` Table-1-mean simulations per point (the same seeds at every point).
+
+    Returns (runs, terms, predictors): the budget's runs (run, magnitude, wind_multiplier, sim),
+    their decomposition (term, ...), and, when ``controllers`` are given, those controllers'
+    paired runs on the same simulations (controller, magnitude, wind_multiplier, sim) with
+    ``removable_fraction`` per controller and point.
+    """
+    from . import error_budget as EB
+
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    base_w = torch.tensor(cfg.atmosphere.wind_speed_mps, dtype=torch.float64)
+    n = p.budget_sims
+    keys = [(m, f) for m in p.budget_magnitudes for f in p.wind_multipliers]
+    params = SimParams.concat([SimParams.from_config(cfg, batch=n, seed=p.seed + 7, magnitude=m,
+                                                     wind_speed_mps=(base_w * f).expand(n, -1)) for m, f in keys])
+    system = AOSystem.cached(cfg)
+    runs = EB.budget_runs(system, params, steps=p.steps, burn_in=p.switch_frame, batch=p.batch, progress=progress)
+
+    def to_grid(ds, dim):
+        ds = _points_to_dims(ds.drop_vars("seed"), keys, ["magnitude", "wind_multiplier"], n)
+        return ds.transpose(dim, "magnitude", "wind_multiplier", "sim")
+
+    terms = to_grid(EB.decompose(runs), "term")
+    runs_g = to_grid(runs, "run")
+    for ds in (runs_g, terms):
+        ds["magnitude"].attrs.update({"units": "mag", "long_name": "NGS R magnitude"})
+        ds["wind_multiplier"].attrs.update({"long_name": "factor on the base winds [5, 10, 25] m/s"})
+    preds = None
+    if controllers:
+        ds = run_paired(cfg, params, controllers, steps=p.steps, switch_frame=p.switch_frame, batch=p.batch,
+                        desc="error budget: predictors", progress=progress, **kw)
+        ds = _points_to_dims(ds, keys, ["magnitude", "wind_multiplier"], n)
+        preds = ds[["strehl_k"]]
+        s_int = runs_g.strehl_k.sel(run="integrator").mean("sim")
+        s_fit = runs_g.strehl_k.sel(run="dm-best-fit").mean("sim")
+        preds["removable_fraction"] = (preds.strehl_k.mean("sim") - s_int) / (s_fit - s_int)
+        preds.removable_fraction.attrs.update(long_name="fraction of the integrator's residual above the fitting "
+                                                        "term that the controller removes (on mean K Strehl)")
+    return runs_g, terms, preds
 
 
 def r0_sweep(controllers, preset="quick", cfg=None, **kw):

@@ -139,3 +139,44 @@ def save(fig, path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130, bbox_inches="tight", metadata={"Software": None})
     return path
+
+
+TERM_COLORS = {"fitting": "#7f7f7f", "reconstruction": "#c7c7c7", "temporal": "#ff7f0e",
+               "measurement": "#9467bd", "noise": "#d62728"}
+
+
+def error_budget_bars(terms: xr.Dataset, magnitude_at: float = 8.0, wind_at: float = 1.0, fractions=None):
+    """Stacked bars of the budget terms (mean over ``sim``, nm²): per magnitude at wind
+    multiplier ``wind_at``, and per wind multiplier at magnitude ``magnitude_at``; with
+    ``fractions`` (controller, magnitude, wind_multiplier) a third panel of the removable
+    fraction each controller removes, per magnitude at ``wind_at``."""
+    mean = terms.var_nm2.mean("sim")
+    n_panels = 3 if fractions is not None else 2
+    fig, axes = plt.subplots(1, n_panels, figsize=(4.2 * n_panels, 3.6))
+    for ax, (dim, sel, label) in zip(axes, (("magnitude", {"wind_multiplier": wind_at}, "NGS R magnitude"),
+                                            ("wind_multiplier", {"magnitude": magnitude_at}, "wind multiplier"))):
+        part = mean.sel(sel)
+        x = np.arange(part.sizes[dim])
+        bottom = np.zeros(len(x))
+        for term in part.term.values:
+            h = part.sel(term=term).values
+            ax.bar(x, h, bottom=bottom, color=TERM_COLORS.get(str(term)), label=str(term), width=0.7)
+            bottom += h
+        ax.set_xticks(x, [f"{v:g}" for v in part[dim].values])
+        ax.set_xlabel(label)
+        ax.set_ylabel("residual variance (nm²)")
+        other = ", ".join(f"{k.replace('_', ' ')} {v:g}" for k, v in sel.items())
+        ax.set_title(f"error budget, {other}", fontsize=9)
+    axes[0].legend(fontsize=7, loc="upper left")
+    if fractions is not None:
+        ax = axes[2]
+        f = fractions.sel(wind_multiplier=wind_at)
+        for c in f.controller.values:
+            ax.plot(f.magnitude, f.sel(controller=c), "o-", **{**_style(str(c)), "ls": "-"})
+        ax.axhline(0, color="grey", lw=0.8, ls=":")
+        ax.set_xlabel("NGS R magnitude")
+        ax.set_ylabel("fraction of the removable part removed")
+        ax.set_title(f"above the fitting term, wind multiplier {wind_at:g}", fontsize=9)
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    return fig

@@ -92,3 +92,28 @@ def test_simulate_runs_the_references_with_and_without_noise(controller, capsys)
         assert main(["simulate", "--controller", controller, "--steps", "8", "--burn-in", "2", "--json", *extra]) == 0
         out = json.loads(capsys.readouterr().out)
         assert out["controller"] == controller and 0 < out["strehl_k"] <= 1 and out["noise"] == (not extra)
+
+
+def test_the_error_budget_terms_telescope_to_the_integrator(gemini):
+    """The five terms add up to the integrator's residual variance and Strehl loss (by
+    construction, to rounding); each run adds a cause, so on these seeds every term but the
+    noise one (which can be either sign at bright magnitudes) is positive, and the runs'
+    Strehls fall in order."""
+    import numpy as np
+
+    from aocompanion.error_budget import RUNS, budget_runs, decompose, removable_fraction
+
+    params = SimParams.from_config(preset("gemini"), batch=2, seed=3, magnitude=15.0)
+    runs = budget_runs(gemini, params, steps=60, burn_in=20)
+    terms = decompose(runs)
+    total = terms.var_nm2.sum("term").values
+    np.testing.assert_allclose(total, runs.residual_var_nm2.sel(run="integrator").values, rtol=1e-12)
+    np.testing.assert_allclose(terms.strehl.sum("term").values,
+                               1 - runs.strehl_k.sel(run="integrator").values, rtol=1e-12)
+    for t in ("fitting", "reconstruction", "temporal", "measurement"):
+        assert (terms.var_nm2.sel(term=t).values > 0).all(), (t, terms.var_nm2.sel(term=t).values)
+    assert (terms.var_nm2.sel(term="noise").values > 0).all()  # magnitude 15: 3.4 photons/subap/frame
+    s = runs.strehl_k.mean("sim").sel(run=list(RUNS)).values
+    assert (np.diff(s) < 0).all(), s
+    assert float(removable_fraction(runs.strehl_k.sel(run="integrator").mean(), runs)) == 0
+    assert float(removable_fraction(runs.strehl_k.sel(run="dm-best-fit").mean(), runs)) == 1
