@@ -8,6 +8,9 @@ three use the Gemini system of SPEC §1 and the SPEC §1 parameter distributions
   shorter than the paper's but keep room for the 20 + 2 frames a sample needs.
 - ``quick``: QUICK_N_SIMS simulations, full SPEC §3 timing (500 frames, 5 windows of 50). See
   the constant for why that many.
+- ``medium``: MEDIUM_N_SIMS = 2 000 simulations (10× quick), the same timing, in chunks of 16:
+  the largest campaign these 2-core machines make in well under an hour (~25 min at the
+  measured 74-101 sims/min), for the paper-width networks of issue 12.
 - ``paper``: 20 000 simulations → 100 000 windows, in chunks of 32 (larger batches keep a GPU
   busy; 625 chunks spread over a cluster).
 """
@@ -31,6 +34,7 @@ from aocompanion.data.campaign import Campaign
 # was quieter), the 2-worker cluster end to end 8.5 sims/min under that load — so 200
 # simulations take ~4 min on an idle 2-core laptop and ~25 min on a heavily shared one.
 QUICK_N_SIMS = 200
+MEDIUM_N_SIMS = 2_000
 PAPER_N_SIMS = 20_000
 
 
@@ -66,6 +70,9 @@ PRESETS: dict[str, CampaignPreset] = {
     "quick": CampaignPreset(
         "quick", Campaign(n_sims=QUICK_N_SIMS, sims_per_chunk=8),
         description=f"{QUICK_N_SIMS} simulations x 5 windows of 50 frames: CPU training of the quick preset"),
+    "medium": CampaignPreset(
+        "medium", Campaign(n_sims=MEDIUM_N_SIMS, sims_per_chunk=16),
+        description=f"{MEDIUM_N_SIMS} simulations x 5 windows of 50 frames (10x quick): the paper-width networks on CPU"),
     "paper": CampaignPreset(
         "paper", Campaign(n_sims=PAPER_N_SIMS, sims_per_chunk=32),
         description="20 000 simulations x 5 windows = 100 000 windows (SPEC §3): GPU or cluster"),

@@ -1,0 +1,98 @@
+"""The adaptive (RLS) linear predictor of issue 13: it converges to the batch least-squares fit
+on stationary data, and runs batch-invariantly in the closed loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from aocompanion.config import preset
+from aocompanion.control.adaptive_linear import AdaptiveLinearController
+from aocompanion.control.linear import LinearPredictor, modal_basis, system_phase_metric
+from aocompanion.sim.params import SimParams
+
+
+def _ar2(n_frames: int, n_modes: int, seed: int, freqs=(0.2, 0.9)) -> torch.Tensor:
+    """[1, n_frames, n_modes] stationary AR(2) modal sequences (resonances at ``freqs`` rad per
+    frame, spread over the modes) plus white measurement noise."""
+    g = np.random.default_rng(seed)
+    a1, a2 = 1.6 * np.cos(np.linspace(*freqs, n_modes)), -0.64
+    x = np.zeros((n_frames + 200, n_modes))
+    e = g.standard_normal(x.shape)
+    for t in range(2, len(x)):
+        x[t] = a1 * x[t - 1] + a2 * x[t - 2] + e[t]
+    return torch.from_numpy(x[200:] + 0.3 * g.standard_normal((n_frames, n_modes)))[None]
+
+
+def test_rls_without_forgetting_reaches_the_batch_least_squares_fit():
+    """lambda = 1 and a prior worth 1e-6 frames: after N frames the RLS filter is the
+    least-squares fit of those N (history, target) pairs; float64, so agreement to 1e-6
+    relative (the prior's pull is ~1e-9, the rest is rounding over 3000 updates)."""
+    H, lead, K, N = 6, 2, 3, 3000
+    basis = torch.eye(K, dtype=torch.float64)
+    ctrl = AdaptiveLinearController(LinearPredictor(basis, torch.zeros(K, H), history=H, lead=lead),
+                                    forgetting=1.0, prior_frames=1e-6)
+    a = _ar2(N + H + lead, K, seed=1)
+    ctrl.w = torch.zeros(1, K, H, dtype=torch.float64)
+    ctrl.start(a[:, :H + lead])
+    xs, ys = [], []
+    for t in range(H + lead - 1, a.shape[1]):
+        x = a[:, t - lead - H + 1:t - lead + 1].transpose(1, 2)  # [1, K, H], oldest first
+        ctrl.update(x, a[:, t])
+        xs.append(x[0]), ys.append(a[0, t])
+    X, Y = torch.stack(xs), torch.stack(ys)  # [N, K, H], [N, K]
+    for k in range(K):
+        w_ls = torch.linalg.lstsq(X[:, k], Y[:, k]).solution
+        torch.testing.assert_close(ctrl.w[0, k], w_ls, rtol=1e-6, atol=1e-9)
+
+
+def test_forgetting_follows_a_change_of_statistics():
+    """With lambda = 0.99 (memory 100 frames) the filter fitted on one AR process moves to
+    the other's least-squares fit within a few memories; with lambda = 1 it stays between."""
+    H, lead, K = 4, 2, 1
+    basis = torch.eye(K, dtype=torch.float64)
+    seq = torch.cat([_ar2(2000, K, seed=2, freqs=(0.2, 0.2)), _ar2(2000, K, seed=3, freqs=(1.3, 1.3))], dim=1)
+    fits = {}
+    for lam in (0.99, 1.0):
+        ctrl = AdaptiveLinearController(LinearPredictor(basis, torch.zeros(K, H), history=H, lead=lead),
+                                        forgetting=lam, prior_frames=1.0)
+        ctrl.w = torch.zeros(1, K, H, dtype=torch.float64)
+        ctrl.start(seq[:, :H + lead])
+        for t in range(H + lead - 1, seq.shape[1]):
+            ctrl.update(seq[:, t - lead - H + 1:t - lead + 1].transpose(1, 2), seq[:, t])
+        fits[lam] = ctrl.w[0, 0]
+    tail = seq[0, -1500:, 0]
+    X = torch.stack([tail[i:i + H] for i in range(len(tail) - H - lead + 1)])
+    w_tail = torch.linalg.lstsq(X, tail[H + lead - 1:]).solution
+    assert (fits[0.99] - w_tail).norm() < 0.25 * (fits[1.0] - w_tail).norm()
+
+
+@pytest.fixture(scope="module")
+def persistence(gemini):
+    """A 'modal' predictor on the system's basis whose taps repeat the newest frame."""
+    basis = modal_basis(gemini.context.command_matrix, system_phase_metric(gemini))
+    w = torch.zeros(basis.shape[1], 20)
+    w[:, -1] = 1.0
+    return LinearPredictor(basis, w, history=20, lead=2)
+
+
+def test_adaptive_controller_is_batch_invariant(gemini, persistence):
+    params = SimParams.from_config(preset("gemini"), batch=3, seed=4, magnitude=12.0)
+
+    def run(p):
+        ctrl = AdaptiveLinearController(persistence, forgetting=0.99, prior_frames=20.0)
+        return torch.as_tensor(gemini.run(p, ctrl, steps=60, burn_in=10, record_frames=[]).rms_nm.values)
+
+    together = run(params)
+    for i in range(3):
+        assert torch.equal(run(params.select([i]))[0], together[i])
+
+
+def test_adaptive_controller_argument_checks(persistence):
+    with pytest.raises(ValueError, match="forgetting"):
+        AdaptiveLinearController(persistence, forgetting=1.5)
+    with pytest.raises(ValueError, match="prior_frames"):
+        AdaptiveLinearController(persistence, prior_frames=0)
+    with pytest.raises(ValueError, match="learn_after"):
+        AdaptiveLinearController(persistence, learn_after=5)
