@@ -36,6 +36,12 @@ log = logging.getLogger(__name__)
 
 ControllerFactory = Callable[[SimParams], Controller]
 
+# The adaptive linear predictor's settings in every figure. Chosen between (0.998, 200) and
+# (0.99, 50) at magnitude 8 on 8 simulations of seeds 10 000.. (winds x 1: +0.20 / +0.36 %,
+# winds x 5: +12.0 / +20.2 % over the integrator); not tuned further.
+ADAPTIVE_FORGETTING = 0.99
+ADAPTIVE_PRIOR_FRAMES = 50.0
+
 # Controllers that run from frame 0 (they are what the others are compared with).
 REFERENCE_CONTROLLERS = ("integrator", "oracle", "lagged-oracle", "dm-best-fit")
 
@@ -143,8 +149,8 @@ def standard_controllers(model_dirs: Mapping[str, str] | None = None, gain: floa
 def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35, oracle: bool = True,
                        baselines: bool = True, missing: str = "error") -> dict[str, ControllerFactory]:
     """``standard_controllers`` with the models trained for ``preset`` (``paths.model_dir``)
-    and, with ``baselines``, the optimised-gain integrator and the linear predictor fitted
-    by ``02_training``; ``missing`` as in :func:`standard_controllers` for each of them."""
+    and, with ``baselines``, the optimised-gain integrator, the linear predictor fitted by
+    ``02_training``, its adaptive (RLS) version and the noise-aware (per flux bin) one; ``missing`` as in :func:`standard_controllers` for each of them."""
     from . import paths
 
     base = standard_controllers({m: paths.model_dir(preset, m) for m in models}, gain=gain, oracle=False,
@@ -163,10 +169,25 @@ def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35
         if lin.exists():
             from .control.linear import LinearPredictiveController, LinearPredictor
 
+            from .control.adaptive_linear import AdaptiveLinearController
+
             pred = LinearPredictor.load(lin)
             ctrls["linear"] = lambda p, q=pred: LinearPredictiveController(q, name="linear")
+            # refitted on the run's own telemetry, from the batch fit (issue 13): memory 100
+            # frames, the batch fit weighted as 50 frames
+            ctrls["adaptive"] = lambda p, q=pred: AdaptiveLinearController(q, forgetting=ADAPTIVE_FORGETTING,
+                                                                           prior_frames=ADAPTIVE_PRIOR_FRAMES,
+                                                                           name="adaptive")
         else:
             _missing("linear predictor", lin, missing)
+        na = paths.model_dir(preset, "linear") / "noise_aware.pt"
+        if na.exists():
+            from .control.noise_aware_linear import NoiseAwareController, NoiseAwareLinearPredictor
+
+            na_pred = NoiseAwareLinearPredictor.load(na)
+            ctrls["linear_noise_aware"] = lambda p, q=na_pred: NoiseAwareController(q, p.magnitude)
+        else:
+            _missing("noise-aware linear predictor", na, missing)
     ctrls.update(base)
     if oracle:
         ctrls["oracle"] = lambda p: Oracle()

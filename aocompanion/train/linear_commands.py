@@ -20,6 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="per-mode filters (default; the only one usable as --skip-from) or the full map")
     parser.add_argument("--system", default="gemini", help="system preset the campaign was simulated with")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    parser.add_argument("--noise-aware", type=float, nargs="+", default=None, metavar="MAG",
+                        help="fit one modal predictor per guide-star magnitude bin between these edges "
+                             "(e.g. 8 11 14 16): the noise-aware predictor (control/noise_aware_linear.py)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,6 +38,17 @@ def run(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"--data {args.data}: no campaign store there (make one with aoc dataset)")
     system = AOSystem.cached(preset(args.system))
     train, val = TrainingSamples(args.data, split="train"), TrainingSamples(args.data, split="val")
+    if args.noise_aware is not None:
+        from aocompanion.control.noise_aware_linear import fit_noise_aware
+
+        if args.structure != "modal":
+            raise ValueError("--noise-aware fits per-mode ('modal') filters; drop --structure full")
+        na = fit_noise_aware(train, val, system.context, phase=system_phase_metric(system), edges=args.noise_aware)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        na.save(out)
+        print(f"noise-aware linear MMSE predictor ({len(na.predictors)} magnitude bins {na.edges}, K={na.n_modes}, "
+              f"H={na.history}, ridges {[p.ridge for p in na.predictors]}) -> {out}")
+        return 0
     predictor = fit_from_samples(train, val, system.context, phase=system_phase_metric(system),
                                  structure=args.structure)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -53,6 +53,8 @@ class TrainPreset:
     lr: float = 1e-4
     gamma: float = 5.0
     linear_skip: bool = False
+    # magnitude bins of the noise-aware linear predictor: each bin needs validation simulations
+    linear_bins: tuple[float, ...] = (8.0, 10.0, 12.0, 14.0, 15.0, 16.0)
 
     def model_config(self, kind: str) -> dict:
         if kind == "dense":
@@ -75,6 +77,7 @@ PRESETS: dict[str, TrainPreset] = {
         lstm=LSTMConfig(encoder=8, predictor=2),
         discriminator=DiscriminatorConfig(channels=(8, 16, 32, 64)),
         epochs=1, max_steps_per_epoch=20, lstm_epochs=1, lstm_max_steps_per_epoch=20, linear_skip=True,
+        linear_bins=(8.0, 16.0),
     ),
     "quick": TrainPreset(
         "quick",
@@ -82,6 +85,7 @@ PRESETS: dict[str, TrainPreset] = {
         lstm=LSTMConfig(encoder=16, predictor=8),
         discriminator=DiscriminatorConfig(channels=(16, 32, 64, 128)),
         epochs=8, max_steps_per_epoch=400, lstm_epochs=6, lstm_max_steps_per_epoch=300, linear_skip=True,
+        linear_bins=(8.0, 11.0, 14.0, 16.0),
     ),
     "paper": TrainPreset(
         "paper",
