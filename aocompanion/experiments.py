@@ -150,7 +150,8 @@ def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35
                        baselines: bool = True, missing: str = "error") -> dict[str, ControllerFactory]:
     """``standard_controllers`` with the models trained for ``preset`` (``paths.model_dir``)
     and, with ``baselines``, the optimised-gain integrator, the linear predictor fitted by
-    ``02_training``, its adaptive (RLS) version and the noise-aware (per flux bin) one; ``missing`` as in :func:`standard_controllers` for each of them."""
+    ``02_training``, its adaptive (RLS) version, the noise-aware (per flux bin) one and the
+    spatio-temporal (neighbourhood filter) one; ``missing`` as in :func:`standard_controllers` for each of them."""
     from . import paths
 
     base = standard_controllers({m: paths.model_dir(preset, m) for m in models}, gain=gain, oracle=False,
@@ -188,6 +189,14 @@ def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35
             ctrls["linear_noise_aware"] = lambda p, q=na_pred: NoiseAwareController(q, p.magnitude)
         else:
             _missing("noise-aware linear predictor", na, missing)
+        st = paths.model_dir(preset, "linear") / "spatiotemporal.pt"
+        if st.exists():
+            from .control.spatiotemporal_linear import SpatioTemporalController, SpatioTemporalPredictor
+
+            st_pred = SpatioTemporalPredictor.load(st)
+            ctrls["linear_spatiotemporal"] = lambda p, q=st_pred: SpatioTemporalController(q)
+        else:
+            _missing("spatio-temporal linear predictor", st, missing)
     ctrls.update(base)
     if oracle:
         ctrls["oracle"] = lambda p: Oracle()

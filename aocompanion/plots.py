@@ -9,12 +9,12 @@ import numpy as np
 import xarray as xr
 
 COLORS = {
-    "integrator": "#444444", "integrator_opt": "#8c6d31", "linear": "#17becf", "adaptive": "#e377c2", "linear_noise_aware": "#bcbd22", "dense": "#1f77b4",
+    "integrator": "#444444", "integrator_opt": "#8c6d31", "linear": "#17becf", "adaptive": "#e377c2", "linear_noise_aware": "#bcbd22", "linear_spatiotemporal": "#9edae5", "dense": "#1f77b4",
     "lstm": "#d62728", "lstm_noprior": "#ff9896", "dense_noprior": "#aec7e8", "oracle": "#2ca02c",
 }
 LABELS = {
     "integrator": "POL integrator (g=0.35)", "integrator_opt": "optimised-gain integrator",
-    "linear": "linear MMSE predictor", "adaptive": "adaptive linear (RLS)", "linear_noise_aware": "noise-aware linear", "dense": "dense CNN", "lstm": "ConvLSTM",
+    "linear": "linear MMSE predictor", "adaptive": "adaptive linear (RLS)", "linear_noise_aware": "noise-aware linear", "linear_spatiotemporal": "spatio-temporal linear", "dense": "dense CNN", "lstm": "ConvLSTM",
     "lstm_noprior": "ConvLSTM, no prior", "dense_noprior": "dense CNN, no prior", "oracle": "oracle (fitting limit)",
 }
 

@@ -20,6 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="per-mode filters (default; the only one usable as --skip-from) or the full map")
     parser.add_argument("--system", default="gemini", help="system preset the campaign was simulated with")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    parser.add_argument("--spatiotemporal", type=int, default=None, metavar="RADIUS",
+                        help="fit the spatio-temporal predictor instead: one filter over each subaperture's "
+                             "(2R+1)x(2R+1) neighbourhood history, shared by all (control/spatiotemporal_linear.py)")
     parser.add_argument("--noise-aware", type=float, nargs="+", default=None, metavar="MAG",
                         help="fit one modal predictor per guide-star magnitude bin between these edges "
                              "(e.g. 8 11 14 16): the noise-aware predictor (control/noise_aware_linear.py)")
@@ -38,6 +41,19 @@ def run(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"--data {args.data}: no campaign store there (make one with aoc dataset)")
     system = AOSystem.cached(preset(args.system))
     train, val = TrainingSamples(args.data, split="train"), TrainingSamples(args.data, split="val")
+    if args.spatiotemporal is not None and args.noise_aware is not None:
+        raise ValueError("--spatiotemporal and --noise-aware exclude each other")
+    if args.spatiotemporal is not None:
+        from aocompanion.control.spatiotemporal_linear import fit_spatiotemporal
+
+        if not 0 <= args.spatiotemporal <= 4:
+            raise ValueError(f"--spatiotemporal = {args.spatiotemporal} is outside the accepted range [0, 4]")
+        st = fit_spatiotemporal(train, val, system.context, radius=args.spatiotemporal)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        st.save(out)
+        print(f"spatio-temporal linear predictor (radius {st.radius}, H={st.history}, {st.weights.numel()} weights, "
+              f"ridge {st.fit_report['ridge']:g}) -> {out}")
+        return 0
     if args.noise_aware is not None:
         from aocompanion.control.noise_aware_linear import fit_noise_aware
 
