@@ -76,7 +76,7 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
 
     res = paths.results_dir(preset)
     result_names = ("11_strehl_vs_magnitude", "12_single_runs", "13_wind_speed", "14_r0", "17_outer_scale",
-                    "02_training_open_loop")
+                    "02_training_open_loop", "19_error_budget")
     if not any((res / f"{n}.nc").exists() for n in result_names):
         raise FileNotFoundError(f"no results in {res} to summarise (none of {', '.join(n + '.nc' for n in result_names)}); "
                                 f"run aoc reproduce --preset {preset} first")
@@ -121,6 +121,27 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
                 lines.append(f"| {mag:g} | {ph:.2f} | " + " | ".join(cells) + " |")
             lines.append(f"\nPaper (full scale): > {100 * PAPER['headline_relative_gain_mag16']:.0f} % at mag 16.")
         lines.append("")
+    f = res / "11_strehl_vs_magnitude.nc"
+    if f.exists():
+        lines += _versus_best_linear(xr.load_dataset(f, engine="h5netcdf"), ["magnitude"], "NGS magnitude")
+    f = res / "13_wind_speed.nc"
+    if f.exists():
+        lines += _versus_best_linear(xr.load_dataset(f, engine="h5netcdf"), ["magnitude", "wind_multiplier"],
+                                     "NGS magnitude and wind multiplier")
+    f = res / "19_error_budget.nc"
+    if f.exists():
+        ds = xr.load_dataset(f, engine="h5netcdf")
+        frac = ds.removable_fraction.to_dataframe()["removable_fraction"].unstack("controller")
+        terms = ds.term_var_nm2.mean("sim").round(0).to_dataframe()["term_var_nm2"].unstack("term")[
+            [str(t) for t in ds.term.values]]
+        lines += ["## Error budget (nm², mean over simulations; `19_error_budget`)",
+                  "Fitting: the DM's least-squares fit F⁺Φ; reconstruction: the oracle M s* over it; temporal: the "
+                  "oracle two frames late over the oracle; measurement: the noise-free integrator over the lagged "
+                  "oracle (aliasing, centroiding, the integrator's bandwidth); noise: the integrator over its "
+                  "noise-free run.", "", "```", terms.to_string(), "```", "",
+                  "Fraction of the removable part (the integrator's residual above the fitting term, on mean K "
+                  "Strehl) each controller removes, on the budget's simulations:", "", "```", frac.round(3).to_string(),
+                  "```", ""]
     f = res / "12_single_runs.nc"
     if f.exists():
         ds = xr.load_dataset(f, engine="h5netcdf")
@@ -154,6 +175,45 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
     out = res / "summary.md"
     out.write_text("\n".join(lines) + "\n")
     return out
+
+
+LINEAR_CONTROLLERS = ("linear", "adaptive", "linear_noise_aware", "linear_spatiotemporal")
+NETWORKS = ("dense", "lstm", "dense_noprior", "lstm_noprior")
+
+
+def _versus_best_linear(ds, dims: list[str], title: str) -> list[str]:
+    """Markdown: per point of ``dims``, the linear predictor of highest mean K Strehl and each
+    network's paired gain over it, mean and 95 % CI over simulations (Student t)."""
+    import numpy as np
+    from scipy import stats
+
+    ctrls = [str(c) for c in ds.controller.values]
+    lin = [c for c in LINEAR_CONTROLLERS if c in ctrls]
+    nets = [c for c in NETWORKS if c in ctrls]
+    if not lin or not nets:
+        return []
+    mean = ds.strehl_k.mean("sim")
+    n = ds.sizes["sim"]
+    t = float(stats.t.ppf(0.975, n - 1)) if n > 1 else float("nan")
+    lines = [f"## Networks against the best linear predictor, per {title}",
+             f"Paired relative K Strehl gain over the linear predictor of highest mean Strehl at that point "
+             f"(S_net / S_linear − 1 per simulation, %), mean ± 95 % CI over {n} simulations:", "",
+             "| " + " | ".join(dims) + " | best linear (K Strehl %) | " + " | ".join(nets) + " |",
+             "|" + "---|" * (len(dims) + 1 + len(nets))]
+    index = mean.isel(controller=0).to_dataframe().index
+    for key in index:
+        key = key if isinstance(key, tuple) else (key,)
+        sel = dict(zip(dims, key))
+        best = max(lin, key=lambda c: float(mean.sel(controller=c, **sel)))
+        base = ds.strehl_k.sel(controller=best, **sel)
+        cells = []
+        for c in nets:
+            g = 100 * (ds.strehl_k.sel(controller=c, **sel) / base - 1).values
+            half = t * float(np.std(g, ddof=1)) / np.sqrt(n) if n > 1 else float("nan")
+            cells.append(f"{g.mean():+.1f} ± {half:.1f}")
+        lines.append("| " + " | ".join(f"{v:g}" for v in key) + f" | {best} ({100 * float(mean.sel(controller=best, **sel)):.1f})"
+                     + " | " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -27,3 +27,26 @@ def test_summary_gains_are_paired_and_lost_lock_is_named(tmp_path, monkeypatch):
     gain = 100 * (s[1, 0] / s[0, 0] - 1)
     assert f"| 8 | 2143.20 | {gain.mean():+.1f} ± {gain.std():.1f} |" in text
     assert "| 16 | 1.35 | integrator lost lock (2.0 %) |" in text
+
+
+def test_summary_compares_each_network_with_the_best_linear_predictor(tmp_path, monkeypatch):
+    """Issue 13 part 3: per magnitude, the linear predictor of highest mean Strehl is named and
+    each network's paired gain over it carries a 95 % Student-t interval."""
+    from scipy import stats
+
+    monkeypatch.setenv("AOC_HOME", str(tmp_path))
+    s = np.zeros((4, 1, 3))  # controller, magnitude, sim
+    s[0, 0] = [0.80, 0.81, 0.82]                 # integrator
+    s[1, 0] = [0.84, 0.85, 0.86]                 # linear
+    s[2, 0] = [0.83, 0.86, 0.90]                 # adaptive: best mean (0.863)
+    s[3, 0] = s[2, 0] * np.array([1.02, 1.05, 1.08])  # dense
+    ds = xr.Dataset({"strehl_k": (("controller", "magnitude", "sim"), s)},
+                    coords={"controller": ["integrator", "linear", "adaptive", "dense"], "magnitude": [16.0],
+                            "photons_per_subap": ("magnitude", [1.35])})
+    out = tmp_path / "results"
+    out.mkdir()
+    ds.to_netcdf(out / "11_strehl_vs_magnitude.nc", engine="h5netcdf")
+    text = write_summary("quick", timings={}).read_text()
+    g = np.array([2.0, 5.0, 8.0])
+    half = stats.t.ppf(0.975, 2) * g.std(ddof=1) / np.sqrt(3)
+    assert f"| 16 | adaptive (86.3) | {g.mean():+.1f} ± {half:.1f} |" in text, text
