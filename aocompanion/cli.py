@@ -38,6 +38,7 @@ BENCHES: dict[str, str] = {
     "infer": "aocompanion.models.bench:bench_infer",
     "dataset": "aocompanion.data.bench:bench_dataset",
     "train": "aocompanion.train.bench:bench_train",
+    "linear": "aocompanion.control.bench:bench_linear",
 }
 
 

@@ -96,3 +96,16 @@ def test_adaptive_controller_argument_checks(persistence):
         AdaptiveLinearController(persistence, prior_frames=0)
     with pytest.raises(ValueError, match="learn_after"):
         AdaptiveLinearController(persistence, learn_after=5)
+
+
+def test_bench_linear_times_every_linear_controller():
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "aocompanion.cli", "bench", "linear", "--quick", "--json"],
+                         capture_output=True, text=True, check=True)
+    res = json.loads(out.stdout)
+    assert set(res) == {"_meta", "linear", "adaptive", "linear_noise_aware", "linear_spatiotemporal"}
+    assert all(0 < r["p50_ms"] <= r["p99_ms"] for k, r in res.items() if k != "_meta")
+    assert res["_meta"]["budget_ms"] == 1.25
