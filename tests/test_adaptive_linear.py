@@ -109,3 +109,29 @@ def test_bench_linear_times_every_linear_controller():
     assert set(res) == {"_meta", "linear", "adaptive", "linear_noise_aware", "linear_spatiotemporal"}
     assert all(0 < r["p50_ms"] <= r["p99_ms"] for k, r in res.items() if k != "_meta")
     assert res["_meta"]["budget_ms"] == 1.25
+
+
+def test_the_linear_controllers_run_under_the_watchdog(gemini, persistence):
+    """Each new linear controller exposes ``predicted_slopes`` the watchdog checks; a sane one
+    (persistence-like taps) never trips it at magnitude 10, and a poisoned one trips at once."""
+    from aocompanion.control.noise_aware_linear import NoiseAwareController, NoiseAwareLinearPredictor
+    from aocompanion.control.spatiotemporal_linear import SpatioTemporalController, SpatioTemporalPredictor
+    from aocompanion.control.watchdog import Watchdog
+
+    params = SimParams.from_config(preset("gemini"), batch=2, seed=9, magnitude=10.0)
+    w = torch.zeros(2 * 20 * 9, 2)
+    w[38 * 9 + 4, 0] = w[39 * 9 + 4, 1] = 1.0
+    make = {
+        "adaptive": lambda: AdaptiveLinearController(persistence, forgetting=0.99, prior_frames=50.0),
+        "noise_aware": lambda: NoiseAwareController(NoiseAwareLinearPredictor((8.0, 16.0), [persistence]),
+                                                    params.magnitude),
+        "spatiotemporal": lambda: SpatioTemporalController(SpatioTemporalPredictor(w, gemini.context.valid_subapertures)),
+    }
+    for name, ctrl in make.items():
+        wd = Watchdog(ctrl())
+        gemini.run(params, wd, steps=40, burn_in=5, record_frames=[])
+        assert not wd.events, (name, wd.events)
+    bad = SpatioTemporalController(SpatioTemporalPredictor(w * float("nan"), gemini.context.valid_subapertures))
+    wd = Watchdog(bad)
+    ds = gemini.run(params, wd, steps=20, burn_in=5, record_frames=[])
+    assert {e[2] for e in wd.events} == {"non-finite output"} and bool(torch.isfinite(torch.as_tensor(ds.rms_nm.values)).all())
