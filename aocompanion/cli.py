@@ -56,7 +56,7 @@ def _bad_input_types() -> tuple[type, ...]:
     types: list[type] = [ValueError, argparse.ArgumentTypeError, FileNotFoundError, FileExistsError,
                          NotADirectoryError, IsADirectoryError, PermissionError]
     for module, name in (("aocompanion.data.store", "StoreError"),
-                         ("aocompanion.train.checkpoint", "CheckpointError")):
+                         ("aocompanion.models.weights", "CheckpointError")):
         try:
             types.append(getattr(importlib.import_module(module), name))
         except (ImportError, AttributeError):  # pragma: no cover - a partial install

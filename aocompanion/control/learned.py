@@ -160,7 +160,7 @@ def load_controller(checkpoint_dir_or_file: str | os.PathLike, kind: str | None 
         without the adversarial prior).
     runtime : ``runtime=``, ``precision=``, ``threads=`` (module docstring).
     """
-    from aocompanion.train.checkpoint import CheckpointError, predictor_from_checkpoint, resolve_checkpoint
+    from aocompanion.models.weights import CheckpointError, predictor_from_checkpoint, resolve_checkpoint
 
     path = resolve_checkpoint(checkpoint_dir_or_file)
     model, ck = predictor_from_checkpoint(path)

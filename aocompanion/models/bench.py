@@ -213,7 +213,7 @@ def bench_infer(quick: bool = False, device: str | None = None, realtime: bool =
     """
     ck_info = None
     if checkpoint is not None:  # checked before an hour of timing, not after
-        from aocompanion.train.checkpoint import predictor_from_checkpoint, resolve_checkpoint
+        from aocompanion.models.weights import predictor_from_checkpoint, resolve_checkpoint
 
         ck_path = resolve_checkpoint(checkpoint)
         model, ck = predictor_from_checkpoint(ck_path)
