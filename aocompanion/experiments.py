@@ -176,9 +176,11 @@ def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35
             ctrls["linear"] = lambda p, q=pred: LinearPredictiveController(q, name="linear")
             # refitted on the run's own telemetry, from the batch fit (issue 13): memory 100
             # frames, the batch fit weighted as 50 frames
-            ctrls["adaptive"] = lambda p, q=pred: AdaptiveLinearController(q, forgetting=ADAPTIVE_FORGETTING,
-                                                                           prior_frames=ADAPTIVE_PRIOR_FRAMES,
-                                                                           name="adaptive")
+            from .control.adaptive_linear import adapt_from_photons
+
+            ctrls["adaptive"] = lambda p, q=pred: _guarded(AdaptiveLinearController(
+                q, forgetting=ADAPTIVE_FORGETTING, prior_frames=ADAPTIVE_PRIOR_FRAMES, name="adaptive",
+                adapt=adapt_from_photons(AOSystem.cached(system_preset()).photons_per_subaperture(p.magnitude))))
         else:
             _missing("linear predictor", lin, missing)
         na = paths.model_dir(preset, "linear") / "noise_aware.pt"
@@ -186,7 +188,7 @@ def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35
             from .control.noise_aware_linear import NoiseAwareController, NoiseAwareLinearPredictor
 
             na_pred = NoiseAwareLinearPredictor.load(na)
-            ctrls["linear_noise_aware"] = lambda p, q=na_pred: NoiseAwareController(q, p.magnitude)
+            ctrls["linear_noise_aware"] = lambda p, q=na_pred: _guarded(NoiseAwareController(q, p.magnitude))
         else:
             _missing("noise-aware linear predictor", na, missing)
         st = paths.model_dir(preset, "linear") / "spatiotemporal.pt"
@@ -194,13 +196,26 @@ def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35
             from .control.spatiotemporal_linear import SpatioTemporalController, SpatioTemporalPredictor
 
             st_pred = SpatioTemporalPredictor.load(st)
-            ctrls["linear_spatiotemporal"] = lambda p, q=st_pred: SpatioTemporalController(q)
+            ctrls["linear_spatiotemporal"] = lambda p, q=st_pred: _guarded(SpatioTemporalController(q))
         else:
             _missing("spatio-temporal linear predictor", st, missing)
     ctrls.update(base)
     if oracle:
         ctrls["oracle"] = lambda p: Oracle()
     return ctrls
+
+
+def _guarded(ctrl):
+    """``ctrl`` under the watchdog (issue 13: the linear predictors as observatories run them).
+    The watchdog hands a simulation whose output is non-finite or departs from the measurements
+    to the integrator, as a real system's supervisor would; it does not catch a slow closed-loop
+    instability (hence ``adapt_from_photons`` for the adaptive one). Named as the wrapped
+    controller."""
+    from .control.watchdog import Watchdog
+
+    wd = Watchdog(ctrl)
+    wd.name = ctrl.name
+    return wd
 
 
 def _named(ctrl, name):

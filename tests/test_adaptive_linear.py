@@ -135,3 +135,19 @@ def test_the_linear_controllers_run_under_the_watchdog(gemini, persistence):
     wd = Watchdog(bad)
     ds = gemini.run(params, wd, steps=20, burn_in=5, record_frames=[])
     assert {e[2] for e in wd.events} == {"non-finite output"} and bool(torch.isfinite(torch.as_tensor(ds.rms_nm.values)).all())
+
+
+def test_photon_starved_simulations_keep_the_batch_fit(gemini, persistence):
+    """``adapt``: a simulation below the flux threshold never moves off the batch filters (the
+    closed-loop refit is not trusted there); the others do."""
+    from aocompanion.control.adaptive_linear import adapt_from_photons
+
+    params = SimParams.from_config(preset("gemini"), batch=2, seed=4, magnitude=torch.tensor([8.0, 18.0]))
+    adapt = adapt_from_photons(gemini.photons_per_subaperture(params.magnitude))
+    assert adapt.tolist() == [True, False]
+    ctrl = AdaptiveLinearController(persistence, forgetting=0.99, prior_frames=50.0, adapt=adapt)
+    gemini.run(params, ctrl, steps=40, burn_in=5, record_frames=[])
+    assert torch.equal(ctrl.w[1], persistence.weights)
+    assert not torch.equal(ctrl.w[0], persistence.weights)
+    with pytest.raises(ValueError, match="adapt"):
+        gemini.run(params.select([0]), AdaptiveLinearController(persistence, adapt=adapt), steps=5, burn_in=1)

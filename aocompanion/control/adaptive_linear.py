@@ -34,6 +34,16 @@ from .base import ControlContext, Observation
 from .linear import LinearPredictiveController, LinearPredictor
 
 
+# photons per subaperture and frame below which the closed-loop refit is not trusted (class doc)
+MIN_PHOTONS_TO_ADAPT = 1.0
+
+
+def adapt_from_photons(photons_per_subap: torch.Tensor, minimum: float = MIN_PHOTONS_TO_ADAPT) -> torch.Tensor:
+    """[B] bool: refit where the guide star gives at least ``minimum`` photons per subaperture
+    and frame (magnitude <= ~16.4 on the Gemini preset)."""
+    return torch.as_tensor(photons_per_subap) >= minimum
+
+
 class AdaptiveLinearController(LinearPredictiveController):
     """u(t) = M ŝ(t+lead), ŝ from per-simulation modal filters refitted by RLS every frame.
 
@@ -41,10 +51,17 @@ class AdaptiveLinearController(LinearPredictiveController):
     forgetting : λ in (0, 1]; memory 1 / (1 − λ) frames.
     prior_frames : weight of the starting filters, in frames of data (> 0).
     learn_after : frames after ``reset`` before updates start (>= history + lead).
+    adapt : [B] bool, which simulations refit their filters (None: all); the others keep the
+        batch fit. Why: where the WFS is photon-starved the measured slopes shrink with the
+        spot's flux and their bias depends on the command on the mirror, so the POL telemetry
+        is no longer open-loop data and a refit in closed loop chases its own effect (at
+        magnitude 18, 0.2 photons per subaperture and frame, 9 of 10 simulations diverged).
+        ``adapt_from_photons`` builds it from the guide star's flux.
     """
 
     def __init__(self, predictor: LinearPredictor, forgetting: float = 0.998, prior_frames: float = 200.0,
-                 learn_after: int | None = None, name: str = "adaptive-lmmse") -> None:
+                 learn_after: int | None = None, name: str = "adaptive-lmmse",
+                 adapt: torch.Tensor | None = None) -> None:
         if predictor.structure != "modal":
             raise ValueError(f"the adaptive predictor refits per-mode filters: predictor.structure must be "
                              f"'modal', got {predictor.structure!r}")
@@ -58,6 +75,7 @@ class AdaptiveLinearController(LinearPredictiveController):
         super().__init__(predictor, name=name)
         self.forgetting, self.prior_frames = float(forgetting), float(prior_frames)
         self.learn_after = span if learn_after is None else int(learn_after)
+        self.adapt = None if adapt is None else torch.as_tensor(adapt, dtype=torch.bool)
 
     def reset(self, context: ControlContext, batch: int) -> None:
         super().reset(context, batch)
@@ -67,6 +85,9 @@ class AdaptiveLinearController(LinearPredictiveController):
         self.P: torch.Tensor | None = None  # [B, K, H, H], set at the first update
         self.modal: torch.Tensor | None = None  # [B, H + lead, K] POL modal coefficients
         self.frames = 0
+        if self.adapt is not None and len(self.adapt) != batch:
+            raise ValueError(f"controller {self.name!r}: adapt has {len(self.adapt)} entries, the run {batch} simulations")
+        self._adapt = None if self.adapt is None else self.adapt.to(context.device)[:, None, None]
 
     # -- the filter, on modal coefficients ------------------------------------------------
     def start(self, modal_history: torch.Tensor) -> None:
@@ -101,7 +122,10 @@ class AdaptiveLinearController(LinearPredictiveController):
         if self.frames >= self.learn_after:
             if self.P is None:
                 self.start(self.modal)
+            w_before = self.w
             self.update(self.modal[:, :p.history].transpose(1, 2), a)
+            if self._adapt is not None:  # the simulations that do not adapt keep the batch fit
+                self.w = torch.where(self._adapt, self.w, w_before)
         self.buffer = push_history(self.buffer, s, p.history)
         hist = self.modal[:, -p.history:].transpose(1, 2)  # [B, K, H], the newest H frames
         a_hat = (self.w * hist).sum(-1)
