@@ -52,3 +52,41 @@ def digest_matches(data: dict[str, Any]) -> bool | None:
     if "sha256" not in data:
         return None
     return content_digest(data) == data["sha256"]
+
+
+def save_checked(path, data: dict[str, Any]) -> None:
+    """``torch.save`` ``data`` with its ``sha256`` to ``path``, atomically (temporary file,
+    then ``os.replace``): a kill during the write leaves any previous file."""
+    import os
+
+    tmp = os.fspath(path) + ".tmp"
+    torch.save(with_digest(data), tmp)
+    os.replace(tmp, os.fspath(path))
+
+
+def load_checked(path, fmt: str, what: str) -> dict[str, Any]:
+    """The dict :func:`save_checked` wrote at ``path``, its ``format`` field ``fmt`` and its
+    checksum verified. ``what`` names the kind of file in the errors: FileNotFoundError when it
+    is missing, ValueError when it is unreadable, of another format, or fails its checksum; a
+    file without a checksum (written before checksums) loads with a warning."""
+    import logging
+    import os
+    import pickle
+    import zipfile
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{what} {path} does not exist")
+    try:
+        d = torch.load(os.fspath(path), map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, pickle.UnpicklingError,
+            AttributeError, KeyError, IndexError) as err:
+        raise ValueError(f"{what} {path} is truncated or corrupted and cannot be read ({type(err).__name__})") from err
+    if not isinstance(d, dict) or d.get("format") != fmt:
+        got = d.get("format") if isinstance(d, dict) else type(d).__name__
+        raise ValueError(f"{path}: not a {what} file (format {got!r})")
+    ok = digest_matches(d)
+    if ok is False:
+        raise ValueError(f"{what} {path} is corrupted: its content does not match its sha256 checksum")
+    if ok is None:
+        logging.getLogger(__name__).warning("%s %s carries no checksum: not verified", what, path)
+    return d

@@ -126,7 +126,6 @@ class AdaptiveLinearController(LinearPredictiveController):
             self.update(self.modal[:, :p.history].transpose(1, 2), a)
             if self._adapt is not None:  # the simulations that do not adapt keep the batch fit
                 self.w = torch.where(self._adapt, self.w, w_before)
-        self.buffer = push_history(self.buffer, s, p.history)
         hist = self.modal[:, -p.history:].transpose(1, 2)  # [B, K, H], the newest H frames
         a_hat = (self.w * hist).sum(-1)
         self.predicted_slopes = matmul_right(a_hat, self.basis.T)

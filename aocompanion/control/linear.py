@@ -201,42 +201,26 @@ class LinearPredictor:
     def save(self, path: str | os.PathLike) -> None:
         """Write the predictor to a ``.pt`` file (tensors and plain Python values only, with a
         content checksum), atomically: a kill during the write leaves any previous file."""
-        from aocompanion.checksum import with_digest
+        from aocompanion.checksum import save_checked
 
-        path = os.fspath(path)
-        tmp = path + ".tmp"
-        torch.save(with_digest(self.state_dict()), tmp)
-        os.replace(tmp, path)
+        save_checked(path, self.state_dict())
+
+    @classmethod
+    def from_state(cls, d: dict) -> "LinearPredictor":
+        """The predictor a :meth:`state_dict` describes."""
+        return cls(d["basis"], d["weights"], history=int(d["history"]), lead=int(d["lead"]),
+                   structure=d["structure"], ridge=float(d["ridge"]), fit_report=d["fit_report"])
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "LinearPredictor":
-        """Read a file written by :meth:`save`; ValueError naming the file when it is missing,
-        unreadable, not a linear predictor, or fails its checksum."""
-        import logging
-        import zipfile
+        """Read a file written by :meth:`save`; FileNotFoundError or ValueError naming the file
+        when it is missing, unreadable, not a linear predictor, or fails its checksum."""
+        from aocompanion.checksum import load_checked
 
-        from aocompanion.checksum import digest_matches
-
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"linear predictor {path} does not exist")
-        try:
-            d = torch.load(os.fspath(path), map_location="cpu", weights_only=True)
-        except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, AttributeError,
-                KeyError, IndexError) as err:
-            raise ValueError(f"linear predictor {path} is truncated or corrupted and cannot be read "
-                             f"({type(err).__name__})") from err
-        if not isinstance(d, dict) or d.get("format") != "aocompanion.linear_predictor/1":
-            got = d.get("format") if isinstance(d, dict) else type(d).__name__
-            raise ValueError(f"{path}: not a linear predictor file (format {got!r})")
-        ok = digest_matches(d)
-        if ok is False:
-            raise ValueError(f"linear predictor {path} is corrupted: its content does not match its sha256 checksum")
-        if ok is None:
-            logging.getLogger(__name__).warning("linear predictor %s carries no checksum: not verified", path)
+        d = load_checked(path, "aocompanion.linear_predictor/1", "linear predictor")
         if not (torch.isfinite(d["weights"]).all() and torch.isfinite(d["basis"]).all()):
             raise ValueError(f"linear predictor {path} holds non-finite filter taps or modes")
-        return cls(d["basis"], d["weights"], history=int(d["history"]), lead=int(d["lead"]),
-                   structure=d["structure"], ridge=float(d["ridge"]), fit_report=d["fit_report"])
+        return cls.from_state(d)
 
 
 class LinearFitter:
@@ -532,5 +516,10 @@ class LinearPredictiveController:
         if s is None:
             raise ValueError(f"controller {self.name!r} needs POL slopes (latency must not be 0)")
         self.buffer = push_history(self.buffer, s, self.predictor.history)
-        self.predicted_slopes = self.predictor.predict(self.buffer)
+        self.predicted_slopes = self.predict(self.buffer)
         return matmul_right(self.predicted_slopes, self.M.T)
+
+    def predict(self, history: torch.Tensor) -> torch.Tensor:
+        """[B, H, n_slopes] POL history -> [B, n_slopes] ŝ(t+lead), arcsec (the hook variants
+        of this controller override)."""
+        return self.predictor.predict(history)

@@ -88,32 +88,17 @@ class NoiseAwareLinearPredictor:
 
     # ---------------------------------------------------------------- persistence
     def save(self, path: str | os.PathLike) -> None:
-        from ..checksum import with_digest
+        from ..checksum import save_checked
 
-        data = with_digest({"format": FORMAT, "edges": list(self.edges),
+        save_checked(path, {"format": FORMAT, "edges": list(self.edges),
                             "predictors": [p.state_dict() for p in self.predictors]})
-        tmp = os.fspath(path) + ".tmp"
-        torch.save(data, tmp)
-        os.replace(tmp, os.fspath(path))
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "NoiseAwareLinearPredictor":
-        from ..checksum import digest_matches
+        from ..checksum import load_checked
 
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"noise-aware linear predictor {path} does not exist")
-        try:
-            d = torch.load(os.fspath(path), map_location="cpu", weights_only=True)
-        except Exception as err:  # torch raises many types for a damaged zip or pickle
-            raise ValueError(f"noise-aware linear predictor {path} cannot be read ({type(err).__name__})") from err
-        if not isinstance(d, dict) or d.get("format") != FORMAT:
-            raise ValueError(f"{path}: not a noise-aware linear predictor file")
-        if digest_matches(d) is False:
-            raise ValueError(f"noise-aware linear predictor {path} is corrupted: its sha256 does not match")
-        preds = [LinearPredictor(q["basis"], q["weights"], history=int(q["history"]), lead=int(q["lead"]),
-                                 structure=q["structure"], ridge=float(q["ridge"]), fit_report=q["fit_report"])
-                 for q in d["predictors"]]
-        return cls(d["edges"], preds)
+        d = load_checked(path, FORMAT, "noise-aware linear predictor")
+        return cls(d["edges"], [LinearPredictor.from_state(q) for q in d["predictors"]])
 
 
 def fit_noise_aware(train_samples, val_samples, context: ControlContext, *, phase: torch.Tensor | None = None,
@@ -152,14 +137,8 @@ class NoiseAwareController(LinearPredictiveController):
         self.basis = self.noise_aware.basis.to(context.device)
         self.w = self.noise_aware.weights.to(context.device)[self.bins.to(context.device)]  # [B, K, H]
 
-    def step(self, obs):
-        from ..models.history import push_history
-
-        s = obs.pol_slopes
-        if s is None:
-            raise ValueError(f"controller {self.name!r} needs POL slopes (latency must not be 0)")
-        self.buffer = push_history(self.buffer, s, self.noise_aware.history)
-        a = matmul_right(self.buffer.to(self.basis.dtype), self.basis)  # [B, H, K]
-        a_hat = (a * self.w.transpose(1, 2)).sum(1)  # per simulation: no cross-simulation GEMM
-        self.predicted_slopes = matmul_right(a_hat, self.basis.T)
-        return matmul_right(self.predicted_slopes, self.M.T)
+    def predict(self, history: torch.Tensor) -> torch.Tensor:
+        """Each simulation's history through its own bin's filters (elementwise over the batch:
+        no cross-simulation GEMM)."""
+        a = matmul_right(history.to(self.basis.dtype), self.basis)  # [B, H, K]
+        return matmul_right((a * self.w.transpose(1, 2)).sum(1), self.basis.T)

@@ -24,9 +24,8 @@ from collections.abc import Sequence
 import torch
 
 from ..batching import matmul_right
-from ..models.history import push_history
-from .base import ControlContext, Observation, slopes_to_maps
-from .linear import DEFAULT_LAMBDAS, _sample_batches
+from .base import ControlContext, slopes_to_maps
+from .linear import DEFAULT_LAMBDAS, LinearPredictiveController, _sample_batches
 
 FORMAT = "aocompanion.spatiotemporal_linear_predictor/1"
 
@@ -84,29 +83,17 @@ class SpatioTemporalPredictor:
         return torch.cat([out[..., 0], out[..., 1]], dim=-1)
 
     def save(self, path: str | os.PathLike) -> None:
-        from ..checksum import with_digest
+        from ..checksum import save_checked
 
-        data = with_digest({"format": FORMAT, "weights": self.weights, "mask": self.mask, "history": self.history,
+        save_checked(path, {"format": FORMAT, "weights": self.weights, "mask": self.mask, "history": self.history,
                             "lead": self.lead, "radius": self.radius, "ridge": self.ridge,
                             "fit_report": self.fit_report})
-        tmp = os.fspath(path) + ".tmp"
-        torch.save(data, tmp)
-        os.replace(tmp, os.fspath(path))
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "SpatioTemporalPredictor":
-        from ..checksum import digest_matches
+        from ..checksum import load_checked
 
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"spatio-temporal linear predictor {path} does not exist")
-        try:
-            d = torch.load(os.fspath(path), map_location="cpu", weights_only=True)
-        except Exception as err:  # torch raises many types for a damaged zip or pickle
-            raise ValueError(f"spatio-temporal linear predictor {path} cannot be read ({type(err).__name__})") from err
-        if not isinstance(d, dict) or d.get("format") != FORMAT:
-            raise ValueError(f"{path}: not a spatio-temporal linear predictor file")
-        if digest_matches(d) is False:
-            raise ValueError(f"spatio-temporal linear predictor {path} is corrupted: its sha256 does not match")
+        d = load_checked(path, FORMAT, "spatio-temporal linear predictor")
         return cls(d["weights"], d["mask"], int(d["history"]), int(d["lead"]), int(d["radius"]), float(d["ridge"]),
                    d["fit_report"])
 
@@ -152,27 +139,18 @@ def fit_spatiotemporal(train_samples, val_samples, context: ControlContext, *, r
     return p
 
 
-class SpatioTemporalController:
-    """u(t) = M ŝ(t+2) with ŝ from a :class:`SpatioTemporalPredictor` over the last H POL frames."""
-
-    latency: int | None = None
+class SpatioTemporalController(LinearPredictiveController):
+    """u(t) = M ŝ(t+2) with ŝ from a :class:`SpatioTemporalPredictor` over the last H POL frames
+    (the pooled linear controller's history and step, with this predictor)."""
 
     def __init__(self, predictor: SpatioTemporalPredictor, name: str = "linear_spatiotemporal") -> None:
-        self.predictor, self.name = predictor, name
-        self.buffer: torch.Tensor | None = None
-        self.predicted_slopes: torch.Tensor | None = None
+        super().__init__(predictor, name=name)
 
     def reset(self, context: ControlContext, batch: int) -> None:
+        # no modal basis to check against M: the predictor works on slope maps of this mask
         if not torch.equal(context.valid_subapertures.cpu().bool(), self.predictor.mask):
             raise ValueError(f"controller {self.name!r}: the predictor was fitted on another set of valid subapertures")
         self.M = context.command_matrix.to(torch.float32)
+        self.batch = int(batch)
         self.buffer = None
         self.predicted_slopes = None
-
-    def step(self, obs: Observation) -> torch.Tensor:
-        s = obs.pol_slopes
-        if s is None:
-            raise ValueError(f"controller {self.name!r} needs POL slopes (latency must not be 0)")
-        self.buffer = push_history(self.buffer, s, self.predictor.history)
-        self.predicted_slopes = self.predictor.predict(self.buffer)
-        return matmul_right(self.predicted_slopes, self.M.T)
