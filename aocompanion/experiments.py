@@ -417,9 +417,7 @@ def error_budget(controllers=None, preset="quick", cfg=None, progress: bool = Tr
                         desc="error budget: predictors", progress=progress, **kw)
         ds = _points_to_dims(ds, keys, ["magnitude", "wind_multiplier"], n)
         preds = ds[["strehl_k"]]
-        s_int = runs_g.strehl_k.sel(run="integrator").mean("sim")
-        s_fit = runs_g.strehl_k.sel(run="dm-best-fit").mean("sim")
-        preds["removable_fraction"] = (preds.strehl_k.mean("sim") - s_int) / (s_fit - s_int)
+        preds["removable_fraction"] = EB.removable_fraction(preds.strehl_k.mean("sim"), runs_g)
         preds.removable_fraction.attrs.update(long_name="fraction of the integrator's residual above the fitting "
                                                         "term that the controller removes (on mean K Strehl)")
     return runs_g, terms, preds
