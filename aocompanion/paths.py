@@ -2,7 +2,8 @@
 notebooks run the same whatever papermill's or Jupyter's working directory is.
 
 Results of the ``smoke`` preset (tests, nbval) go under ``results/smoke`` and
-``figures/smoke`` so a test run never overwrites the committed figures.
+``figures/smoke`` so a test run never overwrites the committed figures; the ``medium``
+preset's under ``results/medium`` and ``figures/medium``; ``quick`` and ``paper`` at the top.
 """
 
 from __future__ import annotations
@@ -10,7 +11,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-PRESETS = ("smoke", "quick", "paper")
+PRESETS = ("smoke", "quick", "medium", "paper")
+# presets whose results and figures live in their own sub-directory (results/<preset>): the
+# top level holds the quick preset's, committed since before medium existed
+SUBDIR_PRESETS = ("smoke", "medium")
 
 
 def root() -> Path:
@@ -30,7 +34,7 @@ def check_preset(preset: str) -> str:
 def _sub(base: str, preset: str) -> Path:
     check_preset(preset)
     p = root() / base
-    return p / preset if preset == "smoke" else p
+    return p / preset if preset in SUBDIR_PRESETS else p
 
 
 def results_dir(preset: str) -> Path:

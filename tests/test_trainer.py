@@ -274,8 +274,9 @@ def test_with_the_prior_discriminator_accuracy_moves_to_one_half(tmp_path, seed)
 
 
 def _small_trainer(tmp_path, **kw):
+    kw = {"epochs": 3, **kw}
     cfg = TrainConfig(kind="dense", model=dict(width=4, blocks=2, layers=2), discriminator=(4, 8, 8, 8),
-                      epochs=3, batch_size=16, lr=1e-3, progress=False, **kw)
+                      batch_size=16, lr=1e-3, progress=False, **kw)
     return Trainer(cfg, WaveSamples(72), WaveSamples(16, seed=1), tmp_path)
 
 
@@ -525,3 +526,34 @@ def test_skip_from_errors_name_the_problem(tmp_path):
     with pytest.raises(ValueError, match="history 5"):
         Trainer(TrainConfig(kind="dense", model=dict(width=4, blocks=1, layers=1), discriminator=DISC,
                             progress=False, skip_from=str(tmp_path / "short.pt")), train, None, tmp_path / "b")
+
+
+def test_early_stopping_on_the_validation_l1_and_after_a_resume(tmp_path, monkeypatch):
+    # a scripted validation curve: best at epoch 2, then two epochs without improvement
+    curve = [1.0, 0.9, 0.95, 0.92, 0.5, 0.4]
+
+    def scripted(self, data=None):
+        return curve[len(self.history_rows)]
+
+    monkeypatch.setattr(Trainer, "evaluate", scripted)
+    straight = _small_trainer(tmp_path / "straight", epochs=6, patience=2)
+    straight.fit()
+    assert [r["val_l1"] for r in straight.history_rows] == [1.0, 0.9, 0.95, 0.92]
+    assert straight.epochs_since_best() == 2 and straight.stopped_early()
+    assert straight.best_val == 0.9
+    # killed inside epoch 3, the resumed run stops at the same epoch with the same weights
+    first = _small_trainer(tmp_path / "killed", epochs=6, patience=2, checkpoint_every=2)
+    assert first.fit(stop_after_steps=12).stopped_early
+    resumed = _small_trainer(tmp_path / "killed", epochs=6, patience=2)
+    resumed.fit(resume=True)
+    assert resumed.epoch == straight.epoch == 4 and resumed.step == straight.step == 20
+    _assert_same_state(straight.model.state_dict(), resumed.model.state_dict())
+    # without patience the same curve trains every epoch
+    full = _small_trainer(tmp_path / "full", epochs=6)
+    full.fit()
+    assert full.epoch == 6
+
+
+def test_patience_is_validated():
+    with pytest.raises(ValueError, match="TrainConfig.patience must be None or an integer >= 1"):
+        TrainConfig(patience=0)

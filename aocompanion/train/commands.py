@@ -42,6 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=positive_float, default=None, help="Adam learning rate (default 1e-4)")
     parser.add_argument("--max-steps-per-epoch", type=positive_int, default=None,
                         help="cap optimiser steps per epoch (default: the preset's)")
+    parser.add_argument("--patience", type=positive_int, default=None,
+                        help="early stopping: stop after this many epochs without a better validation L1 "
+                             "(default: the preset's; quick and smoke train all epochs)")
     parser.add_argument("--precision", choices=("fp32", "bf16", "auto"), default="auto",
                         help="training arithmetic: bf16 autocast with float32 master weights, fp32, or "
                              "auto (default): bf16 where the CPU/GPU has native bf16 (AMX-BF16, "
@@ -127,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         skip_from=args.skip_from,
         precision=args.precision,
+        patience=args.patience if args.patience is not None else preset.patience,
     )
     info = train.describe() if hasattr(train, "describe") else {"store": str(args.data)}
     info["preset"] = args.preset

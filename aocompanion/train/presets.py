@@ -10,6 +10,14 @@
   and an 8-channel predictor layer (a 2-channel one learned much more slowly in our tests),
   discriminator 16-32-64-128. Each epoch is capped at ``max_steps_per_epoch`` optimiser steps
   (a random subset of the training set, a different one each epoch).
+- ``medium``: the paper's dense CNN (3 x 5 x 32) and a ConvLSTM at ``MEDIUM_LSTM_ENCODER``
+  filters (the paper's 128 trains at 23 samples/s in bf16 on one core here, ``aoc bench
+  train``: a single pass over the medium campaign's ~230 000 training samples would take
+  ~3 h, so the widest that converges in about 90 minutes is used instead), the paper's skip
+  (newest input frame), the paper's discriminator, trained to convergence: epochs of
+  ``max_steps_per_epoch`` steps (random subsets) until the validation L1 has not improved
+  for ``patience`` epochs. The quick design (linear-predictor skip) is trained at the same
+  widths as a second pair (``aoc train --skip-from``, model names ``*_linskip``).
 - ``smoke``: tiny networks, 1 short epoch — seconds, for tests and notebook checks only.
 
 ``linear_skip`` (quick and smoke): the networks' skip connection is the linear MMSE predictor
@@ -30,6 +38,10 @@ from dataclasses import dataclass
 from aocompanion.models.convlstm import LSTMConfig
 from aocompanion.models.dense import DenseConfig
 from aocompanion.models.discriminator import DiscriminatorConfig
+
+
+# ConvLSTM encoder filters of the medium preset (module docstring)
+MEDIUM_LSTM_ENCODER = 32
 
 
 @dataclass(frozen=True)
@@ -55,6 +67,8 @@ class TrainPreset:
     linear_skip: bool = False
     # magnitude bins of the noise-aware linear predictor: each bin needs validation simulations
     linear_bins: tuple[float, ...] = (8.0, 10.0, 12.0, 14.0, 15.0, 16.0)
+    # early stopping on the validation L1 (None: all epochs); see TrainConfig.patience
+    patience: int | None = None
 
     def model_config(self, kind: str) -> dict:
         if kind == "dense":
@@ -86,6 +100,17 @@ PRESETS: dict[str, TrainPreset] = {
         discriminator=DiscriminatorConfig(channels=(16, 32, 64, 128)),
         epochs=8, max_steps_per_epoch=400, lstm_epochs=6, lstm_max_steps_per_epoch=300, linear_skip=True,
         linear_bins=(8.0, 11.0, 14.0, 16.0),
+    ),
+    "medium": TrainPreset(
+        "medium",
+        dense=DenseConfig(width=32, blocks=3, layers=5),
+        lstm=LSTMConfig(encoder=MEDIUM_LSTM_ENCODER, predictor=2),
+        discriminator=DiscriminatorConfig(channels=(64, 128, 256, 512)),
+        # 1000 steps x 32 = 32 000 samples per epoch (~1/7 of the training split): ~2.5 min of
+        # paper-width dense training in bf16 on one core, so validation and early stopping
+        # see the curve often; the ConvLSTM's epochs are shorter because each step costs more
+        epochs=60, max_steps_per_epoch=1000, lstm_epochs=60, lstm_max_steps_per_epoch=300,
+        patience=4,
     ),
     "paper": TrainPreset(
         "paper",

@@ -118,6 +118,10 @@ class TrainConfig:
         weights and losses; module docstring) or ``"auto"``: bf16 where the device has native
         bf16 arithmetic (:func:`native_bf16`), else fp32. What ``"auto"`` became is
         :attr:`Trainer.precision` and is stored in the checkpoint.
+    patience : early stopping: stop once the validation L1 (the training L1 without a
+        validation split) has not improved for this many epochs; ``None``: train all
+        ``epochs``. Counted from the metrics history, so a resumed run stops where the
+        uninterrupted one would have.
     """
 
     kind: str = "dense"
@@ -138,6 +142,7 @@ class TrainConfig:
     progress: bool = True
     skip_from: str | None = None
     precision: str = "auto"
+    patience: int | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
@@ -168,6 +173,8 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 0:
                 raise ValueError(f"TrainConfig.{name} must be an integer >= 0, got {v!r}")
+        if self.patience is not None and (not isinstance(self.patience, int) or self.patience < 1):
+            raise ValueError(f"TrainConfig.patience must be None or an integer >= 1, got {self.patience!r}")
         DiscriminatorConfig(channels=self.discriminator)  # validates the filters
 
     def to_dict(self) -> dict:
@@ -667,7 +674,7 @@ class Trainer:
         if self.disc is not None:
             self.disc.train()
         bar_enabled = cfg.progress and self.rank == 0
-        while self.epoch < cfg.epochs:
+        while self.epoch < cfg.epochs and not self.stopped_early():
             self.sampler.set_epoch(self.epoch, self.position)
             steps_left = len(self.loader)
             bar = _progress(steps_left, f"epoch {self.epoch + 1}/{cfg.epochs}", bar_enabled)
@@ -744,6 +751,21 @@ class Trainer:
         if improved:
             self._save("best.pt")
         self._write_metrics()
+
+    def epochs_since_best(self) -> int:
+        """Completed epochs since the one of lowest score (validation L1, else training L1)."""
+        scores = [r["val_l1"] if math.isfinite(r["val_l1"]) else r["train_l1"] for r in self.history_rows]
+        if not scores:
+            return 0
+        return len(scores) - 1 - min(range(len(scores)), key=scores.__getitem__)
+
+    def stopped_early(self) -> bool:
+        """True once ``config.patience`` epochs have passed without improvement."""
+        p = self.config.patience
+        stop = p is not None and self.epochs_since_best() >= p
+        if stop and self.epoch < self.config.epochs:
+            log.info("early stop after epoch %d: no improvement for %d epochs", self.epoch, p)
+        return stop
 
     def _best_path(self) -> Path | None:
         p = self.out_dir / "best.pt"
