@@ -5,3 +5,12 @@ with Convolutional Neural Networks*.
 """
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    # lazily, so that ``import aocompanion`` does not import torch
+    if name == "load_predictor":
+        from aocompanion.models.shipped import load_predictor
+
+        return load_predictor
+    raise AttributeError(f"module 'aocompanion' has no attribute {name!r}")

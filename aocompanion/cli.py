@@ -28,6 +28,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "fit-linear": ("aocompanion.train.linear_commands", "fit the linear MMSE predictor on a campaign"),
     "train": ("aocompanion.train.commands", "train a predictor with the adversarial prior"),
     "export": ("aocompanion.train.export_commands", "export a trained predictor"),
+    "models": ("aocompanion.models.shipped_commands", "list and verify the shipped trained weights (weights/)"),
+    "ship": ("aocompanion.models.shipped_commands", "add trained weights to the shipped weights (weights/)"),
     "reproduce": ("aocompanion.reproduce", "run the figure notebooks with papermill"),
 }
 

@@ -82,6 +82,11 @@ CASES = [
     # reproduce
     ("reproduce-bad-value", ["reproduce", "--preset", "smoke", "--only", "99_nothing"], "99_nothing"),
     ("reproduce-bad-preset", ["reproduce", "--preset", "huge"], "--preset"),
+    # models, ship (shipped weights)
+    ("models-bad-value", ["models", "--preset", "huge"], "--preset"),
+    ("ship-missing", ["ship", "smoke/dense", "{w}/nowhere"], "nowhere"),
+    ("ship-damaged", ["ship", "smoke/dense", "{w}/damaged.pt"], "damaged.pt"),
+    ("ship-bad-value", ["ship", "dense", "{w}/run"], "PRESET/MODEL"),
     # bench
     ("bench-bad-value", ["bench", "warp"], "warp"),
     ("bench-bad-device", ["bench", "sim", "--quick", "--device", "tpu"], "--device"),

@@ -1,0 +1,565 @@
+"""Shipped trained weights: the networks, linear predictors and gain scans committed under
+``weights/`` with a manifest, so a reader regenerates the figures without retraining and loads
+a network in one line (``aocompanion.load_predictor("medium/dense")``).
+
+Layout, under ``paths.root() / "weights"`` (``AOC_HOME`` moves it, as every path)::
+
+    manifest.json                {"format": FORMAT, "version": VERSION, "models": {name: entry}}
+    <preset>/<model>.pt          a network (a weights-only predictor checkpoint) or a linear
+                                 predictor (the fitted file, byte for byte)
+    <preset>/<model>.nc          a gain scan (the netCDF file, byte for byte)
+    <preset>/<model>.metrics.csv a network's training curve (the trainer's metrics.csv)
+
+A ``name`` is ``"<preset>/<model>"``: ``preset`` one of :data:`aocompanion.paths.PRESETS`,
+``model`` the directory the training pipeline gives it under ``paths.model_dir`` ("dense",
+"lstm_noprior", "linear", "gain_scan", ...). An entry holds:
+
+- every type: ``name``, ``type`` ('network' | 'linear' | 'gain_scan'), ``file`` (relative to
+  ``weights/``), ``sha256`` (hex digest of the file's bytes), ``bytes``, ``install_as`` (where
+  :func:`install` puts it, relative to the preset's models directory), ``campaign`` (preset,
+  seed, n_sims, campaign_id: None where unknown), ``code_commit`` (the git commit of the code
+  that made it, or None), ``shipped_at`` (ISO date, UTC);
+- networks: ``kind`` ('dense' | 'lstm'), ``model_config``, ``parameters`` (trainable values),
+  ``prior`` (trained with the adversarial prior, i.e. ``train_config`` prior and gamma > 0;
+  None when the checkpoint has no train_config), ``skip`` (the model_config skip), ``epochs``
+  (completed), ``best_val_l1`` (the checkpoint's best_val; None when not finite),
+  ``precision``, and with its training curve ``metrics_file`` / ``metrics_sha256``;
+- linear predictors: ``kind`` ('linear' | 'noise_aware' | 'spatiotemporal'), ``history``,
+  ``lead``, ``parameters`` (filter taps);
+- gain scans: ``scan`` (n_sims, first_seed, steps of the scan's own simulations).
+
+Why a digest of the bytes beside the files' own content checksums: it is checked before any
+use (:func:`verify`), names the damaged file and is what ``git`` restores, and it covers the
+gain scan and the training curve, which carry none. A shipped network keeps what
+:func:`~aocompanion.models.weights.predictor_from_checkpoint` and
+:func:`~aocompanion.control.learned.load_controller` read, and its provenance; never the
+training state (optimisers, discriminator, random states, sampler, partial sums), so it cannot
+be resumed, only run.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime
+import hashlib
+import importlib
+import json
+import logging
+import math
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+from typing import Any
+
+from aocompanion import paths
+from aocompanion.models.weights import CheckpointError
+
+log = logging.getLogger(__name__)
+
+FORMAT = "aocompanion-weights-manifest"
+VERSION = 1
+TYPES = ("network", "linear", "gain_scan")
+
+# What a shipped network keeps of its training checkpoint (the rest is training state).
+NETWORK_KEYS = ("kind", "model_config", "mask", "scale_arcsec", "history", "lead", "model", "precision",
+                "epoch", "step", "best_val", "train_config", "data", "skip", "history_rows")
+
+# linear predictor file format -> (kind, "module:class" that loads it, the file name the
+# pipeline gives it under model_dir(preset, "linear"), which the experiments look for)
+LINEAR_FORMATS = {
+    "aocompanion.linear_predictor/1": ("linear", "aocompanion.control.linear:LinearPredictor", "linear.pt"),
+    "aocompanion.noise_aware_linear_predictor/1": (
+        "noise_aware", "aocompanion.control.noise_aware_linear:NoiseAwareLinearPredictor", "noise_aware.pt"),
+    "aocompanion.spatiotemporal_linear_predictor/1": (
+        "spatiotemporal", "aocompanion.control.spatiotemporal_linear:SpatioTemporalPredictor", "spatiotemporal.pt"),
+}
+GAIN_SCAN_INSTALL = "gain_scan/gain_scan.nc"
+ACCEPTED_SOURCES = ("a training directory (best.pt, else last.pt), a predictor checkpoint (.pt), "
+                    "a linear predictor (.pt: " + ", ".join(v[0] for v in LINEAR_FORMATS.values())
+                    + ") or a gain scan (.nc)")
+
+_MODEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
+_COMMIT = re.compile(r"[0-9a-f]{7,40}")
+
+
+class ShippedWeightsError(CheckpointError):
+    """A shipped file is missing or does not match the manifest's digest, or the manifest is
+    unreadable."""
+
+
+class UnknownWeightsError(KeyError):
+    """No shipped weights of that name; the message lists the names shipped."""
+
+    def __str__(self) -> str:  # KeyError would print the message quoted
+        return str(self.args[0]) if self.args else ""
+
+
+# --- paths and names --------------------------------------------------------------------
+
+
+def weights_dir() -> Path:
+    """``weights/`` of the repository (or of ``AOC_HOME``)."""
+    return paths.root() / "weights"
+
+
+def manifest_path() -> Path:
+    return weights_dir() / "manifest.json"
+
+
+def split_name(name: str) -> tuple[str, str]:
+    """(preset, model) of ``"<preset>/<model>"``; ValueError naming what is accepted."""
+    parts = name.split("/") if isinstance(name, str) else []
+    if len(parts) != 2 or parts[0] not in paths.PRESETS or not _MODEL.fullmatch(parts[1]):
+        raise ValueError(f"name = {name!r} is not of the form PRESET/MODEL (e.g. 'quick/dense'): PRESET one of "
+                         f"{', '.join(paths.PRESETS)}, MODEL letters, digits, '_' and '-'")
+    return parts[0], parts[1]
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _copy_atomic(src: Path, dst: Path) -> None:
+    """Copy ``src`` to ``dst`` via a temporary sibling and ``os.replace``: a kill mid-copy
+    leaves the previous file."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
+    try:
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+# --- the manifest -----------------------------------------------------------------------
+
+
+def _read_manifest() -> dict[str, dict]:
+    """The manifest's models ({} when there is no manifest)."""
+    path = manifest_path()
+    if not path.is_file():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ShippedWeightsError(f"weights manifest {path} cannot be read ({err}); restore it "
+                                  f"(git checkout -- weights/manifest.json)") from err
+    if not isinstance(data, dict) or data.get("format") != FORMAT or not isinstance(data.get("models"), dict):
+        raise ShippedWeightsError(f"{path} is not an aocompanion weights manifest (format {FORMAT!r})")
+    if data.get("version") != VERSION:
+        raise ShippedWeightsError(f"weights manifest {path} has version {data.get('version')!r}; "
+                                  f"this code reads version {VERSION}")
+    return data["models"]
+
+
+def _write_manifest(models: dict[str, dict]) -> Path:
+    """Write the manifest atomically, sorted (stable diffs in git)."""
+    path = manifest_path()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps({"format": FORMAT, "version": VERSION, "models": models}, indent=2, sort_keys=True) + "\n"
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def list_models(preset: str | None = None) -> list[dict]:
+    """The manifest's entries, sorted by name; only ``preset``'s when given."""
+    if preset is not None:
+        paths.check_preset(preset)
+    models = _read_manifest()
+    return [copy.deepcopy(models[n]) for n in sorted(models) if preset is None or n.split("/")[0] == preset]
+
+
+def entry(name: str) -> dict:
+    """The manifest entry of ``name``; :class:`UnknownWeightsError` listing the names shipped."""
+    models = _read_manifest()
+    if name not in models:
+        raise UnknownWeightsError(f"no shipped weights named {name!r} in {manifest_path()}; shipped: "
+                                  f"{', '.join(sorted(models)) or 'none'}")
+    return copy.deepcopy(models[name])
+
+
+# --- checks -----------------------------------------------------------------------------
+
+
+def _shipped_file(name: str, rel: str) -> Path:
+    if not isinstance(rel, str) or Path(rel).is_absolute() or ".." in Path(rel).parts:
+        raise ShippedWeightsError(f"weights manifest {manifest_path()}: {name!r} names the file {rel!r}, "
+                                  f"which is not a path inside {weights_dir()}")
+    return weights_dir() / rel
+
+
+def _check_file(name: str, rel: str, expected: str) -> Path:
+    path = _shipped_file(name, rel)
+    restore = (f"restore it (git checkout -- weights/{rel}) or re-ship it (aoc ship {name} SOURCE)")
+    if not path.is_file():
+        raise ShippedWeightsError(f"shipped weights file {path} of {name!r} is missing; {restore}")
+    actual = sha256_file(path)
+    if actual != expected:
+        raise ShippedWeightsError(f"shipped weights file {path} of {name!r} is damaged or was changed: its sha256 is "
+                                  f"{actual}, the manifest expects {expected}; {restore}")
+    return path
+
+
+def _verify_entry(name: str, e: dict) -> Path:
+    path = _check_file(name, e["file"], e["sha256"])
+    if e.get("metrics_file"):
+        _check_file(name, e["metrics_file"], e["metrics_sha256"])
+    return path
+
+
+def verify(name: str) -> Path:
+    """Recompute the digests of ``name``'s shipped files; its weight file's path when they
+    match the manifest, else :class:`ShippedWeightsError` naming the file."""
+    return _verify_entry(name, entry(name))
+
+
+# --- loading ----------------------------------------------------------------------------
+
+
+def _import(ref: str):
+    module, attr = ref.split(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def load_predictor(name: str):
+    """The shipped ``name``, verified: the eval-mode torch predictor (CPU) of a network, the
+    predictor object of a linear entry (:class:`~aocompanion.control.linear.LinearPredictor`,
+    ``NoiseAwareLinearPredictor`` or ``SpatioTemporalPredictor``), the xarray Dataset of a
+    gain scan."""
+    e = entry(name)
+    path = _verify_entry(name, e)
+    if e["type"] == "network":
+        from aocompanion.models.weights import predictor_from_checkpoint
+
+        return predictor_from_checkpoint(path)[0]
+    if e["type"] == "linear":
+        ref = next((v[1] for v in LINEAR_FORMATS.values() if v[0] == e.get("kind")), None)
+        if ref is None:
+            raise ShippedWeightsError(f"weights manifest {manifest_path()}: {name!r} has linear kind "
+                                      f"{e.get('kind')!r}, this code loads {', '.join(v[0] for v in LINEAR_FORMATS.values())}")
+        return _import(ref).load(path)
+    if e["type"] == "gain_scan":
+        import xarray as xr
+
+        return xr.load_dataset(path, engine="h5netcdf")
+    raise ShippedWeightsError(f"weights manifest {manifest_path()}: {name!r} has type {e['type']!r}, "
+                              f"this code loads {', '.join(TYPES)}")
+
+
+# --- shipping ---------------------------------------------------------------------------
+
+
+def _git_head() -> str | None:
+    """``git rev-parse HEAD`` of the repository root, None when it is no git checkout."""
+    root = paths.root()
+    if not (root / ".git").exists():  # not a parent directory's repository
+        return None
+    try:
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=30, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out if _COMMIT.fullmatch(out) else None
+
+
+def _check_commit(commit: str | None) -> str | None:
+    if commit is None:
+        return None
+    c = str(commit).strip().lower()
+    if not _COMMIT.fullmatch(c):
+        raise ValueError(f"code_commit = {commit!r} is not a git commit (7 to 40 hexadecimal digits)")
+    return c
+
+
+def _finite_or_none(x: Any) -> float | None:
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
+def _campaign_preset(campaign) -> str | None:
+    """The campaign preset a store's campaign was made with (``aoc dataset --preset``; the store
+    does not record it): the one equal to it but for the seed, else but for seed and size."""
+    from aocompanion.data.presets import PRESETS
+
+    for keep in (("seed",), ("seed", "n_sims")):
+        for name, p in PRESETS.items():
+            if p.campaign.with_overrides(**{k: getattr(campaign, k) for k in keep}) == campaign:
+                return name
+    return None
+
+
+def _campaign_info(store: str | os.PathLike | None, trained_on: dict | None) -> dict:
+    """preset, seed, n_sims, campaign_id of the campaign in ``store`` (None where unknown).
+
+    trained_on : the checkpoint's ``data`` (the trainer's data_info), whose campaign_id must
+    be the store's when both are known."""
+    trained_id = (trained_on or {}).get("campaign_id")
+    if store is None:
+        return {"preset": None, "seed": None, "n_sims": None, "campaign_id": trained_id}
+    from aocompanion.data.store import open_store
+    from aocompanion.train.commands import campaign_id
+
+    st = open_store(store)
+    cid = campaign_id(str(store))
+    if trained_id and trained_id != cid:
+        raise ValueError(f"campaign_store = {store} holds campaign {cid}; the network was trained on campaign "
+                         f"{trained_id} ({trained_on.get('store')}): pass the store it was trained on")
+    c = st.campaign
+    return {"preset": _campaign_preset(c), "seed": int(c.seed), "n_sims": int(c.n_sims), "campaign_id": cid}
+
+
+def _peek_format(path: Path) -> str | None:
+    """The ``format`` field of a torch file; ValueError when it is not one."""
+    import torch
+
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # any unreadable file is the same bad input
+        raise ValueError(f"source = {path} cannot be read as a torch file ({type(err).__name__}); "
+                         f"accepted: {ACCEPTED_SOURCES}") from err
+    return data.get("format") if isinstance(data, dict) else None
+
+
+def _source_type(source: Path) -> tuple[str, Path, str | None]:
+    """('network' | 'linear' | 'gain_scan', the file, its torch format or None) of a ``ship``
+    source."""
+    from aocompanion.models.weights import FORMAT as PREDICTOR_FORMAT
+    from aocompanion.models.weights import resolve_checkpoint
+
+    if not source.exists():
+        raise FileNotFoundError(f"source = {source}: no such file or directory; accepted: {ACCEPTED_SOURCES}")
+    if source.is_dir():
+        try:
+            return "network", resolve_checkpoint(source), PREDICTOR_FORMAT
+        except CheckpointError:
+            raise ValueError(f"source = {source} is a directory without best.pt or last.pt; "
+                             f"accepted: {ACCEPTED_SOURCES}") from None
+    suffix = source.suffix.lower()
+    if suffix == ".nc":
+        return "gain_scan", source, None
+    if suffix == ".pt":
+        fmt = _peek_format(source)
+        if fmt == PREDICTOR_FORMAT:
+            return "network", source, fmt
+        if fmt in LINEAR_FORMATS:
+            return "linear", source, fmt
+        raise ValueError(f"source = {source} is a torch file of format {fmt!r}; accepted: {ACCEPTED_SOURCES}")
+    raise ValueError(f"source = {source}: unknown file type {suffix or '(no extension)'!r}; "
+                     f"accepted: {ACCEPTED_SOURCES}")
+
+
+def _metrics_csv(checkpoint: Path) -> Path | None:
+    """The trainer's metrics.csv beside ``checkpoint``, when there is one."""
+    csv = checkpoint.parent / "metrics.csv"
+    if not csv.is_file():
+        return None
+    with open(csv) as f:
+        header = f.readline().strip().split(",")
+    if header[:1] != ["epoch"] or "val_l1" not in header:  # someone else's csv
+        log.warning("%s is not a training curve (header %s): not shipped", csv, header)
+        return None
+    return csv
+
+
+def _prepare_network(checkpoint: Path, model_name: str) -> tuple[dict, dict, dict]:
+    """(the checkpoint, the shipped payload, entry fields) of a training checkpoint."""
+    from aocompanion.models import build_predictor
+    from aocompanion.models.weights import load_checkpoint, non_finite_count
+
+    ck = load_checkpoint(checkpoint)
+    bad, total = non_finite_count(ck["model"])
+    if bad:
+        raise ValueError(f"source = {checkpoint} holds non-finite weights ({bad} of {total} values are nan or inf): "
+                         f"its training diverged; ship a checkpoint written before that")
+    net = build_predictor(ck["kind"], ck["model_config"], mask=ck["mask"])
+    net.load_state_dict(ck["model"])  # the weights fit the architecture the manifest will describe
+    payload = {k: ck[k] for k in NETWORK_KEYS if k in ck}
+    tc = ck.get("train_config")
+    prior = None if tc is None else bool(tc.get("prior", True)) and float(tc.get("gamma", 1.0)) > 0
+    fields = {
+        "kind": ck["kind"],
+        "model_config": dict(ck["model_config"]),
+        "parameters": int(sum(p.numel() for p in net.parameters())),
+        "prior": prior,
+        "skip": ck["model_config"].get("skip", "last"),
+        "epochs": None if ck.get("epoch") is None else int(ck["epoch"]),
+        "best_val_l1": _finite_or_none(ck.get("best_val")),
+        "precision": ck.get("precision", "fp32"),  # checkpoints before mixed precision: fp32
+        "install_as": f"{model_name}/best.pt",
+    }
+    return ck, payload, fields
+
+
+def _non_finite(obj: Any) -> int:
+    """Non-finite values over the floating-point tensors of a nested dict / list."""
+    import torch
+
+    if isinstance(obj, torch.Tensor):
+        return int((~torch.isfinite(obj)).sum()) if obj.is_floating_point() else 0
+    if isinstance(obj, dict):
+        return sum(_non_finite(v) for k, v in obj.items() if k != "fit_report")
+    if isinstance(obj, (list, tuple)):
+        return sum(_non_finite(v) for v in obj)
+    return 0
+
+
+def _prepare_linear(path: Path, fmt: str) -> dict:
+    """Entry fields of a linear predictor file of format ``fmt``, after loading it (checksum
+    included)."""
+    import torch
+
+    kind, ref, file_name = LINEAR_FORMATS[fmt]
+    pred = _import(ref).load(path)
+    bad = _non_finite(torch.load(path, map_location="cpu", weights_only=True))
+    if bad:
+        raise ValueError(f"source = {path} holds {bad} non-finite filter values (nan or inf); it cannot be shipped")
+    return {"kind": kind, "history": int(pred.history), "lead": int(pred.lead),
+            "parameters": int(pred.weights.numel()), "install_as": f"linear/{file_name}"}
+
+
+def _prepare_gain_scan(path: Path) -> dict:
+    """Entry fields of a gain scan file, after reading it."""
+    import xarray as xr
+
+    from aocompanion.control.gain_scan import best_gains
+
+    try:
+        scan = xr.load_dataset(path, engine="h5netcdf")
+    except (OSError, ValueError) as err:
+        raise ValueError(f"source = {path} cannot be read as a netCDF gain scan ({type(err).__name__}); "
+                         f"accepted: {ACCEPTED_SOURCES}") from err
+    try:
+        best_gains(scan)
+    except ValueError as err:
+        raise ValueError(f"source = {path}: {err}") from None
+    attrs = scan.attrs
+    return {"scan": {k: (int(attrs[k]) if k in attrs else None) for k in ("n_sims", "first_seed", "steps")},
+            "install_as": GAIN_SCAN_INSTALL}
+
+
+def ship(name: str, source: str | os.PathLike, *, campaign_store: str | os.PathLike | None = None,
+         code_commit: str | None = None) -> dict:
+    """Add (or replace) ``name`` in the shipped weights; returns its manifest entry.
+
+    name : ``"<preset>/<model>"`` (:func:`split_name`).
+    source : a training directory or predictor checkpoint (shipped as a weights-only
+        checkpoint, with the directory's metrics.csv), a linear predictor file or a gain scan
+        (both copied byte for byte once they load).
+    campaign_store : the campaign store it was trained or fitted on, for the entry's
+        ``campaign`` (a network's must be the campaign its checkpoint records).
+    code_commit : the git commit of the code that made it; default: the one the checkpoint
+        records, else ``git rev-parse HEAD`` of the repository (None outside a git checkout).
+
+    Everything is checked before anything is written; ValueError names the parameter.
+    """
+    preset, model = split_name(name)
+    commit = _check_commit(code_commit)
+    kind, src, fmt = _source_type(Path(source))
+    metrics = None
+    if kind == "network":
+        ck, payload, fields = _prepare_network(src, model)
+        trained_on, recorded, metrics = ck.get("data"), ck.get("code_commit"), _metrics_csv(src)
+        if recorded and commit and recorded != commit:
+            log.warning("%s records code commit %s; code_commit %s ignored", src, recorded, commit)
+        commit = recorded or commit
+    else:
+        fields = _prepare_linear(src, fmt) if kind == "linear" else _prepare_gain_scan(src)
+        trained_on = None
+    campaign = _campaign_info(campaign_store, trained_on)
+    models = _read_manifest()
+    clash = [n for n, e in models.items()
+             if n != name and n.split("/")[0] == preset and e.get("install_as") == fields["install_as"]]
+    if clash:
+        raise ValueError(f"name = {name!r}: {clash[0]!r} already installs as {fields['install_as']} in preset "
+                         f"{preset}; ship it under {clash[0]!r} to replace that one")
+
+    rel = f"{preset}/{model}{'.nc' if kind == 'gain_scan' else '.pt'}"
+    out = weights_dir() / rel
+    if kind == "network":
+        from aocompanion.models.weights import load_checkpoint, save_checkpoint
+
+        save_checkpoint(out, payload)
+        back = load_checkpoint(out)["model"]
+        if back.keys() != payload["model"].keys() or not all(back[k].equal(v) for k, v in payload["model"].items()):
+            raise CheckpointError(f"{out} does not read back the weights of {src}")  # a disk problem, not input
+    else:
+        _copy_atomic(src, out)
+        if sha256_file(out) != sha256_file(src):
+            raise OSError(f"{out} differs from {src} after the copy")
+    e = {"name": name, "type": kind, "file": rel, "sha256": sha256_file(out), "bytes": out.stat().st_size,
+         **fields, "campaign": campaign, "code_commit": commit if commit is not None else _git_head(),
+         "shipped_at": datetime.datetime.now(datetime.timezone.utc).date().isoformat()}
+    if metrics is not None:
+        e["metrics_file"] = f"{preset}/{model}.metrics.csv"
+        _copy_atomic(metrics, weights_dir() / e["metrics_file"])
+        e["metrics_sha256"] = sha256_file(weights_dir() / e["metrics_file"])
+    old = models.get(name)
+    models[name] = e
+    _write_manifest(models)
+    for key in ("file", "metrics_file"):  # files of the replaced entry the new one does not use
+        stale = (old or {}).get(key)
+        if stale and stale not in (e["file"], e.get("metrics_file")):
+            _shipped_file(name, stale).unlink(missing_ok=True)
+    log.info("shipped %s (%s) as %s, %d bytes, sha256 %s", name, kind, out, e["bytes"], e["sha256"])
+    return copy.deepcopy(e)
+
+
+# --- installing -------------------------------------------------------------------------
+
+
+def install(preset: str, models_dir: str | os.PathLike | None = None, *, overwrite: bool = False) -> dict[str, Path]:
+    """Copy every shipped entry of ``preset`` where the training pipeline puts it, so the
+    experiments run unchanged; returns name -> installed path.
+
+    Networks go to ``<models>/<model>/best.pt`` and ``last.pt`` (the notebooks check both),
+    with their metrics.csv; linear predictors to ``<models>/linear/<linear.pt | noise_aware.pt
+    | spatiotemporal.pt>``; gain scans to ``<models>/gain_scan/gain_scan.nc``. ``<models>`` is
+    ``models_dir``, default ``paths.data_dir(preset) / "models"``.
+
+    Every shipped file is verified before anything is copied, and a destination holding the
+    same bytes is left as it is. A destination holding other bytes (e.g. a model trained
+    here) is refused with FileExistsError unless ``overwrite``. An installed last.pt holds no
+    training state: ``aoc train --resume`` refuses it, clearly.
+    """
+    paths.check_preset(preset)
+    entries = list_models(preset)
+    if not entries:
+        shipped = sorted({n.split("/")[0] for n in _read_manifest()})
+        raise ValueError(f"preset = {preset!r} has no shipped weights in {manifest_path()}; presets shipped: "
+                         f"{', '.join(shipped) or 'none'}")
+    copies: list[tuple[Path, Path, str]] = []  # (shipped file, destination, its sha256)
+    installed: dict[str, Path] = {}
+    for e in entries:
+        src = _verify_entry(e["name"], e)
+        sub, file_name = e["install_as"].split("/")
+        dest_dir = Path(models_dir) / sub if models_dir is not None else paths.model_dir(preset, sub)
+        installed[e["name"]] = dest_dir / file_name
+        copies.append((src, dest_dir / file_name, e["sha256"]))
+        if e["type"] == "network":
+            copies.append((src, dest_dir / "last.pt", e["sha256"]))
+            if e.get("metrics_file"):
+                copies.append((weights_dir() / e["metrics_file"], dest_dir / "metrics.csv", e["metrics_sha256"]))
+    todo = [(s, d) for s, d, digest in copies if not (d.is_file() and sha256_file(d) == digest)]
+    held = [str(d) for _, d in todo if d.exists()]
+    if held and not overwrite:
+        raise FileExistsError(f"install: {', '.join(held)} already exist with other content (a model trained "
+                              f"here?); pass overwrite=True to replace them with the shipped weights")
+    for src, dst in todo:
+        _copy_atomic(src, dst)
+        log.info("installed %s -> %s", src, dst)
+    return installed

@@ -1,0 +1,90 @@
+"""``aoc models`` (list and verify the shipped weights) and ``aoc ship NAME SOURCE`` (add to
+them); see :mod:`aocompanion.models.shipped`.
+
+``aoc`` registers this module under both names; ``add_arguments`` tells them apart by the
+parser's program name ("aoc models" / "aoc ship") and ``run`` by ``args.command``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    if parser.prog.split()[-1] == "ship":
+        parser.add_argument("name", help="PRESET/MODEL, e.g. quick/dense (MODEL: its directory under data/PRESET/models)")
+        parser.add_argument("source", help="training directory or checkpoint, linear predictor (.pt) or gain scan (.nc)")
+        parser.add_argument("--campaign", default=None, metavar="STORE",
+                            help="the campaign store it was trained on (recorded in the manifest)")
+        parser.add_argument("--commit", default=None, metavar="SHA",
+                            help="git commit of the code that trained it (default: the checkpoint's, else HEAD)")
+        return
+    from aocompanion.paths import PRESETS
+
+    parser.add_argument("--preset", choices=PRESETS, default=None, help="only this preset's weights")
+    parser.add_argument("--json", action="store_true", help="one JSON object: the manifest path and its entries")
+    parser.add_argument("--verify", action="store_true",
+                        help="check every file against the manifest's sha256 (exit 1 on a mismatch)")
+
+
+def _size(n: int) -> str:
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{n} B"
+
+
+def _table(entries: list[dict]) -> str:
+    def cell(v, fmt="{}"):
+        return "-" if v is None else fmt.format(v)
+
+    rows = [("name", "type", "kind", "parameters", "epochs", "val L1", "size")]
+    rows += [(e["name"], e["type"], cell(e.get("kind")), cell(e.get("parameters"), "{:,}"), cell(e.get("epochs")),
+              cell(e.get("best_val_l1"), "{:.4g}"), _size(int(e["bytes"]))) for e in entries]
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    right = {3, 4, 5, 6}  # numbers
+    return "\n".join("  ".join(c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))
+                     .rstrip() for r in rows)
+
+
+def _models(args: argparse.Namespace) -> int:
+    from aocompanion.cli import one_line
+    from aocompanion.models.shipped import ShippedWeightsError, list_models, manifest_path, verify
+
+    entries = list_models(args.preset)
+    failures = []
+    if args.verify:
+        for e in entries:
+            try:
+                verify(e["name"])
+                e["verified"] = True
+            except ShippedWeightsError as err:
+                e["verified"] = False
+                failures.append(one_line(err))
+    if args.json:
+        print(json.dumps({"manifest": str(manifest_path()), "models": entries}, sort_keys=True))
+    elif not entries:
+        print(f"no shipped weights{f' for preset {args.preset}' if args.preset else ''} in {manifest_path()}")
+    else:
+        print(_table(entries))
+        if args.verify and not failures:
+            print(f"all {len(entries)} verified against {manifest_path()}")
+    for message in failures:
+        print(f"aoc models: {message}", file=sys.stderr)
+    return 1 if failures else 0
+
+
+def _ship(args: argparse.Namespace) -> int:
+    from aocompanion.models.shipped import manifest_path, ship, weights_dir
+
+    e = ship(args.name, args.source, campaign_store=args.campaign, code_commit=args.commit)
+    print(f"shipped {e['name']} ({e['type']}{', ' + e['kind'] if e.get('kind') else ''}) -> "
+          f"{weights_dir() / e['file']} ({_size(e['bytes'])}, sha256 {e['sha256'][:12]}); "
+          f"manifest {manifest_path()}")
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    return _ship(args) if args.command == "ship" else _models(args)

@@ -1,0 +1,274 @@
+"""Shipped weights (issue 12): ship, list, verify, load and install trained models through the
+manifest, in a temporary ``AOC_HOME``."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import struct
+import subprocess
+import sys
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+import xarray as xr
+
+from aocompanion import paths
+from aocompanion.cli import main
+from aocompanion.models import shipped
+from aocompanion.models.weights import CheckpointError, load_checkpoint, predictor_from_checkpoint
+
+
+class _Waves(torch.utils.data.Dataset):
+    """Masked random maps: inputs [2T, 16, 16], targets [2, 16, 16] (what a trainer needs)."""
+
+    def __init__(self, n=16, history=3, seed=0):
+        g = torch.Generator().manual_seed(seed)
+        c = torch.arange(16) - 7.5
+        self.mask = c[:, None] ** 2 + c[None, :] ** 2 <= 64
+        self.x = torch.randn(n, 2 * history, 16, 16, generator=g) * self.mask
+        self.y = torch.randn(n, 2, 16, 16, generator=g) * self.mask
+        self.scale_arcsec, self.history, self.lead = 0.25, history, 2
+
+    def __len__(self):
+        return len(self.x)
+
+    def __getitem__(self, i):
+        return self.x[i], self.y[i]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A smoke-size dense training run (best.pt, last.pt, metrics.csv), with the prior."""
+    from aocompanion.train.trainer import TrainConfig, Trainer
+
+    out = tmp_path_factory.mktemp("run") / "dense"
+    cfg = TrainConfig(kind="dense", model=dict(width=4, blocks=1, layers=2, history=3), discriminator=(4, 4, 4, 4),
+                      epochs=1, batch_size=8, lr=1e-3, progress=False, precision="fp32", seed=1)
+    torch.manual_seed(0)
+    Trainer(cfg, _Waves(), _Waves(8, seed=1), out, data_info={"campaign_id": "0123456789abcdef"}).fit()
+    return out
+
+
+@pytest.fixture
+def home(tmp_path, monkeypatch):
+    monkeypatch.setenv("AOC_HOME", str(tmp_path / "home"))
+    (tmp_path / "home").mkdir()
+    return tmp_path / "home"
+
+
+def _linear(kind, path):
+    from aocompanion.control.linear import LinearPredictor
+    from aocompanion.control.noise_aware_linear import NoiseAwareLinearPredictor
+    from aocompanion.control.spatiotemporal_linear import SpatioTemporalPredictor
+
+    g = torch.Generator().manual_seed(3)
+    basis = torch.linalg.qr(torch.randn(12, 5, generator=g))[0]
+    lin = LinearPredictor(basis, torch.randn(5, 4, generator=g), history=4)
+    if kind == "noise_aware":
+        lin = NoiseAwareLinearPredictor([8.0, 12.0, 16.0], [lin, LinearPredictor(basis, torch.randn(5, 4), history=4)])
+    elif kind == "spatiotemporal":
+        lin = SpatioTemporalPredictor(torch.randn(2 * 4 * 9, 2, generator=g), torch.ones(4, 4, dtype=torch.bool),
+                                      history=4)
+    lin.save(path)
+    return lin
+
+
+def _flip_weight_byte(path):
+    """Flip one bit in the middle of the largest tensor of a torch file (stored uncompressed),
+    which ``torch.load`` alone reads without complaint."""
+    with zipfile.ZipFile(path) as z:
+        info = max((i for i in z.infolist() if "/data/" in i.filename), key=lambda i: i.file_size)
+    raw = bytearray(path.read_bytes())
+    name_len, extra_len = struct.unpack("<HH", raw[info.header_offset + 26:info.header_offset + 30])
+    raw[info.header_offset + 30 + name_len + extra_len + info.file_size // 2] ^= 0x01
+    path.write_bytes(bytes(raw))
+
+
+def _aoc(capsys, *argv):
+    rc = main(list(argv))
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_ship_lists_and_loads_a_network_bitwise(home, trained, capsys):
+    e = shipped.ship("smoke/dense", trained, code_commit="ABCDEF1")
+    f = home / "weights" / "smoke" / "dense.pt"
+    assert e["file"] == "smoke/dense.pt" and f.is_file()
+    assert e["sha256"] == shipped.sha256_file(f) and e["bytes"] == f.stat().st_size
+    assert e["code_commit"] == "abcdef1" and e["prior"] is True and e["epochs"] == 1 and e["precision"] == "fp32"
+    assert e["campaign"] == {"preset": None, "seed": None, "n_sims": None, "campaign_id": "0123456789abcdef"}
+    original, ck = predictor_from_checkpoint(trained)
+    assert e["parameters"] == sum(p.numel() for p in original.parameters())
+    assert e["model_config"] == ck["model_config"] and e["skip"] == "last" and e["best_val_l1"] == ck["best_val"]
+
+    rc, out, _ = _aoc(capsys, "models", "--json")
+    assert rc == 0
+    listed = json.loads(out)
+    assert listed["manifest"] == str(home / "weights" / "manifest.json")
+    assert [m["name"] for m in listed["models"]] == ["smoke/dense"]
+    assert listed["models"][0] == e
+    manifest = json.loads((home / "weights" / "manifest.json").read_text())
+    assert manifest["format"] == "aocompanion-weights-manifest" and manifest["version"] == 1
+    rc, out, _ = _aoc(capsys, "models", "--verify")
+    assert rc == 0 and "smoke/dense" in out and "verified" in out
+
+    import aocompanion
+
+    model = aocompanion.load_predictor("smoke/dense")
+    assert not model.training
+    x = torch.randn(3, 6, 16, 16, generator=torch.Generator().manual_seed(9))
+    with torch.no_grad():
+        assert torch.equal(model(x), original(x))
+
+    # weights only: no training state, but everything the loop reads
+    data = load_checkpoint(f)
+    assert not {"opt_p", "opt_d", "discriminator", "rng", "partial", "sampler", "position"} & data.keys()
+    assert "opt_p" in load_checkpoint(trained / "best.pt")
+    from aocompanion.control.learned import load_controller
+
+    ctrl, ref = load_controller(f), load_controller(trained)
+    assert (ctrl.name, ctrl.scale_arcsec) == (ref.name, ref.scale_arcsec)
+    assert (home / "weights" / e["metrics_file"]).read_bytes() == (trained / "metrics.csv").read_bytes()
+
+
+def test_a_flipped_byte_is_refused_naming_the_file(home, trained, capsys):
+    shipped.ship("smoke/dense", trained)
+    f = home / "weights" / "smoke" / "dense.pt"
+    _flip_weight_byte(f)
+    with pytest.raises(CheckpointError, match="corrupted"):  # the flip is inside the weights
+        load_checkpoint(f)
+    for call in (shipped.verify, shipped.load_predictor):
+        with pytest.raises(shipped.ShippedWeightsError, match="damaged") as err:
+            call("smoke/dense")
+        assert str(f) in str(err.value) and "git checkout" in str(err.value)
+        assert isinstance(err.value, CheckpointError)
+    rc, out, err = _aoc(capsys, "models", "--verify")
+    assert rc != 0
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("aoc models: ") and str(f) in lines[0]
+    f.unlink()
+    with pytest.raises(shipped.ShippedWeightsError, match="missing"):
+        shipped.verify("smoke/dense")
+
+
+@pytest.mark.parametrize("kind", ["linear", "noise_aware", "spatiotemporal"])
+def test_linear_predictors_ship_byte_for_byte_and_load_as_their_class(home, tmp_path, kind):
+    src = tmp_path / f"{kind}.pt"
+    lin = _linear(kind, src)
+    e = shipped.ship(f"quick/{kind}", src, code_commit="0" * 40)
+    assert (e["type"], e["kind"], e["install_as"]) == ("linear", kind, f"linear/{kind}.pt")
+    assert (home / "weights" / e["file"]).read_bytes() == src.read_bytes()
+    back = shipped.load_predictor(f"quick/{kind}")
+    assert type(back) is type(lin) and torch.equal(back.weights, lin.weights)
+
+
+def test_gain_scan_ships_and_loads(home, tmp_path):
+    scan = xr.Dataset({"strehl_k": (("gain", "magnitude", "r0_m"), np.random.default_rng(0).random((3, 2, 1)))},
+                      coords={"gain": [0.2, 0.35, 0.5], "magnitude": [8.0, 16.0], "r0_m": [0.15]},
+                      attrs={"n_sims": 4, "first_seed": 1000, "steps": 50})
+    scan.to_netcdf(tmp_path / "gain_scan.nc", engine="h5netcdf")
+    e = shipped.ship("quick/gain_scan", tmp_path / "gain_scan.nc", code_commit="1234567")
+    assert e["install_as"] == "gain_scan/gain_scan.nc" and e["scan"] == {"n_sims": 4, "first_seed": 1000, "steps": 50}
+    xr.testing.assert_identical(shipped.load_predictor("quick/gain_scan"), scan)
+
+
+def test_install_puts_files_where_the_pipeline_does_and_is_idempotent(home, trained, tmp_path):
+    shipped.ship("smoke/dense", trained)
+    _linear("linear", tmp_path / "linear.pt")
+    shipped.ship("smoke/linear", tmp_path / "linear.pt")
+    got = shipped.install("smoke")
+    d = paths.model_dir("smoke", "dense")
+    assert got == {"smoke/dense": d / "best.pt", "smoke/linear": paths.model_dir("smoke", "linear") / "linear.pt"}
+    for name in ("best.pt", "last.pt"):
+        assert (d / name).read_bytes() == (home / "weights" / "smoke" / "dense.pt").read_bytes()
+    assert (d / "metrics.csv").read_bytes() == (trained / "metrics.csv").read_bytes()
+    assert got["smoke/linear"].read_bytes() == (tmp_path / "linear.pt").read_bytes()
+    stamps = {p: p.stat().st_mtime_ns for p in (d / "best.pt", d / "last.pt", got["smoke/linear"])}
+    assert shipped.install("smoke") == got  # nothing copied again
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+
+    (d / "last.pt").write_bytes(b"a model trained here")  # never overwritten silently
+    with pytest.raises(FileExistsError, match="last.pt"):
+        shipped.install("smoke")
+    shipped.install("smoke", overwrite=True)
+    assert (d / "last.pt").read_bytes() == (d / "best.pt").read_bytes()
+    with pytest.raises(ValueError, match="no shipped weights"):
+        shipped.install("paper")
+    elsewhere = shipped.install("smoke", tmp_path / "models")
+    assert elsewhere["smoke/dense"] == tmp_path / "models" / "dense" / "best.pt" and elsewhere["smoke/dense"].is_file()
+
+
+def test_reshipping_replaces_the_entry_and_drops_its_stale_files(home, trained, tmp_path):
+    first = shipped.ship("smoke/dense", trained)
+    metrics = home / "weights" / first["metrics_file"]
+    assert metrics.is_file()
+    (tmp_path / "solo").mkdir()
+    shutil.copy(trained / "last.pt", tmp_path / "solo" / "last.pt")  # no metrics.csv beside it
+    second = shipped.ship("smoke/dense", tmp_path / "solo")
+    assert "metrics_file" not in second and not metrics.exists()
+    assert [m["name"] for m in shipped.list_models()] == ["smoke/dense"]
+    assert shipped.verify("smoke/dense") == home / "weights" / "smoke" / "dense.pt"
+
+
+def test_campaign_is_read_from_the_store(home, tmp_path, trained):
+    from aocompanion.config import preset
+    from aocompanion.data.presets import PRESETS
+    from aocompanion.data.store import create_or_resume
+    from aocompanion.train.commands import campaign_id
+
+    store = tmp_path / "c.zarr"
+    create_or_resume(store, PRESETS["smoke"].campaign.with_overrides(seed=7), preset("gemini").to_json(),
+                     np.ones((16, 16), bool))
+    _linear("linear", tmp_path / "linear.pt")
+    e = shipped.ship("smoke/linear", tmp_path / "linear.pt", campaign_store=store)
+    assert e["campaign"] == {"preset": "smoke", "seed": 7, "n_sims": 4, "campaign_id": campaign_id(str(store))}
+    with pytest.raises(ValueError, match="campaign_store"):  # the network was trained on another campaign
+        shipped.ship("smoke/dense", trained, campaign_store=store)
+
+
+@pytest.mark.parametrize("name", ["dense", "smoke/", "huge/dense", "smoke/dense/x", "smoke/../x", "smoke/de nse", None])
+def test_bad_names_are_refused(home, trained, name):
+    with pytest.raises(ValueError, match="PRESET/MODEL"):
+        shipped.ship(name, trained)
+    assert not (home / "weights").exists()
+
+
+def test_bad_sources_and_commits_are_refused(home, trained, tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("hello")
+    torch.save({"format": "something-else"}, tmp_path / "other.pt")
+    (tmp_path / "empty").mkdir()
+    for source, words in (("notes.txt", "unknown file type"), ("other.pt", "'something-else'"),
+                          ("empty", "without best.pt")):
+        with pytest.raises(ValueError, match=words) as err:
+            shipped.ship("smoke/x", tmp_path / source)
+        assert "source" in str(err.value) and "accepted" in str(err.value)
+    with pytest.raises(ValueError, match="code_commit"):
+        shipped.ship("smoke/dense", trained, code_commit="not-a-sha")
+    bad = tmp_path / "nan"
+    shutil.copytree(trained, bad)
+    ck = load_checkpoint(bad / "best.pt")
+    ck["model"] = {k: v * float("nan") if v.is_floating_point() else v for k, v in ck["model"].items()}
+    from aocompanion.models.weights import save_checkpoint
+
+    save_checkpoint(bad / "best.pt", {k: v for k, v in ck.items() if k not in ("format", "version", "sha256")})
+    with pytest.raises(ValueError, match="non-finite"):
+        shipped.ship("smoke/dense", bad)
+    damaged = tmp_path / "damaged.pt"
+    shutil.copy(trained / "best.pt", damaged)
+    _flip_weight_byte(damaged)
+    with pytest.raises((ValueError, CheckpointError), match="damaged.pt"):
+        shipped.ship("smoke/dense", damaged)
+    rc, _, err = _aoc(capsys, "ship", "smoke", str(trained))
+    assert rc == 2 and err.startswith("aoc ship: name = 'smoke'")
+    assert not (home / "weights").exists()
+    with pytest.raises(KeyError, match="shipped: none"):
+        shipped.entry("smoke/dense")
+
+
+def test_import_aocompanion_stays_light():
+    code = "import sys, aocompanion; assert 'torch' not in sys.modules; print(callable(aocompanion.load_predictor))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "True"
