@@ -1,6 +1,8 @@
-# aocompanion: `make reproduce` regenerates every figure (quick preset); `make test` runs
-# the whole suite, notebooks included (smoke preset). Both build .venv from
-# environment.lock first when it is missing or older than the lock.
+# aocompanion: `make reproduce` regenerates every figure of the headline preset (medium, from
+# the shipped weights, once they are shipped; until then quick, end to end); `make
+# reproduce-quick` retrains everything on the quick preset; `make test` runs the whole suite,
+# notebooks included (smoke preset); `make lab` opens JupyterLab in the project's environment.
+# All build .venv from environment.lock first when it is missing or older than the lock.
 
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
@@ -12,7 +14,7 @@ export MPLBACKEND := Agg
 # (notebook kernels beside pytest); the suite's tensors are small enough for one.
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: test test-unit test-notebooks reproduce bench clean-venv
+.PHONY: test test-unit test-notebooks reproduce reproduce-quick lab bench clean-venv
 
 $(STAMP): environment.lock pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -31,7 +33,14 @@ test-notebooks: $(STAMP)
 	else echo "no notebooks yet"; fi
 
 reproduce: $(STAMP)
+	$(BIN)/aoc reproduce --preset auto
+
+reproduce-quick: $(STAMP)
 	$(BIN)/aoc reproduce --preset quick
+
+# the notebooks find the project through aocompanion.paths, whatever directory Lab starts in
+lab: $(STAMP)
+	$(BIN)/jupyter lab --notebook-dir=notebooks
 
 bench: $(STAMP)
 	$(BIN)/aoc bench sim --json

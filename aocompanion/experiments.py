@@ -152,14 +152,28 @@ def standard_controllers(model_dirs: Mapping[str, str] | None = None, gain: floa
     return ctrls
 
 
+# networks a preset trains beyond the paper's pair: on medium, the quick design (the linear
+# predictor as the skip connection) at the paper's widths, so the skip's effect is measured at
+# scale (issue 12); every figure that shows "dense" / "lstm" shows these beside them
+SECOND_PAIR = {"medium": {"dense": "dense_linskip", "lstm": "lstm_linskip"}}
+
+
+def preset_models(preset: str, models=("dense", "lstm")) -> tuple[str, ...]:
+    """``models`` plus the preset's second pair (:data:`SECOND_PAIR`) for those it pairs."""
+    extra = SECOND_PAIR.get(preset, {})
+    return tuple(models) + tuple(extra[m] for m in models if m in extra and extra[m] not in models)
+
+
 def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35, oracle: bool = True,
                        baselines: bool = True, missing: str = "error") -> dict[str, ControllerFactory]:
-    """``standard_controllers`` with the models trained for ``preset`` (``paths.model_dir``)
+    """``standard_controllers`` with the models trained for ``preset`` (``paths.model_dir``;
+    ``models`` plus the preset's second pair, :func:`preset_models`)
     and, with ``baselines``, the optimised-gain integrator, the linear predictor fitted by
     ``02_training``, its adaptive (RLS) version, the noise-aware (per flux bin) one and the
     spatio-temporal (neighbourhood filter) one; ``missing`` as in :func:`standard_controllers` for each of them."""
     from . import paths
 
+    models = preset_models(preset, models)
     base = standard_controllers({m: paths.model_dir(preset, m) for m in models}, gain=gain, oracle=False,
                                 missing=missing)
     ctrls = {"integrator": base.pop("integrator")}

@@ -2,8 +2,17 @@
 ``results/summary.md`` with the headline numbers next to the paper's.
 
 Notebooks run in name order (``00_system``, ``01_campaign``, ``02_training``, then the
-figures); executed copies are kept under ``results/notebooks/``. One Python process drives
-papermill for all notebooks (cheaper than a CLI call each).
+figures); executed copies are kept under ``results/<preset>/notebooks/`` (``results/notebooks``
+for quick; the medium preset's are committed, outputs included, so a reader browsing the
+repository sees every figure with its numbers in place). One Python process drives papermill
+for all notebooks (cheaper than a CLI call each).
+
+Presets with shipped weights (``weights/manifest.json``, :mod:`aocompanion.models.shipped`:
+``medium``) regenerate every figure from those weights — ``01_campaign`` and ``02_training``
+install and check them instead of generating the whole campaign and training; ``retrain=True``
+(``aoc reproduce --retrain``) regenerates the campaign and retrains everything from scratch.
+``--preset auto`` (``make reproduce``) is the headline preset: ``medium`` when its weights are
+shipped, else ``quick`` end to end.
 """
 
 from __future__ import annotations
@@ -30,11 +39,35 @@ def notebook_order(only: list[str] | None = None) -> list[Path]:
     return nbs
 
 
-def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bool = True) -> Path:
-    """Execute the notebooks for ``preset``; returns the summary path."""
+def headline_preset() -> str:
+    """``medium`` when its trained weights are shipped, else ``quick`` (module docstring)."""
+    from .models import shipped
+
+    return "medium" if shipped.list_models("medium") else "quick"
+
+
+def _declares(nb: Path, name: str) -> bool:
+    """Whether ``nb``'s parameters cell assigns ``name`` (papermill injects what it is given
+    either way; passing ``retrain`` only where it is read keeps the executed copies clean)."""
+    cells = json.loads(nb.read_text()).get("cells", [])
+    for c in cells:
+        if "parameters" in c.get("metadata", {}).get("tags", []):
+            return any(line.lstrip().startswith(f"{name} ") or line.lstrip().startswith(f"{name}=")
+                       for line in "".join(c["source"]).splitlines())
+    return False
+
+
+def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bool = True,
+              retrain: bool = False) -> Path:
+    """Execute the notebooks for ``preset`` (``"auto"``: :func:`headline_preset`); with
+    ``retrain``, presets with shipped weights regenerate their campaign and retrain instead of
+    installing the weights. Returns the summary path."""
     import papermill
     from tqdm.auto import tqdm
 
+    if preset == "auto":
+        preset = headline_preset()
+        log.info("headline preset: %s", preset)
     paths.check_preset(preset)
     out_dir = paths.results_dir(preset) / "notebooks"
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -44,7 +77,8 @@ def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bo
         t = time.perf_counter()
         log.info("running %s", nb.name)
         try:
-            papermill.execute_notebook(str(nb), str(out_dir / nb.name), parameters={"preset": preset},
+            params = {"preset": preset, **({"retrain": True} if retrain and _declares(nb, "retrain") else {})}
+            papermill.execute_notebook(str(nb), str(out_dir / nb.name), parameters=params,
                                        kernel_name="python3", cwd=str(paths.notebooks_dir()), progress_bar=False)
         except papermill.PapermillExecutionError as err:  # one line: the notebook, the error, where to look
             raise RuntimeError(f"notebook {nb.name} failed in cell {err.exec_count}: {err.ename}: "
@@ -178,7 +212,7 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
 
 
 LINEAR_CONTROLLERS = ("linear", "adaptive", "linear_noise_aware", "linear_spatiotemporal")
-NETWORKS = ("dense", "lstm", "dense_noprior", "lstm_noprior")
+NETWORKS = ("dense", "lstm", "dense_noprior", "lstm_noprior", "dense_linskip", "lstm_linskip")
 
 
 def _versus_best_linear(ds, dims: list[str], title: str) -> list[str]:
@@ -217,7 +251,10 @@ def _versus_best_linear(ds, dims: list[str], title: str) -> list[str]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="quick", choices=paths.PRESETS)
+    p.add_argument("--preset", default="quick", choices=(*paths.PRESETS, "auto"),
+                   help="quick (default), medium, ... or auto: medium when its weights are shipped, else quick")
+    p.add_argument("--retrain", action="store_true",
+                   help="presets with shipped weights: regenerate the campaign and retrain every network instead")
     p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="notebooks to run (e.g. 12_single_runs or single_runs)")
     p.add_argument("--summary-only", action="store_true", help="rewrite results/summary.md from existing results")
 
@@ -227,8 +264,8 @@ RESUME = "again"  # notebooks whose outputs exist continue where they stopped (0
 
 def run(args: argparse.Namespace) -> int:
     if args.summary_only:
-        print(write_summary(args.preset))
+        print(write_summary(headline_preset() if args.preset == "auto" else args.preset))
         return 0
-    out = reproduce(args.preset, args.only)
+    out = reproduce(args.preset, args.only, retrain=args.retrain)
     print(out.read_text())
     return 0
