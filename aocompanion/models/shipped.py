@@ -49,11 +49,11 @@ import math
 import os
 import re
 import shutil
-import subprocess
 from pathlib import Path
 from typing import Any
 
 from aocompanion import paths
+from aocompanion.provenance import git_head
 from aocompanion.models.weights import CheckpointError
 
 log = logging.getLogger(__name__)
@@ -261,19 +261,6 @@ def load_predictor(name: str):
 # --- shipping ---------------------------------------------------------------------------
 
 
-def _git_head() -> str | None:
-    """``git rev-parse HEAD`` of the repository root, None when it is no git checkout."""
-    root = paths.root()
-    if not (root / ".git").exists():  # not a parent directory's repository
-        return None
-    try:
-        out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                             timeout=30, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out if _COMMIT.fullmatch(out) else None
-
-
 def _check_commit(commit: str | None) -> str | None:
     if commit is None:
         return None
@@ -474,9 +461,9 @@ def ship(name: str, source: str | os.PathLike, *, campaign_store: str | os.PathL
     if kind == "network":
         ck, payload, fields = _prepare_network(src, model)
         trained_on, recorded, metrics = ck.get("data"), ck.get("code_commit"), _metrics_csv(src)
-        if recorded and commit and recorded != commit:
-            log.warning("%s records code commit %s; code_commit %s ignored", src, recorded, commit)
-        commit = recorded or commit
+        if recorded and commit and recorded != commit:  # e.g. trained in a dirty tree, committed since
+            log.warning("%s records code commit %s; shipped with code_commit %s as given", src, recorded, commit)
+        commit = commit or recorded
     else:
         fields = _prepare_linear(src, fmt) if kind == "linear" else _prepare_gain_scan(src)
         trained_on = None
@@ -502,7 +489,7 @@ def ship(name: str, source: str | os.PathLike, *, campaign_store: str | os.PathL
         if sha256_file(out) != sha256_file(src):
             raise OSError(f"{out} differs from {src} after the copy")
     e = {"name": name, "type": kind, "file": rel, "sha256": sha256_file(out), "bytes": out.stat().st_size,
-         **fields, "campaign": campaign, "code_commit": commit if commit is not None else _git_head(),
+         **fields, "campaign": campaign, "code_commit": commit if commit is not None else git_head(),
          "shipped_at": datetime.datetime.now(datetime.timezone.utc).date().isoformat()}
     if metrics is not None:
         e["metrics_file"] = f"{preset}/{model}.metrics.csv"

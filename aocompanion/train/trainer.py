@@ -59,6 +59,7 @@ from torch import nn
 from torch.nn import functional as F
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from aocompanion.provenance import git_head
 from aocompanion.models import MODEL_KINDS, build_predictor
 from aocompanion.models.discriminator import Discriminator, DiscriminatorConfig
 from aocompanion.train.checkpoint import (
@@ -418,6 +419,8 @@ class Trainer:
         self.partial = self._zero_sums()
         self.history_rows: list[dict[str, float]] = []
         self.best_val = math.inf
+        head = git_head()
+        self.code_commits: list[str] = [head] if head else []
 
     def _skip_filter(self, path: str, history: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(modes, taps) of the linear predictor at ``path``, checked against the data."""
@@ -564,6 +567,10 @@ class Trainer:
             "world_size": self.world,
             "precision": self.precision,
             "skip": dict(self.skip_info),
+            # the code of the run's first sitting, and of every sitting (a run resumed after a
+            # code change shows it); aoc ship records the first in the manifest
+            "code_commit": self.code_commits[0] if self.code_commits else None,
+            "code_commits": list(self.code_commits),
         }
 
     def _save(self, name: str) -> Path | None:
@@ -623,6 +630,9 @@ class Trainer:
         self.partial = {k: float(v) for k, v in ck["partial"].items()}
         self.history_rows = [dict(r) for r in ck["history_rows"]]
         self.best_val = float(ck["best_val"])
+        here = self.code_commits
+        self.code_commits = list(ck.get("code_commits") or [])
+        self.code_commits += [c for c in here if c not in self.code_commits]
         set_rng_state(ck["rng"])
         log.info("resumed %s at epoch %d, step %d, position %d (%s)", path, self.epoch, self.step, self.position,
                  self.precision)
