@@ -37,9 +37,11 @@ def _sub(base: str, preset: str) -> Path:
     return p / preset if preset in SUBDIR_PRESETS else p
 
 
-def results_dir(preset: str) -> Path:
+def results_dir(preset: str, create: bool = True) -> Path:
+    """Where ``preset``'s results go; created unless ``create`` is False (readers)."""
     d = _sub("results", preset)
-    d.mkdir(parents=True, exist_ok=True)
+    if create:
+        d.mkdir(parents=True, exist_ok=True)
     return d
 
 

@@ -117,6 +117,15 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
     if timings is None and (res / "timings.json").exists():
         timings = json.loads((res / "timings.json").read_text())
     lines = [f"# aocompanion results — preset `{preset}`", ""]
+    from . import claims
+
+    table_presets = ("smoke",) if preset == "smoke" else ("quick", "medium")
+    table = claims.claims_table(table_presets)
+    lines += ["## The paper's claims", "Each verdict is computed from the results files by `aocompanion.claims` "
+              "(rules in its docstring; `notebooks/90_claims`): paired gains, mean and 95 % CI over simulations.",
+              "", table, ""]
+    if preset != "smoke":
+        update_readme_claims(table)
     f = res / "11_strehl_vs_magnitude.nc"
     if f.exists():
         ds = xr.load_dataset(f, engine="h5netcdf")
@@ -209,6 +218,24 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
     out = res / "summary.md"
     out.write_text("\n".join(lines) + "\n")
     return out
+
+
+README_BEGIN, README_END = "<!-- claims:begin (written by aoc reproduce) -->", "<!-- claims:end -->"
+
+
+def update_readme_claims(table: str) -> bool:
+    """Put ``table`` between the claims markers of README.md; False when it has none."""
+    readme = paths.root() / "README.md"
+    if not readme.exists():
+        return False
+    text = readme.read_text()
+    if README_BEGIN not in text or README_END not in text:
+        log.warning("README.md has no claims markers; the claims table is only in summary.md")
+        return False
+    head, rest = text.split(README_BEGIN, 1)
+    _, tail = rest.split(README_END, 1)
+    readme.write_text(head + README_BEGIN + "\n" + table.rstrip("\n") + "\n" + README_END + tail)
+    return True
 
 
 LINEAR_CONTROLLERS = ("linear", "adaptive", "linear_noise_aware", "linear_spatiotemporal")

@@ -58,6 +58,8 @@ from aocompanion.models.weights import CheckpointError
 
 log = logging.getLogger(__name__)
 
+# presets whose trained weights the repository ships (02_training ships them after a retrain)
+SHIPPED_PRESETS = ("medium",)
 FORMAT = "aocompanion-weights-manifest"
 VERSION = 1
 TYPES = ("network", "linear", "gain_scan")
