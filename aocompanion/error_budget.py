@@ -103,6 +103,11 @@ def removable_fraction(strehl_k, runs: xr.Dataset):
     on Strehl — that a controller of mean K Strehl ``strehl_k`` removes:
     (S − S_integrator) / (S_dm-best-fit − S_integrator): 0 for the integrator, 1 at the fitting
     limit (the oracle reaches 1 − reconstruction share), negative when it loses."""
-    s_int = runs.strehl_k.sel(run="integrator").mean("sim")
-    s_fit = runs.strehl_k.sel(run="dm-best-fit").mean("sim")
-    return (strehl_k - s_int) / (s_fit - s_int)
+    return removable_share(strehl_k, runs.strehl_k.sel(run="integrator").mean("sim"),
+                           runs.strehl_k.sel(run="dm-best-fit").mean("sim"))
+
+
+def removable_share(strehl_k, strehl_integrator, strehl_fit):
+    """(S − S_integrator) / (S_fit − S_integrator) on mean K Strehls (any broadcastable
+    arrays): the share of the removable part a controller removes (:func:`removable_fraction`)."""
+    return (strehl_k - strehl_integrator) / (strehl_fit - strehl_integrator)

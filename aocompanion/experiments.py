@@ -28,7 +28,7 @@ from . import __version__
 from .config import SystemConfig, preset as system_preset
 from .control.base import Controller
 from .control.integrator import POLIntegrator
-from .control.reference import Oracle
+from .control.reference import DMBestFit, Oracle
 from .sim.loop import AOSystem, WindChange
 from .sim.params import SimParams
 
@@ -222,6 +222,9 @@ def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35
     ctrls.update(base)
     if oracle:
         ctrls["oracle"] = lambda p: Oracle()
+        # the fitting limit, so every figure's results carry the removable part of the residual
+        # (what any predictor could win: error_budget.removable_fraction)
+        ctrls["dm-best-fit"] = lambda p: DMBestFit()
     return ctrls
 
 

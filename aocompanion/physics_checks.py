@@ -34,14 +34,24 @@ def _violations(diff: xr.DataArray, limit: int = 5) -> str:
     return flat.head(limit).to_string(index=False)
 
 
+# non-causal references, above the oracle or beside it by construction, not controllers to rank
+REFERENCES = ("dm-best-fit",)
+
+
 def oracle_on_top(ds: xr.Dataset, oracle: str = "oracle", var: str = STREHL, tol: float = 0.0) -> float:
-    """Assert ``var`` of ``oracle`` >= that of every other controller on each run (+``tol``);
-    returns the smallest margin (oracle minus the best other controller)."""
+    """Assert ``var`` of ``oracle`` >= that of every other controller on each run (+``tol``),
+    and the DM best fit (where present) at or above the oracle (1e-4 of slack: exact in
+    residual variance, see :func:`best_fit_on_top`); returns the smallest margin (oracle minus
+    the best other controller)."""
     names = [str(c) for c in ds.controller.values]
     if oracle not in names:
         raise ValueError(f"oracle = {oracle!r} is not among the controllers {names}")
     s = ds[var]
-    others = s.drop_sel(controller=oracle)
+    if "dm-best-fit" in names:
+        below = s.sel(controller=oracle) - s.sel(controller="dm-best-fit") - 1e-4
+        if float(below.max()) > 0:
+            raise AssertionError("the oracle beats the DM best fit F+Phi on the same run:\n" + _violations(below))
+    others = s.drop_sel(controller=[oracle, *[r for r in REFERENCES if r in names]])
     excess = others - s.sel(controller=oracle) - tol
     if float(excess.max()) > 0:
         raise AssertionError(f"a controller beats the {oracle} on the same run by more than {tol}:\n"

@@ -11,17 +11,20 @@ import xarray as xr
 COLORS = {
     "integrator": "#444444", "integrator_opt": "#8c6d31", "linear": "#17becf", "adaptive": "#e377c2", "linear_noise_aware": "#bcbd22", "linear_spatiotemporal": "#9edae5", "dense": "#1f77b4",
     "lstm": "#d62728", "lstm_noprior": "#ff9896", "dense_noprior": "#aec7e8", "oracle": "#2ca02c",
+    "dm-best-fit": "#98df8a", "dense_linskip": "#9467bd", "lstm_linskip": "#ff7f0e",
 }
 LABELS = {
     "integrator": "POL integrator (g=0.35)", "integrator_opt": "optimised-gain integrator",
     "linear": "linear MMSE predictor", "adaptive": "adaptive linear (RLS)", "linear_noise_aware": "noise-aware linear", "linear_spatiotemporal": "spatio-temporal linear", "dense": "dense CNN", "lstm": "ConvLSTM",
-    "lstm_noprior": "ConvLSTM, no prior", "dense_noprior": "dense CNN, no prior", "oracle": "oracle (fitting limit)",
+    "lstm_noprior": "ConvLSTM, no prior", "dense_noprior": "dense CNN, no prior", "oracle": "oracle (noise-free M s*, no lag)",
+    "dm-best-fit": "DM best fit F⁺Φ (fitting limit)", "dense_linskip": "dense CNN, linear skip",
+    "lstm_linskip": "ConvLSTM, linear skip",
 }
 
 
 def _style(name: str) -> dict:
     return {"color": COLORS.get(name, None), "label": LABELS.get(name, name),
-            "ls": "--" if name == "oracle" else "-"}
+            "ls": {"oracle": "--", "dm-best-fit": ":"}.get(name, "-")}
 
 
 def rms_timeseries(ds: xr.Dataset, ax=None, title: str = "", switch_frame: int | None = None,

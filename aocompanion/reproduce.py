@@ -139,8 +139,20 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
         for mag, ph in zip(ds.magnitude.values, ds.photons_per_subap.values):
             cells = [f"{_fmt(float(m.sel(controller=c, magnitude=mag)))} ± {_fmt(float(sd.sel(controller=c, magnitude=mag)))}" for c in ctrls]
             lines.append(f"| {mag:g} | {ph:.2f} | " + " | ".join(cells) + " |")
-        if "oracle" in ctrls:
-            lines += ["", "Fraction of the integrator→oracle gap closed (mean Strehl):", "",
+        if "dm-best-fit" in ctrls:
+            from .error_budget import removable_share
+
+            ranked = [c for c in ctrls if c not in ("integrator", "dm-best-fit")]
+            lines += ["", "Fraction of the removable part removed — the integrator's residual above the DM fitting "
+                      "limit F⁺Φ, on mean K Strehl: (S − S_integrator) / (S_dm-best-fit − S_integrator):", "",
+                      "| R mag | " + " | ".join(ranked) + " |", "|---|" + "---|" * len(ranked)]
+            for mag in ds.magnitude.values:
+                i, f = float(m.sel(controller="integrator", magnitude=mag)), float(m.sel(controller="dm-best-fit", magnitude=mag))
+                cells = [f"{removable_share(float(m.sel(controller=c, magnitude=mag)), i, f):.2f}" for c in ranked]
+                lines.append(f"| {mag:g} | " + " | ".join(cells) + " |")
+        elif "oracle" in ctrls:
+            lines += ["", "Fraction of the integrator→oracle gap closed (mean Strehl; these results predate the "
+                      "DM-best-fit reference, so the oracle stands in for the fitting limit):", "",
                       "| R mag | " + " | ".join(c for c in ctrls if c not in ("integrator", "oracle")) + " |",
                       "|---|" + "---|" * len([c for c in ctrls if c not in ("integrator", "oracle")])]
             for mag in ds.magnitude.values:
@@ -148,7 +160,7 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
                 cells = [f"{(float(m.sel(controller=c, magnitude=mag)) - i) / max(o - i, 1e-9):.2f}"
                          for c in ctrls if c not in ("integrator", "oracle")]
                 lines.append(f"| {mag:g} | " + " | ".join(cells) + " |")
-        others = [c for c in ctrls if c not in ("integrator", "oracle")]
+        others = [c for c in ctrls if c not in ("integrator", "oracle", "dm-best-fit")]
         if "integrator" in ctrls and others:
             lines += ["", "Paired relative K Strehl gain over the POL integrator, mean ± sd over simulations "
                       "(S_c / S_integrator − 1 per simulation, %); no ratio where the integrator has lost lock "
@@ -256,9 +268,12 @@ def _versus_best_linear(ds, dims: list[str], title: str) -> list[str]:
     mean = ds.strehl_k.mean("sim")
     n = ds.sizes["sim"]
     t = float(stats.t.ppf(0.975, n - 1)) if n > 1 else float("nan")
+    fit = "dm-best-fit" in ctrls and "integrator" in ctrls
+    share = ("; in brackets, the fraction of the removable part (the integrator's residual above the DM fitting "
+             "limit, on mean K Strehl) each removes" if fit else "")
     lines = [f"## Networks against the best linear predictor, per {title}",
              f"Paired relative K Strehl gain over the linear predictor of highest mean Strehl at that point "
-             f"(S_net / S_linear − 1 per simulation, %), mean ± 95 % CI over {n} simulations:", "",
+             f"(S_net / S_linear − 1 per simulation, %), mean ± 95 % CI over {n} simulations{share}:", "",
              "| " + " | ".join(dims) + " | best linear (K Strehl %) | " + " | ".join(nets) + " |",
              "|" + "---|" * (len(dims) + 1 + len(nets))]
     index = mean.isel(controller=0).to_dataframe().index
@@ -267,12 +282,22 @@ def _versus_best_linear(ds, dims: list[str], title: str) -> list[str]:
         sel = dict(zip(dims, key))
         best = max(lin, key=lambda c: float(mean.sel(controller=c, **sel)))
         base = ds.strehl_k.sel(controller=best, **sel)
+
+        def removed(c):
+            if not fit:
+                return ""
+            from .error_budget import removable_share
+
+            i, f = float(mean.sel(controller="integrator", **sel)), float(mean.sel(controller="dm-best-fit", **sel))
+            return f" [{removable_share(float(mean.sel(controller=c, **sel)), i, f):.2f}]"
+
         cells = []
         for c in nets:
             g = 100 * (ds.strehl_k.sel(controller=c, **sel) / base - 1).values
             half = t * float(np.std(g, ddof=1)) / np.sqrt(n) if n > 1 else float("nan")
-            cells.append(f"{g.mean():+.1f} ± {half:.1f}")
-        lines.append("| " + " | ".join(f"{v:g}" for v in key) + f" | {best} ({100 * float(mean.sel(controller=best, **sel)):.1f})"
+            cells.append(f"{g.mean():+.1f} ± {half:.1f}{removed(c)}")
+        lines.append("| " + " | ".join(f"{v:g}" for v in key)
+                     + f" | {best} ({100 * float(mean.sel(controller=best, **sel)):.1f}){removed(best)}"
                      + " | " + " | ".join(cells) + " |")
     return lines + [""]
 

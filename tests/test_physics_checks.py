@@ -58,3 +58,13 @@ def test_strehl_out_of_range_fails():
     bad[0, 0, 0] = np.nan
     with pytest.raises(AssertionError, match="outside"):
         P.finite_strehl(_runs(bad))
+
+
+def test_the_dm_best_fit_is_a_reference_not_a_controller():
+    base = _runs(GOOD)
+    fit = base.strehl_k.sel(controller="oracle") + 0.01
+    ds = xr.concat([base.strehl_k, fit.expand_dims(controller=["dm-best-fit"])], "controller").to_dataset()
+    assert P.oracle_on_top(ds) == pytest.approx(0.04)  # the best fit above the oracle is no violation
+    low = xr.concat([base.strehl_k, (fit - 0.05).expand_dims(controller=["dm-best-fit"])], "controller").to_dataset()
+    with pytest.raises(AssertionError, match="beats the DM best fit"):
+        P.oracle_on_top(low)
