@@ -97,11 +97,13 @@ EXPERIMENT_PRESETS = {
                               r0_values_m=(0.05, 0.10, 0.15, 0.20), L0_values_m=(10.0, 30.0, 100.0),
                               L0_sims=3, psd_length_factor=2, budget_sims=4),
     # the paper's sample sizes (25 paired simulations per magnitude, 5 per outer scale, 20x
-    # longer PSD runs) behind the shipped paper-width networks; sweeps and the error budget
-    # (the paper gives no size) at 10 and 8 simulations per point, so that regenerating every
-    # figure from the shipped weights fits an hour on 2 cores
-    "medium": ExperimentPreset("medium", n_sims=25, steps=500, sweep_sims=10, L0_sims=5, psd_length_factor=20,
-                               budget_sims=8),
+    # longer PSD runs) behind the shipped paper-width networks; the wind and r0 sweeps and the
+    # error budget, whose sizes the paper does not give, at 5 and 2 simulations per point: the
+    # figures from the shipped weights must fit an hour on 2 cores, and at ~2 000 simulated
+    # frames/s with 14 controllers the paper-size figures alone take ~3.9 M frames (~35 min)
+    "medium": ExperimentPreset("medium", n_sims=25, steps=500, sweep_sims=5,
+                               r0_values_m=(0.05, 0.10, 0.15, 0.20), L0_sims=5, psd_length_factor=20,
+                               budget_sims=2),
     # the paper's sizes (25 simulations per magnitude, 20x longer PSD runs)
     "paper": ExperimentPreset("paper", n_sims=25, steps=500, L0_sims=5, psd_length_factor=20, budget_sims=25),
 }
