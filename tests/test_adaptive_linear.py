@@ -151,3 +151,48 @@ def test_photon_starved_simulations_keep_the_batch_fit(gemini, persistence):
     assert not torch.equal(ctrl.w[0], persistence.weights)
     with pytest.raises(ValueError, match="adapt"):
         gemini.run(params.select([0]), AdaptiveLinearController(persistence, adapt=adapt), steps=5, burn_in=1)
+
+
+def _run_updates(ctrl, a, H, lead):
+    ctrl.start(a[:, :H + lead])
+    for t in range(H + lead - 1, a.shape[1]):
+        ctrl.update(a[:, t - lead - H + 1:t - lead + 1].transpose(1, 2), a[:, t])
+
+
+def test_validated_trust_uses_the_refit_only_where_it_predicts_better():
+    """trust='validated': per mode, the refit predicts once its averaged a-priori error on the
+    telemetry is below the batch fit's. From a useless batch fit (zeros) on AR(2) data every
+    mode switches to the refit; from the least-squares fit of the same data (the best a
+    linear filter can do) the short-memory refit (lambda 0.95, memory 20 frames, noisier) does
+    not beat it on most modes."""
+    H, lead, K = 6, 2, 8
+    basis = torch.eye(K, dtype=torch.float64)
+    a = _ar2(3000, K, seed=4)
+    zero = AdaptiveLinearController(LinearPredictor(basis, torch.zeros(K, H, dtype=torch.float64), history=H, lead=lead),
+                                    forgetting=0.99, prior_frames=1.0)
+    zero.w0 = zero.w0.double()  # the predictor stores float32 taps; this test runs in float64
+    zero.w = zero.w0.unsqueeze(0).clone()
+    _run_updates(zero, a, H, lead)
+    assert (zero.err_refit < zero.err_batch).all()
+    torch.testing.assert_close(zero.filters(), zero.w)
+    # the least-squares fit of the whole record as the batch fit
+    xs = torch.stack([a[0, t - lead - H + 1:t - lead + 1] for t in range(H + lead - 1, a.shape[1])])  # [N, H, K]
+    ys = a[0, H + lead - 1:]
+    w_ls = torch.stack([torch.linalg.lstsq(xs[:, :, k], ys[:, k]).solution for k in range(K)])
+    good = AdaptiveLinearController(LinearPredictor(basis, w_ls, history=H, lead=lead), forgetting=0.95, prior_frames=1.0)
+    good.w0 = good.w0.double()
+    good.w = good.w0.unsqueeze(0).clone()
+    _run_updates(good, a, H, lead)
+    use = good.err_refit < good.err_batch
+    assert use.sum() <= K // 4, use
+    f = good.filters()
+    torch.testing.assert_close(f[~use], good.w0.expand_as(f)[~use])
+    torch.testing.assert_close(f[use], good.w[use])
+    # 'always' predicts with the refit whatever its errors
+    good.trust = "always"
+    torch.testing.assert_close(good.filters(), good.w)
+
+
+def test_trust_is_checked():
+    with pytest.raises(ValueError, match="trust = 'sometimes' is not one of validated, always"):
+        AdaptiveLinearController(LinearPredictor(torch.eye(2), torch.zeros(2, 4), history=4, lead=2), trust="sometimes")

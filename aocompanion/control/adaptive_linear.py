@@ -36,6 +36,7 @@ from .linear import LinearPredictiveController, LinearPredictor
 
 # photons per subaperture and frame below which the closed-loop refit is not trusted (class doc)
 MIN_PHOTONS_TO_ADAPT = 1.0
+TRUST = ("validated", "always")
 
 
 def adapt_from_photons(photons_per_subap: torch.Tensor, minimum: float = MIN_PHOTONS_TO_ADAPT) -> torch.Tensor:
@@ -57,11 +58,22 @@ class AdaptiveLinearController(LinearPredictiveController):
         is no longer open-loop data and a refit in closed loop chases its own effect (at
         magnitude 18, 0.2 photons per subaperture and frame, 9 of 10 simulations diverged).
         ``adapt_from_photons`` builds it from the guide star's flux.
+    trust : which filter predicts, per simulation and mode. ``"validated"`` (default): the
+        refitted one only where its a-priori error on the run's own telemetry — each new POL
+        coefficient against the prediction made before it arrived, exponentially averaged with
+        the forgetting factor — is below the batch fit's on the same pairs; else the batch fit.
+        Both errors carry the same measurement noise of the target (independent of the past),
+        so their difference is the difference of the filters' prediction errors: the refit is
+        used where it has shown it predicts better, not merely where the star is bright. Why:
+        with ``"always"`` the refit lost to the batch fit from magnitude 12 on (quick preset,
+        10 simulations: 86.3 vs 86.4 % at 12, 66.3 vs 72.5 % at 16), where the noise in the
+        regressors biases a short-memory least-squares fit. ``"always"``: the refit everywhere
+        it adapts.
     """
 
     def __init__(self, predictor: LinearPredictor, forgetting: float = 0.998, prior_frames: float = 200.0,
                  learn_after: int | None = None, name: str = "adaptive-lmmse",
-                 adapt: torch.Tensor | None = None) -> None:
+                 adapt: torch.Tensor | None = None, trust: str = "validated") -> None:
         if predictor.structure != "modal":
             raise ValueError(f"the adaptive predictor refits per-mode filters: predictor.structure must be "
                              f"'modal', got {predictor.structure!r}")
@@ -72,7 +84,13 @@ class AdaptiveLinearController(LinearPredictiveController):
         span = predictor.history + predictor.lead
         if learn_after is not None and learn_after < span:
             raise ValueError(f"learn_after = {learn_after} must be >= history + lead = {span}")
+        if trust not in TRUST:
+            raise ValueError(f"trust = {trust!r} is not one of {', '.join(TRUST)}")
         super().__init__(predictor, name=name)
+        self.trust = trust
+        self.w0 = predictor.weights  # [K, H], the batch fit (moved to the run's device by reset)
+        self.err_refit: torch.Tensor | None = None  # [B, K] averaged a-priori squared errors
+        self.err_batch: torch.Tensor | None = None
         self.forgetting, self.prior_frames = float(forgetting), float(prior_frames)
         self.learn_after = span if learn_after is None else int(learn_after)
         self.adapt = None if adapt is None else torch.as_tensor(adapt, dtype=torch.bool)
@@ -81,7 +99,10 @@ class AdaptiveLinearController(LinearPredictiveController):
         super().reset(context, batch)
         p = self.predictor
         self.basis = p.basis.to(context.device)
-        self.w = p.weights.to(context.device).unsqueeze(0).expand(batch, -1, -1).clone()  # [B, K, H]
+        self.w0 = p.weights.to(context.device)  # [K, H], the batch fit
+        self.w = self.w0.unsqueeze(0).expand(batch, -1, -1).clone()  # [B, K, H]
+        self.err_refit: torch.Tensor | None = None  # [B, K] averaged a-priori squared errors
+        self.err_batch: torch.Tensor | None = None
         self.P: torch.Tensor | None = None  # [B, K, H, H], set at the first update
         self.modal: torch.Tensor | None = None  # [B, H + lead, K] POL modal coefficients
         self.frames = 0
@@ -105,10 +126,23 @@ class AdaptiveLinearController(LinearPredictiveController):
         denom = lam + (x * Px).sum(-1)  # [B, K]
         g = Px / denom.unsqueeze(-1)
         err = y - (self.w * x).sum(-1)
+        # a-priori errors of the refit and of the batch fit on this pair (``trust``)
+        e_batch = y - (self.w0 * x).sum(-1)
+        if self.err_refit is None:
+            self.err_refit, self.err_batch = torch.zeros_like(err), torch.zeros_like(err)
+        self.err_refit = lam * self.err_refit + err.square()
+        self.err_batch = lam * self.err_batch + e_batch.square()
         self.w = self.w + g * err.unsqueeze(-1)
         # P - g (Px)ᵀ: P is symmetric, so xᵀ P = (P x)ᵀ; symmetrised against drift
         P = (self.P - g.unsqueeze(-1) * Px.unsqueeze(-2)) / lam
         self.P = 0.5 * (P + P.transpose(-1, -2))
+
+    def filters(self) -> torch.Tensor:
+        """[B, K, H]: the taps that predict (``trust``): the refit where it has validated."""
+        if self.trust == "always" or self.err_refit is None:
+            return self.w
+        use = (self.err_refit < self.err_batch).unsqueeze(-1)
+        return torch.where(use, self.w, self.w0.expand_as(self.w))
 
     def step(self, obs: Observation) -> torch.Tensor:
         s = obs.pol_slopes
@@ -127,6 +161,6 @@ class AdaptiveLinearController(LinearPredictiveController):
             if self._adapt is not None:  # the simulations that do not adapt keep the batch fit
                 self.w = torch.where(self._adapt, self.w, w_before)
         hist = self.modal[:, -p.history:].transpose(1, 2)  # [B, K, H], the newest H frames
-        a_hat = (self.w * hist).sum(-1)
+        a_hat = (self.filters() * hist).sum(-1)
         self.predicted_slopes = matmul_right(a_hat, self.basis.T)
         return matmul_right(self.predicted_slopes, self.M.T)
