@@ -126,3 +126,32 @@ def test_moving_screens_keep_statistics_and_decorrelate():
     assert np.all(np.abs(ratio - 1) < 0.10), ratio
     # independent 32-screen ensembles: |rho| ~ 0.02 (1 sigma); 0.1 is far outside chance
     assert max(abs(c) for c in corr) < 0.1, corr
+
+
+@pytest.mark.parametrize("n", [24, 40, 136])
+def test_compiled_uniforms_equal_the_eager_ones_at_any_row_length(n):
+    """inductor once generated a wrong vectorised tail for rows of 24 and 40 values (the
+    screens of a 2 m telescope): the compiled kernels are now checked against their eager
+    version on each new shape (kernels._Fused), so the draws are rng.uniform's, bit for bit."""
+    from aocompanion.sim import kernels, rng
+
+    keys = torch.tensor([2076306628, 2931943428, 12345, 999])
+    with torch.no_grad():
+        u = kernels.uniform_f64(keys, torch.empty(0, n))
+    assert torch.equal(u, rng.uniform(keys, n, torch.float64))
+
+
+def test_a_small_telescope_screen_stays_finite():
+    """A 2 m telescope (32 px pupil, 40 px screens): 60 frames of extrusion, finite phase."""
+    from aocompanion.config import preset
+    from aocompanion.sim.loop import AOSystem
+    from aocompanion.sim.params import SimParams
+
+    cfg = preset("gemini", {"telescope.diameter_m": 2.0, "wfs.n_subapertures": 4, "dm.n_actuators": 5})
+    system = AOSystem(cfg)
+    atm = system.atmosphere(SimParams.from_config(cfg, batch=2, seed=3))
+    with torch.no_grad():
+        for t in range(60):
+            if t:
+                atm.advance(cfg.loop.dt_s)
+            assert torch.isfinite(atm.piston_free_phase_nm(system.science.weight)).all(), t

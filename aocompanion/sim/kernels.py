@@ -77,6 +77,7 @@ class _Fused:
         self.__name__ = fn.__name__
         self._compiled: Callable | None = None
         self._failed = False
+        self._checked: set = set()
 
     def __call__(self, *args):
         if self._failed or not compile_enabled() or torch.is_grad_enabled():
@@ -88,14 +89,53 @@ class _Fused:
             torch._dynamo.maybe_mark_dynamic(args[i], 0)
         try:
             if _settings_depth:
-                return self._compiled(*args)
-            with compile_settings():
-                return self._compiled(*args)
+                out = self._compiled(*args)
+            else:
+                with compile_settings():
+                    out = self._compiled(*args)
         except Exception as err:  # noqa: BLE001 - any backend failure: run eagerly instead
             log.warning("torch.compile of %s failed (%s: %s); running it eagerly",
                         self.__name__, type(err).__name__, err)
             self._failed = True
             return self.fn(*args)
+        return self._checked_output(args, out)
+
+    def _checked_output(self, args, out: torch.Tensor) -> torch.Tensor:
+        """The first call with each set of static shapes is checked against the eager
+        function; a kernel that disagrees is miscompiled and runs eagerly from then on.
+
+        Why: inductor has generated wrong vectorised tails for some sizes — the hash of
+        :func:`uniform_f64` returned garbage for rows of 24 or 40 values (screens of 40 px, a
+        2 m telescope) while 136 (the Gemini preset) was right, and NaN screens followed.
+        The check costs one eager evaluation per new shape. Agreement: integers exactly;
+        floats to within float32 rounding on all but 1 % of the elements (compiled and eager
+        arithmetic differ in their last bits, and a Poisson count can flip by one)."""
+        key = tuple((tuple(a.shape[1:]) if i in self.batched else tuple(a.shape), a.dtype)
+                    if isinstance(a, torch.Tensor) else None for i, a in enumerate(args))
+        if key in self._checked:
+            return out
+        ref = self.fn(*args)
+        outs, refs = (out, ref) if isinstance(out, (tuple, list)) else ((out,), (ref,))
+        ok = all(_agree(o, r) for o, r in zip(outs, refs))
+        if not ok:
+            log.warning("compiled %s disagrees with its eager version for shapes %s (inductor miscompile); "
+                        "running it eagerly", self.__name__, key)
+            self._failed = True
+            return ref
+        self._checked.add(key)
+        return out
+
+
+def _agree(out: torch.Tensor, ref: torch.Tensor) -> bool:
+    """Compiled ``out`` against eager ``ref`` (:meth:`_Fused._checked_output`)."""
+    if out.shape != ref.shape or out.dtype != ref.dtype:
+        return False
+    if not out.dtype.is_floating_point:
+        return torch.equal(out, ref)
+    if not out.numel():
+        return True
+    bad = ~torch.isclose(out, ref, rtol=1e-4, atol=1e-6 * float(ref.abs().max()), equal_nan=True)
+    return float(bad.float().mean()) <= 0.01
 
 
 def fused(*batched: int) -> Callable[[Callable], _Fused]:
