@@ -1,0 +1,181 @@
+"""The closed loop with gradients: a loss over K frames differentiated with respect to the
+controller's parameters, through the DM surface, the residual phase, the Shack–Hartmann spots
+and thresholded centre-of-gravity centroids, the POL reconstruction and the controller's own
+history or state (issue 14: closed-loop training).
+
+It runs the frame of :meth:`AOSystem.run` — the same components, called in the same order —
+with autograd on for the frames it differentiates; :meth:`AOSystem.run` itself stays as it is
+(no_grad, compiled kernels, batch-invariant). The compiled kernels take their eager path when
+autograd is on (``kernels._Fused``), so the two agree to float32 rounding, not bit for bit.
+
+What carries no gradient, and why:
+
+- the atmosphere: the controller does not change it;
+- the photon noise. Photon counts are integers, so ``d counts / d image`` does not exist. The
+  estimator is straight-through on the expectation: the forward pass uses the same Poisson
+  counts as :meth:`AOSystem.run` (same seeds, same uniforms), the backward pass the gradient
+  of their mean, ``counts = N·img + (counts − N·img).detach()``. Why this one: the
+  centre-of-gravity is nearly linear in the counts, so the gradient of the mean image is the
+  gradient of the mean slope to first order, it is unbiased where the noise is additive, and
+  it costs nothing; the score-function (REINFORCE) term it drops — how a change of the spot
+  changes the Poisson law itself — has zero mean for an unbiased centroid and a variance
+  that grows with the photon count, which would drown the signal at the bright end. (A
+  reparameterised Gaussian approximation would need ~N > 10 photons per pixel, false at the
+  faint end where closed-loop training matters most.)
+
+The loss is the mean over the window's frames and simulations of the residual phase variance
+at the science wavelength (rad², ``ScienceCamera.residual``): −log of the Maréchal Strehl,
+optionally plus ``command_penalty`` × the mean squared command (nm²).
+
+Float64: :func:`in_dtype` casts a system's tensors, so a gradient check against finite
+differences can run in double precision (``tests/test_differentiable_loop.py``).
+"""
+
+from __future__ import annotations
+
+import collections
+import copy
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+
+from ..batching import matmul_right
+from ..control.base import Controller, Observation
+from ..control.integrator import POLIntegrator
+from ..control.switch import Switched
+from . import kernels, rng
+from .loop import AOSystem
+from .params import SimParams
+from .wfs import _TAG_PHOTON
+
+
+@dataclass
+class Rollout:
+    """What a differentiable rollout returns.
+
+    loss : scalar, differentiable: mean residual phase variance (rad² at the science
+        wavelength) over the window's frames and simulations (+ the command penalty).
+    phase_var_rad2 : [B, K] the window's per-frame residual phase variance (detached).
+    strehl_marechal : [B] exp(−mean variance) over the window (detached).
+    """
+
+    loss: torch.Tensor
+    phase_var_rad2: torch.Tensor
+    strehl_marechal: torch.Tensor
+
+
+def in_dtype(system: AOSystem, dtype: torch.dtype) -> AOSystem:
+    """A copy of ``system`` whose floating-point tensors (WFS, DM, calibration, science camera,
+    control context) are ``dtype``; the original is untouched. For gradient checks in float64."""
+
+    def cast(obj):
+        new = copy.copy(obj)
+        for k, v in vars(obj).items():
+            if isinstance(v, torch.Tensor) and v.is_floating_point():
+                setattr(new, k, v.to(dtype))
+        return new
+
+    out = copy.copy(system)
+    out.pupil = system.pupil.to(dtype)
+    for name in ("wfs", "dm", "science"):
+        setattr(out, name, cast(getattr(system, name)))
+    cal = system.calibration
+    out.calibration = dataclasses.replace(cal, **{f.name: getattr(cal, f.name).to(dtype) for f in dataclasses.fields(cal)
+                                                  if isinstance(getattr(cal, f.name), torch.Tensor)
+                                                  and getattr(cal, f.name).is_floating_point()})
+    out.context = dataclasses.replace(system.context, interaction_matrix=out.calibration.interaction_matrix,
+                                      command_matrix=out.calibration.command_matrix)
+    return out
+
+
+def measure(system: AOSystem, opd_nm: torch.Tensor, photons: torch.Tensor, seeds: torch.Tensor, frame: int,
+            noise: bool = True) -> torch.Tensor:
+    """Slopes [B, n_slopes] arcsec of the residual OPD [B, n, n], differentiable in it; the
+    forward values are :meth:`ShackHartmann.measure`'s (same photon counts), the photon noise
+    straight-through on the expectation (module docstring). Diffraction mode with Poisson noise
+    and no read noise (the configuration of every experiment), or geometric mode."""
+    wfs = system.wfs
+    w = wfs.cfg.wfs
+    if w.mode == "geometric":  # additive noise, independent of the OPD: its gradient is exact
+        return wfs.measure(opd_nm, photons, seeds, frame, noise=noise)
+    if noise and (w.photon_noise != "poisson" or w.read_noise_e != 0):
+        raise NotImplementedError(f"the differentiable loop models Poisson photon noise without read noise; "
+                                  f"wfs.photon_noise = {w.photon_noise!r}, wfs.read_noise_e = {w.read_noise_e!r}")
+    photons = photons.to(opd_nm.dtype)
+    keys = rng.stream_key(seeds, _TAG_PHOTON, frame) if noise else None
+    scale = wfs._scale_t().to(opd_nm.dtype)
+    out, i = [], 0
+    for f in wfs._fine_fields(opd_nm):
+        b = f.shape[0]
+        img = kernels.spot_images(f, wfs.pixel_x.to(opd_nm.dtype), wfs._norm_t.to(opd_nm.dtype))
+        mean = img * photons[i:i + b, None, None, None]
+        if noise:
+            with torch.no_grad():
+                u = kernels.pixel_uniforms(keys[i:i + b], img.float())
+                counts = kernels.photon_counts(img.float().detach(), photons[i:i + b].float(), u).to(img.dtype)
+            mean = mean + (counts - mean).detach()
+        out.append(kernels.centroid(mean, wfs.pixel_x.to(opd_nm.dtype), wfs._threshold_t.to(opd_nm.dtype), scale))
+        i += b
+    return torch.cat(out)
+
+
+def rollout(system: AOSystem, params: SimParams, controller: Controller, frames: int, *,
+            settle_frames: int = 0, switch_frame: int | None = None, warmup: Controller | None = None,
+            noise: bool = True, command_penalty: float = 0.0, dtype: torch.dtype | None = None) -> Rollout:
+    """Run B closed loops for ``switch_frame + settle_frames + frames`` frames and return the
+    loss over the last ``frames`` (module docstring), differentiable in ``controller``'s
+    parameters.
+
+    The first frames run without gradient: ``warmup`` (default: the POL integrator at gain
+    0.35, as every experiment) until ``switch_frame`` (default: the configuration's burn-in),
+    then ``controller`` for ``settle_frames``, so the window starts from a closed-loop state of
+    the controller's own (truncated back-propagation: the state entering the window is a
+    constant). ``dtype``: the arithmetic of the optics (default: the system's, float32).
+    """
+    if frames < 1:
+        raise ValueError(f"frames = {frames} must be >= 1")
+    if settle_frames < 0:
+        raise ValueError(f"settle_frames = {settle_frames} must be >= 0")
+    if not command_penalty >= 0:
+        raise ValueError(f"command_penalty = {command_penalty!r} must be >= 0")
+    cfg = system.cfg
+    switch_frame = cfg.loop.burn_in_frames if switch_frame is None else int(switch_frame)
+    if switch_frame < 0:
+        raise ValueError(f"switch_frame = {switch_frame} must be >= 0")
+    delay = controller.latency if controller.latency is not None else cfg.loop.delay_frames
+    if delay < 1:
+        raise ValueError("the differentiable loop runs controllers with a loop delay >= 1 frame")
+    ctrl = Switched(warmup or POLIntegrator(0.35), controller, switch_frame) if switch_frame > 0 else controller
+    B, dev = params.batch, system.device
+    ctrl.reset(system.context, B)
+    atm = system.atmosphere(params)
+    seeds = params.seed.to(dev)
+    photons = system.photons_per_subaperture(params.magnitude).to(dev, torch.float32)
+    D = system.calibration.interaction_matrix
+    dtype = dtype or D.dtype
+    queue = collections.deque([torch.zeros(B, system.dm.n_act, device=dev, dtype=dtype)] * delay)
+    sc = system.science
+    start = switch_frame + settle_frames
+    variances, penalties = [], []
+    for t in range(start + frames):
+        grad = t >= start
+        with torch.no_grad():
+            if t > 0:
+                atm.advance(cfg.loop.dt_s)
+            phi = atm.piston_free_phase_nm(sc.weight).to(dtype)
+        with torch.set_grad_enabled(grad):
+            c = queue.popleft()
+            resid, _, _, var_t, _ = sc.residual(phi, system.dm.surface_nm(c))
+            s_res = measure(system, resid, photons, seeds, t, noise=noise)
+            s_pol = s_res + matmul_right(c, D.T)
+            queue.append(ctrl.step(Observation(t, s_pol, s_res, c)))
+            if grad:
+                variances.append(var_t)
+                if command_penalty:
+                    penalties.append(c.pow(2).mean(-1))
+    var = torch.stack(variances, dim=1)  # [B, K]
+    loss = var.mean()
+    if command_penalty:
+        loss = loss + command_penalty * torch.stack(penalties, dim=1).mean()
+    return Rollout(loss, var.detach(), torch.exp(-var.detach().mean(1)))
