@@ -4,7 +4,9 @@ u(t) = M ŝ(t+2), with ŝ(t+2) = P(POL slopes up to t), no extra gain. The predi
 on normalised 2-channel maps: ``map = slopes_to_maps(pol_slopes) / scale_arcsec``, and
 their output is turned back with ``maps_to_slopes(prediction * scale_arcsec)``; commands
 are in nm (M: nm per arcsec). Everything runs batched over the B simulations of the loop
-under ``torch.no_grad``.
+under ``torch.no_grad``, except where ``trainable`` is set and autograd is on: then the
+eager network runs with gradients, for closed-loop training through the differentiable loop
+(:mod:`aocompanion.sim.differentiable`).
 
 ``runtime`` / ``precision`` / ``threads`` choose the engine that runs the network
 (:mod:`aocompanion.models.runtime`; CPU only): the default eager fp32 calls the module itself,
@@ -50,6 +52,14 @@ class _LearnedController:
         self._compiled: CompiledPredictor | None = None
         self.context: ControlContext | None = None
         self.batch = 0
+        self.trainable = False  # set by closed-loop training: steps keep the autograd graph
+
+    def _grad(self):
+        """The autograd mode of a step: on only for a trainable eager controller."""
+        if self.trainable and not self.runtime.is_reference:
+            raise ValueError(f"controller {self.name!r}: closed-loop training runs the eager fp32 network, "
+                             f"not runtime {self.runtime.label!r}")
+        return torch.set_grad_enabled(self.trainable and torch.is_grad_enabled())
 
     def reset(self, context: ControlContext, batch: int) -> None:
         mask = context.valid_subapertures.to(torch.bool).cpu()
@@ -107,14 +117,14 @@ class DenseController(_LearnedController):
         super().reset(context, batch)
         self.buffer = None
 
-    @torch.no_grad()
     def step(self, obs: Observation) -> torch.Tensor:
-        frame = self._to_maps(self._pol(obs))  # [B, 2, n, n]
-        self.buffer = push_history(self.buffer, frame, self.history)
-        b, t, c, h, w = self.buffer.shape
-        x = self.buffer.reshape(b, t * c, h, w)
-        prediction = self.model(x) if self._compiled is None else self._compiled(x)[0]
-        return self._to_command(prediction)
+        with self._grad():
+            frame = self._to_maps(self._pol(obs))  # [B, 2, n, n]
+            self.buffer = push_history(self.buffer, frame, self.history)
+            b, t, c, h, w = self.buffer.shape
+            x = self.buffer.reshape(b, t * c, h, w)
+            prediction = self.model(x) if self._compiled is None else self._compiled(x)[0]
+            return self._to_command(prediction)
 
 
 class LSTMController(_LearnedController):
@@ -129,15 +139,15 @@ class LSTMController(_LearnedController):
         super().reset(context, batch)
         self.state = self.model.initial_state(batch, device=context.device)
 
-    @torch.no_grad()
     def step(self, obs: Observation) -> torch.Tensor:
-        frame = self._to_maps(self._pol(obs))
-        if self._compiled is None:
-            prediction, self.state = self.model.step(frame, self.state)
-        else:
-            prediction, *state = self._compiled(frame, *full_history_state(self.model, frame, self.state))
-            self.state = tuple(state)
-        return self._to_command(prediction)
+        with self._grad():
+            frame = self._to_maps(self._pol(obs))
+            if self._compiled is None:
+                prediction, self.state = self.model.step(frame, self.state)
+            else:
+                prediction, *state = self._compiled(frame, *full_history_state(self.model, frame, self.state))
+                self.state = tuple(state)
+            return self._to_command(prediction)
 
 
 def controller_from_model(model: nn.Module, scale_arcsec: float, name: str | None = None, **runtime):

@@ -125,7 +125,8 @@ def rollout(system: AOSystem, params: SimParams, controller: Controller, frames:
             noise: bool = True, command_penalty: float = 0.0, dtype: torch.dtype | None = None) -> Rollout:
     """Run B closed loops for ``switch_frame + settle_frames + frames`` frames and return the
     loss over the last ``frames`` (module docstring), differentiable in ``controller``'s
-    parameters.
+    parameters: through the commands it issued from ``delay`` frames before the window on,
+    which are those on the mirror during it.
 
     The first frames run without gradient: ``warmup`` (default: the POL integrator at gain
     0.35, as every experiment) until ``switch_frame`` (default: the configuration's burn-in),
@@ -159,7 +160,9 @@ def rollout(system: AOSystem, params: SimParams, controller: Controller, frames:
     start = switch_frame + settle_frames
     variances, penalties = [], []
     for t in range(start + frames):
-        grad = t >= start
+        # the commands on the mirror at frames start .. start + delay - 1 left the controller
+        # ``delay`` frames earlier: its steps keep their graph from then, the loss from start
+        grad = t >= start - delay
         with torch.no_grad():
             if t > 0:
                 atm.advance(cfg.loop.dt_s)
@@ -170,7 +173,7 @@ def rollout(system: AOSystem, params: SimParams, controller: Controller, frames:
             s_res = measure(system, resid, photons, seeds, t, noise=noise)
             s_pol = s_res + matmul_right(c, D.T)
             queue.append(ctrl.step(Observation(t, s_pol, s_res, c)))
-            if grad:
+            if t >= start:
                 variances.append(var_t)
                 if command_penalty:
                     penalties.append(c.pow(2).mean(-1))

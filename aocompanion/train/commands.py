@@ -20,8 +20,9 @@ RESUME = "--resume"  # Ctrl-C: cli.main prints this command with --resume
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", choices=("dense", "lstm"), required=True, help="predictor kind")
-    parser.add_argument("--data", required=True, help="campaign store (aoc dataset)")
+    parser.add_argument("--model", choices=("dense", "lstm"), default=None,
+                        help="predictor kind (required, except with --closed-loop, which takes --init's)")
+    parser.add_argument("--data", default=None, help="campaign store (aoc dataset; required, except with --closed-loop)")
     parser.add_argument("--out", required=True, help="directory for checkpoints and metrics")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="quick",
                         help="network widths and training length (default: quick)")
@@ -62,6 +63,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true",
                         help="resume even though --data is another campaign than the run was trained on")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cl = parser.add_argument_group("closed-loop fine-tuning (issue 14; aocompanion.train.closed_loop)")
+    cl.add_argument("--closed-loop", action="store_true",
+                    help="fine-tune --init in closed loop, back-propagating the residual through the simulator")
+    cl.add_argument("--init", default=None, metavar="CHECKPOINT", help="the trained network to fine-tune")
+    cl.add_argument("--frames", type=positive_int, default=20, help="differentiated frames per update (K)")
+    cl.add_argument("--settle-frames", type=non_negative_int, default=10,
+                    help="the network's own frames before each window, without gradient")
+    cl.add_argument("--updates-per-epoch", type=positive_int, default=20, help="updates per epoch")
+    cl.add_argument("--sims", type=positive_int, default=4, help="simulations per update")
+    cl.add_argument("--command-penalty", type=finite_float, default=0.0, help="weight of the mean squared command (per nm^2)")
+    cl.add_argument("--val-sims", type=positive_int, default=8, help="held-out closed loops scored after every epoch")
 
 
 def _datasets(store: str, history: int):
@@ -72,6 +84,28 @@ def _datasets(store: str, history: int):
     train = TrainingSamples(store, split="train", history=history)
     val = TrainingSamples(store, split="val", history=history)
     return train, (val if len(val) else None)
+
+
+def _closed_loop(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from aocompanion.train.closed_loop import ClosedLoopConfig, ClosedLoopTrainer
+
+    if not args.init:
+        raise ValueError("--closed-loop needs --init CHECKPOINT: the trained network to fine-tune")
+    if not Path(args.init).exists():
+        raise FileNotFoundError(f"--init {args.init}: no checkpoint there")
+    if args.command_penalty < 0:
+        raise ValueError(f"--command-penalty = {args.command_penalty} must be >= 0")
+    cfg = ClosedLoopConfig(frames=args.frames, settle_frames=args.settle_frames, batch=args.sims,
+                           updates_per_epoch=args.updates_per_epoch, epochs=args.epochs or 5,
+                           lr=args.lr or 1e-5, command_penalty=args.command_penalty, seed=args.seed + 1,
+                           val_sims=args.val_sims)
+    trainer = ClosedLoopTrainer(cfg, args.init, args.out, progress=not args.no_progress)
+    rows = trainer.fit(resume=True if args.resume else ("if-present" if args.resume_if_present else False))
+    print(f"closed-loop fine-tune of {args.init}: validation K Strehl "
+          + " -> ".join(f"{r['val_strehl_k']:.4f}" for r in rows) + f" (best {trainer.best_val:.4f}) -> {args.out}")
+    return 0
 
 
 def campaign_id(store: str) -> str:
@@ -91,6 +125,13 @@ def run(args: argparse.Namespace) -> int:
     from aocompanion.train.trainer import TrainConfig, Trainer
 
     resolve_device(args.device, default="auto")  # a clear error now, not inside the first batch
+    if args.closed_loop:
+        return _closed_loop(args)
+    if args.init:
+        raise ValueError("--init is for --closed-loop fine-tuning; an open-loop run starts from scratch or --resume")
+    for flag, value in (("--model", args.model), ("--data", args.data)):
+        if value is None:
+            raise ValueError(f"{flag} is required (except with --closed-loop)")
     preset = train_preset(args.preset)
     if args.skip_from and args.paper_skip:
         raise ValueError("--skip-from and --paper-skip exclude each other")

@@ -1,0 +1,235 @@
+"""Closed-loop fine-tuning: train a predictor on the residual wavefront of the loop it closes,
+by back-propagation through the simulated loop (issue 14; :mod:`aocompanion.sim.differentiable`).
+
+One update: B simulations drawn from the campaign's Table-1 distributions (a fresh draw per
+update: the parameters of update ``u`` of epoch ``e`` are those of campaign seed
+``seed · 2**20 + e · 2**12 + u``, so the training distribution is the campaign's and never the
+validation's), the POL integrator until ``switch_frame``, the network for ``settle_frames``
+without gradient (the window starts from a state of the network's own loop: truncated
+back-propagation), then the loss — mean residual phase variance at K band (−log Maréchal
+Strehl) plus ``command_penalty`` × mean squared command — over ``frames`` frames, and one Adam
+step. After every epoch the network closes the loop on ``val_sims`` held-out simulations
+(another campaign seed) for ``val_steps`` frames with the ordinary, no-grad
+:meth:`AOSystem.run`, and the mean K Strehl is the validation score (``best.pt``: the highest).
+
+Resumption is bit-identical: everything random is a function of counters (the simulations'
+seeds and parameters of each update), so the state is the network, the optimiser, the
+counters and the metrics; ``last.pt`` is written after every update.
+
+The checkpoints are predictor checkpoints (:mod:`aocompanion.models.weights`): they load as
+controllers (``control.learned.load_controller``) and ship (``aoc ship``) like any other.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from aocompanion.models.weights import CheckpointError, load_checkpoint, predictor_from_checkpoint, save_checkpoint
+
+log = logging.getLogger(__name__)
+
+METRICS = ("epoch", "updates", "train_loss", "train_strehl_marechal", "val_strehl_k", "seconds")
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    """A closed-loop fine-tune.
+
+    frames : K, frames of the differentiated window (>= 1; issue 14: 10-50).
+    settle_frames : the network's own frames before the window, without gradient (>= 0).
+    switch_frame : frames of the POL integrator (gain 0.35) before the network (>= 1).
+    batch : simulations per update (>= 1).
+    updates_per_epoch, epochs : (>= 1).
+    lr : Adam learning rate (> 0; a fine-tune: small).
+    command_penalty : weight of the mean squared command, per nm² (>= 0).
+    noise : photon noise on (straight-through in the backward pass).
+    seed : training draws (campaign seeds ``seed · 2**20 + …``, module docstring).
+    val_sims, val_steps, val_seed : the held-out closed loops scored after every epoch.
+    """
+
+    frames: int = 20
+    settle_frames: int = 10
+    switch_frame: int = 100
+    batch: int = 4
+    updates_per_epoch: int = 20
+    epochs: int = 5
+    lr: float = 1e-5
+    command_penalty: float = 0.0
+    noise: bool = True
+    seed: int = 1
+    val_sims: int = 8
+    val_steps: int = 300
+    val_seed: int = 40_000
+
+    def __post_init__(self) -> None:
+        for name, low in (("frames", 1), ("settle_frames", 0), ("switch_frame", 1), ("batch", 1),
+                          ("updates_per_epoch", 1), ("epochs", 1), ("val_sims", 1)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < low:
+                raise ValueError(f"ClosedLoopConfig.{name} must be an integer >= {low}, got {v!r}")
+        if not self.val_steps > self.switch_frame:
+            raise ValueError(f"ClosedLoopConfig.val_steps = {self.val_steps} must be > switch_frame = {self.switch_frame}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"ClosedLoopConfig.lr must be a finite number > 0, got {self.lr!r}")
+        if not (self.command_penalty >= 0 and math.isfinite(self.command_penalty)):
+            raise ValueError(f"ClosedLoopConfig.command_penalty must be a finite number >= 0, got {self.command_penalty!r}")
+
+
+def _draw(seed: int, n: int):
+    from aocompanion.data.campaign import ParameterDistributions, draw_parameters
+
+    return draw_parameters(ParameterDistributions(), seed, range(n)).to_sim_params()
+
+
+class ClosedLoopTrainer:
+    """Fine-tunes the network of ``init`` (a predictor checkpoint or training directory) in
+    closed loop on ``system``; checkpoints and ``metrics.csv`` in ``out_dir``."""
+
+    def __init__(self, config: ClosedLoopConfig, init: str | Path, out_dir: str | Path, system=None,
+                 progress: bool = True) -> None:
+        from aocompanion.config import preset as system_preset
+        from aocompanion.control.learned import controller_from_model
+        from aocompanion.sim.loop import AOSystem
+
+        self.config, self.out_dir, self.progress = config, Path(out_dir), progress
+        self.system = system or AOSystem.cached(system_preset())
+        self.model, self.init_ck = predictor_from_checkpoint(init)
+        self.init_path = str(init)
+        self.controller = controller_from_model(self.model, float(self.init_ck["scale_arcsec"]), self.init_ck["kind"])
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=config.lr)
+        self.epoch = self.update = 0
+        self.sums = {"loss": 0.0, "strehl": 0.0, "n": 0, "seconds": 0.0}
+        self.rows: list[dict] = []
+        self.best_val = -math.inf
+
+    # -- state ---------------------------------------------------------------------------
+    def _payload(self) -> dict:
+        ck = self.init_ck
+        return {"kind": ck["kind"], "model_config": ck["model_config"], "mask": ck["mask"],
+                "scale_arcsec": ck["scale_arcsec"], "history": ck.get("history"), "lead": ck.get("lead"),
+                "model": self.model.state_dict(), "opt_p": self.opt.state_dict(),
+                "train_config": {**(ck.get("train_config") or {}), "closed_loop": dataclasses.asdict(self.config)},
+                "precision": "fp32", "epoch": self.epoch,
+                "closed_loop": {"update": self.update, "sums": dict(self.sums), "rows": [dict(r) for r in self.rows],
+                                "best_val": self.best_val, "init": self.init_path}}
+
+    def _save(self, name: str) -> None:
+        save_checkpoint(self.out_dir / name, self._payload())
+
+    def resume_from(self, path: Path) -> None:
+        ck = load_checkpoint(path)
+        state = ck.get("closed_loop")
+        if state is None or "opt_p" not in ck:
+            raise CheckpointError(f"{path} is not a closed-loop training checkpoint (no optimiser or closed-loop state)")
+        saved = ck["train_config"].get("closed_loop", {})
+        mine = dataclasses.asdict(self.config)
+        # ``epochs`` may grow: a resumed run continues up to the new number
+        if {k: v for k, v in saved.items() if k != "epochs"} != {k: v for k, v in mine.items() if k != "epochs"}:
+            raise CheckpointError(f"{path} was trained with another closed-loop configuration ({saved}); resume with "
+                                  f"the same settings or train into another directory")
+        self.model.load_state_dict(ck["model"])
+        self.opt.load_state_dict(ck["opt_p"])
+        self.epoch, self.update = int(ck["epoch"]), int(state["update"])
+        self.sums, self.rows, self.best_val = dict(state["sums"]), [dict(r) for r in state["rows"]], float(state["best_val"])
+
+    # -- work ----------------------------------------------------------------------------
+    def train_step(self) -> tuple[float, float]:
+        """One update; returns (loss, mean Maréchal Strehl of the window)."""
+        from aocompanion.sim.differentiable import rollout
+
+        c = self.config
+        params = _draw(c.seed * 2**20 + self.epoch * 2**12 + self.update, c.batch)
+        self.model.train()
+        self.controller.trainable = True
+        r = rollout(self.system, params, self.controller, c.frames, settle_frames=c.settle_frames,
+                    switch_frame=c.switch_frame, noise=c.noise, command_penalty=c.command_penalty)
+        self.opt.zero_grad(set_to_none=True)
+        r.loss.backward()
+        loss = float(r.loss.detach())
+        if not math.isfinite(loss):
+            raise RuntimeError(f"closed-loop training diverged at epoch {self.epoch + 1}, update {self.update + 1}: "
+                               f"loss {loss}; the previous checkpoint in {self.out_dir} is kept")
+        self.opt.step()
+        self.controller.trainable = False
+        self.model.eval()
+        return loss, float(r.strehl_marechal.mean())
+
+    def validate(self) -> float:
+        """Mean K Strehl of the network's closed loop on the held-out simulations."""
+        from aocompanion.control.integrator import POLIntegrator
+
+        c = self.config
+        params = _draw(c.val_seed, c.val_sims)
+        self.model.eval()
+        self.controller.trainable = False
+        ds = self.system.run(params, self.controller, steps=c.val_steps, burn_in=c.switch_frame,
+                             warmup=POLIntegrator(0.35), switch_frame=c.switch_frame, record_frames=[])
+        return float(ds.strehl_k.mean())
+
+    def fit(self, resume: bool | str = False, stop_after_updates: int | None = None) -> list[dict]:
+        """Train to ``config.epochs``; ``resume`` True / "if-present" continues ``last.pt``.
+        ``stop_after_updates``: stop (as if killed) after that many updates of this call."""
+        from tqdm.auto import tqdm
+
+        last = self.out_dir / "last.pt"
+        if resume and last.exists():
+            self.resume_from(last)
+        elif resume is True:
+            raise FileNotFoundError(f"--resume: {last} does not exist, there is no closed-loop run to resume")
+        elif last.exists():
+            raise FileExistsError(f"{self.out_dir} already holds a closed-loop run; pass --resume to continue it")
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        c, done = self.config, 0
+        if not self.rows and self.update == 0 and self.epoch == 0:
+            self.rows.append({"epoch": 0, "updates": 0, "train_loss": math.nan, "train_strehl_marechal": math.nan,
+                              "val_strehl_k": self.validate(), "seconds": 0.0})  # the starting point
+            self.best_val = self.rows[0]["val_strehl_k"]
+            self._save("best.pt")
+            self._write_metrics()
+        while self.epoch < c.epochs:
+            bar = tqdm(total=c.updates_per_epoch, initial=self.update, desc=f"closed-loop epoch {self.epoch + 1}/{c.epochs}",
+                       disable=not self.progress, leave=False)
+            while self.update < c.updates_per_epoch:
+                t0 = time.perf_counter()
+                loss, strehl = self.train_step()
+                self.update += 1
+                self.sums = {"loss": self.sums["loss"] + loss, "strehl": self.sums["strehl"] + strehl,
+                             "n": self.sums["n"] + 1, "seconds": self.sums["seconds"] + time.perf_counter() - t0}
+                self._save("last.pt")
+                bar.set_postfix(loss=f"{loss:.4g}", strehl=f"{strehl:.3f}")
+                bar.update(1)
+                done += 1
+                if stop_after_updates is not None and done >= stop_after_updates:
+                    bar.close()
+                    return self.rows
+            bar.close()
+            val = self.validate()
+            n = max(self.sums["n"], 1)
+            self.epoch += 1
+            self.rows.append({"epoch": self.epoch, "updates": self.epoch * c.updates_per_epoch,
+                              "train_loss": self.sums["loss"] / n, "train_strehl_marechal": self.sums["strehl"] / n,
+                              "val_strehl_k": val, "seconds": self.sums["seconds"]})
+            log.info("closed-loop epoch %d: %s", self.epoch, self.rows[-1])
+            self.update, self.sums = 0, {"loss": 0.0, "strehl": 0.0, "n": 0, "seconds": 0.0}
+            improved = val > self.best_val
+            if improved:
+                self.best_val = val
+            self._save("last.pt")
+            if improved:
+                self._save("best.pt")
+            self._write_metrics()
+        return self.rows
+
+    def _write_metrics(self) -> None:
+        with open(self.out_dir / "metrics.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=METRICS)
+            w.writeheader()
+            w.writerows(self.rows)

@@ -1,0 +1,102 @@
+"""Closed-loop fine-tuning (issue 14): it moves a trained network, its checkpoints load as
+controllers, and a killed run resumes bit-identically."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+import torch
+
+from aocompanion.config import preset
+from aocompanion.control.learned import load_controller
+from aocompanion.models import DenseCNN
+from aocompanion.models.dense import DenseConfig
+from aocompanion.models.weights import save_checkpoint
+from aocompanion.sim.loop import AOSystem
+from aocompanion.train.closed_loop import ClosedLoopConfig, ClosedLoopTrainer
+
+TINY = {"telescope.diameter_m": 2.0, "wfs.n_subapertures": 4, "dm.n_actuators": 5}
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return AOSystem(preset("gemini", TINY))
+
+
+@pytest.fixture
+def init(tiny, tmp_path):
+    torch.manual_seed(0)
+    cfg = DenseConfig(width=4, blocks=1, layers=1, history=4, n_sub=4)
+    net = DenseCNN(cfg, mask=tiny.wfs.valid)
+    path = tmp_path / "init" / "best.pt"
+    save_checkpoint(path, {"kind": "dense", "model_config": cfg.to_dict(), "mask": tiny.wfs.valid.clone(),
+                           "scale_arcsec": 0.2, "history": 4, "lead": 2, "model": net.state_dict(),
+                           "train_config": {"prior": True}})
+    return path
+
+
+CFG = ClosedLoopConfig(frames=3, settle_frames=2, switch_frame=5, batch=2, updates_per_epoch=2, epochs=2,
+                       lr=1e-3, val_sims=2, val_steps=12)
+
+
+def _same(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_fine_tune_moves_the_network_and_resumes_bit_identically(tiny, init, tmp_path):
+    straight = ClosedLoopTrainer(CFG, init, tmp_path / "straight", system=tiny, progress=False)
+    w0 = {k: v.clone() for k, v in straight.model.state_dict().items()}
+    rows = straight.fit()
+    assert [r["epoch"] for r in rows] == [0, 1, 2]
+    assert any(not torch.equal(w0[k], v) for k, v in straight.model.state_dict().items())
+    killed = ClosedLoopTrainer(CFG, init, tmp_path / "killed", system=tiny, progress=False)
+    killed.fit(stop_after_updates=3)  # inside epoch 2
+    torch.manual_seed(99)  # the resumed run must not depend on the process's generator
+    resumed = ClosedLoopTrainer(CFG, init, tmp_path / "killed", system=tiny, progress=False)
+    rows2 = resumed.fit(resume=True)
+    _same(straight.model.state_dict(), resumed.model.state_dict())
+    for ra, rb in zip(rows, rows2):
+        for k in ra:
+            if k != "seconds":
+                assert ra[k] == rb[k] or (ra[k] != ra[k] and rb[k] != rb[k]), k  # NaN: the starting row
+    with open(tmp_path / "killed" / "metrics.csv") as f:
+        assert [int(r["epoch"]) for r in csv.DictReader(f)] == [0, 1, 2]
+    ctrl = load_controller(tmp_path / "killed")  # best.pt, a predictor checkpoint like any other
+    assert ctrl.name == "dense"
+
+
+def test_resume_refuses_another_configuration_and_a_taken_directory(tiny, init, tmp_path):
+    ClosedLoopTrainer(CFG, init, tmp_path / "run", system=tiny, progress=False).fit(stop_after_updates=1)
+    with pytest.raises(FileExistsError, match="already holds a closed-loop run"):
+        ClosedLoopTrainer(CFG, init, tmp_path / "run", system=tiny, progress=False).fit()
+    other = ClosedLoopConfig(**{**CFG.__dict__, "lr": 1e-4})
+    with pytest.raises(Exception, match="another closed-loop configuration"):
+        ClosedLoopTrainer(other, init, tmp_path / "run", system=tiny, progress=False).fit(resume=True)
+
+
+@pytest.mark.parametrize("kw, message", [(dict(frames=0), "frames must be an integer >= 1"),
+                                         (dict(lr=0.0), "lr must be a finite number > 0"),
+                                         (dict(val_steps=50), "val_steps = 50 must be > switch_frame")])
+def test_invalid_config(kw, message):
+    with pytest.raises(ValueError, match=message):
+        ClosedLoopConfig(**kw)
+
+
+def test_aoc_train_closed_loop_fine_tunes_and_resumes(campaign, tmp_path, capsys):
+    """`aoc train --closed-loop --init` on the Gemini system with the session's smoke network."""
+    from aocompanion.cli import main
+
+    argv = ["train", "--closed-loop", "--init", str(campaign["dense"]), "--out", str(tmp_path / "cl"),
+            "--frames", "2", "--settle-frames", "1", "--updates-per-epoch", "1", "--sims", "1", "--epochs", "1",
+            "--val-sims", "1", "--lr", "1e-4", "--no-progress"]
+    assert main(argv) == 0
+    assert "validation K Strehl" in capsys.readouterr().out
+    assert (tmp_path / "cl" / "best.pt").exists() and (tmp_path / "cl" / "last.pt").exists()
+    assert main([*argv[:-1], "--epochs", "2", "--resume", "--no-progress"]) == 0
+    with open(tmp_path / "cl" / "metrics.csv") as f:
+        assert [int(r["epoch"]) for r in csv.DictReader(f)] == [0, 1, 2]
+    assert main(["train", "--closed-loop", "--out", str(tmp_path / "x")]) == 2  # no --init: a clear error
+    assert "--init" in capsys.readouterr().err
