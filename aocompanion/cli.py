@@ -41,6 +41,7 @@ BENCHES: dict[str, str] = {
     "dataset": "aocompanion.data.bench:bench_dataset",
     "train": "aocompanion.train.bench:bench_train",
     "linear": "aocompanion.control.bench:bench_linear",
+    "closed-loop": "aocompanion.train.closed_loop_bench:bench_closed_loop",
 }
 
 
