@@ -75,6 +75,7 @@ class ExperimentPreset:
     seed: int = 10_000  # test simulations; training campaigns use other seeds
     budget_magnitudes: tuple[float, ...] = (6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0)
     budget_sims: int = 8  # per (magnitude, wind multiplier) point of the error budget
+    closed_loop_sims: int = 25  # per point of the closed-loop training comparison (issue 14)
 
     def __post_init__(self) -> None:
         if self.n_sims < 1:
@@ -89,13 +90,14 @@ EXPERIMENT_PRESETS = {
     # seconds per notebook: for tests and nbval only
     "smoke": ExperimentPreset("smoke", n_sims=1, steps=130, sweep_sims=1, magnitudes=(8.0, 16.0),
                               wind_multipliers=(1.0, 5.0), r0_values_m=(0.1, 0.15), L0_values_m=(20.0, 30.0),
-                              L0_sims=1, psd_length_factor=1, budget_magnitudes=(8.0, 16.0), budget_sims=1),
+                              L0_sims=1, psd_length_factor=1, budget_magnitudes=(8.0, 16.0), budget_sims=1,
+                              closed_loop_sims=1),
     # the default of `make reproduce`: ~an hour for everything on 2 CPU cores
     # (sweeps thinned to keep the whole chain near an hour on a shared 2-core machine)
     "quick": ExperimentPreset("quick", n_sims=10, steps=500, sweep_sims=3,
                               magnitudes=(6.0, 8.0, 10.0, 12.0, 14.0, 15.0, 16.0, 18.0),
                               r0_values_m=(0.05, 0.10, 0.15, 0.20), L0_values_m=(10.0, 30.0, 100.0),
-                              L0_sims=3, psd_length_factor=2, budget_sims=4),
+                              L0_sims=3, psd_length_factor=2, budget_sims=4, closed_loop_sims=5),
     # the paper's sample sizes (25 paired simulations per magnitude, 5 per outer scale, 20x
     # longer PSD runs) behind the shipped paper-width networks; the wind and r0 sweeps and the
     # error budget, whose sizes the paper does not give, at 5 and 2 simulations per point: the
@@ -385,6 +387,32 @@ def prior_effect(controllers, preset="quick", cfg=None, magnitudes=(12.0, 16.0),
     ds = _unstack(ds, "magnitude", mags, p.n_sims)
     ds["magnitude"].attrs.update({"units": "mag", "long_name": "NGS R magnitude"})
     return ds
+
+
+# closed-loop fine-tuning per preset (issue 14; ``aoc train --closed-loop`` options): which
+# networks, and the update budget (~6 s an update at batch 4, K 20 on one core, results/bench)
+CLOSED_LOOP_TRAINING = {
+    "smoke": {"models": ("dense",), "frames": 3, "settle_frames": 2, "updates_per_epoch": 1, "sims": 1, "epochs": 1,
+              "val_sims": 1, "val_steps": 130, "lr": 1e-4},
+    "quick": {"models": ("dense",), "frames": 20, "settle_frames": 10, "updates_per_epoch": 20, "sims": 4,
+              "epochs": 5, "val_sims": 8, "val_steps": 300, "lr": 3e-5},
+    "medium": {"models": ("dense", "dense_noprior"), "frames": 20, "settle_frames": 10, "updates_per_epoch": 25,
+               "sims": 4, "epochs": 8, "val_sims": 8, "val_steps": 300, "lr": 3e-5},
+    "paper": {"models": ("dense", "dense_noprior", "lstm", "lstm_noprior"), "frames": 20, "settle_frames": 10,
+              "updates_per_epoch": 50, "sims": 8, "epochs": 10, "val_sims": 16, "val_steps": 500, "lr": 3e-5},
+}
+
+
+def closed_loop_comparison(controllers, preset="quick", cfg=None, **kw):
+    """Closed-loop training against open-loop training (issue 14): magnitudes 8, 14 and 16 with
+    the base winds [5, 10, 25] m/s × 1 and × 5, r0 and directions at Table-1 values,
+    ``closed_loop_sims`` paired simulations per point (seeds of their own)."""
+    import dataclasses
+
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    q = dataclasses.replace(p, sweep_magnitudes=(8.0, 14.0, 16.0), wind_multipliers=(1.0, 5.0),
+                            sweep_sims=p.closed_loop_sims, seed=p.seed + 3)
+    return wind_speed(controllers, q, cfg, **kw)
 
 
 def wind_speed(controllers, preset="quick", cfg=None, **kw):

@@ -197,6 +197,9 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
                   "Fraction of the removable part (the integrator's residual above the fitting term, on mean K "
                   "Strehl) each controller removes, on the budget's simulations:", "", "```", frac.round(3).to_string(),
                   "```", ""]
+    f = res / "20_closed_loop_training.nc"
+    if f.exists():
+        lines += _closed_loop_rows(xr.load_dataset(f, engine="h5netcdf"))
     f = res / "12_single_runs.nc"
     if f.exists():
         ds = xr.load_dataset(f, engine="h5netcdf")
@@ -299,6 +302,37 @@ def _versus_best_linear(ds, dims: list[str], title: str) -> list[str]:
         lines.append("| " + " | ".join(f"{v:g}" for v in key)
                      + f" | {best} ({100 * float(mean.sel(controller=best, **sel)):.1f}){removed(best)}"
                      + " | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def _closed_loop_rows(ds) -> list[str]:
+    """Markdown: each closed-loop fine-tuned network against the open-loop one it started from
+    and against the integrator, per magnitude and wind multiplier (``20_closed_loop_training``)."""
+    import numpy as np
+    from scipy import stats
+
+    ctrls = [str(c) for c in ds.controller.values]
+    pairs = [(c[: -len("_closed_loop")], c) for c in ctrls if c.endswith("_closed_loop") and c[: -len("_closed_loop")] in ctrls]
+    if not pairs:
+        return []
+    n = ds.sizes["sim"]
+    t = float(stats.t.ppf(0.975, n - 1)) if n > 1 else float("nan")
+
+    def gain(a, b, **sel):
+        g = 100 * (ds.strehl_k.sel(controller=a, **sel) / ds.strehl_k.sel(controller=b, **sel) - 1).values
+        half = t * float(np.std(g, ddof=1)) / np.sqrt(n) if n > 1 else float("nan")
+        return f"{g.mean():+.2f} ± {half:.2f}"
+
+    lines = ["## Closed-loop training (`20_closed_loop_training`)",
+             f"Paired relative K Strehl gain (%, mean ± 95 % CI over {n} simulations) of each network fine-tuned in closed "
+             "loop through the simulator, over the open-loop-trained network it started from and over the POL integrator:",
+             "", "| magnitude | wind multiplier | " + " | ".join(f"{c} vs {o} | {c} vs integrator" for o, c in pairs) + " |",
+             "|---|---|" + "---|---|" * len(pairs)]
+    for m in ds.magnitude.values:
+        for w in ds.wind_multiplier.values:
+            cells = [x for o, c in pairs for x in (gain(c, o, magnitude=m, wind_multiplier=w),
+                                                  gain(c, "integrator", magnitude=m, wind_multiplier=w))]
+            lines.append(f"| {m:g} | {w:g} | " + " | ".join(cells) + " |")
     return lines + [""]
 
 

@@ -100,3 +100,19 @@ def test_aoc_train_closed_loop_fine_tunes_and_resumes(campaign, tmp_path, capsys
         assert [int(r["epoch"]) for r in csv.DictReader(f)] == [0, 1, 2]
     assert main(["train", "--closed-loop", "--out", str(tmp_path / "x")]) == 2  # no --init: a clear error
     assert "--init" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("preset_name", ["smoke", "quick", "medium", "paper"])
+def test_every_presets_closed_loop_settings_are_valid_cli_options(preset_name):
+    """20_closed_loop_training turns experiments.CLOSED_LOOP_TRAINING into aoc train options."""
+    from aocompanion.cli import build_parser
+    from aocompanion.experiments import CLOSED_LOOP_TRAINING
+
+    settings = {k: v for k, v in CLOSED_LOOP_TRAINING[preset_name].items() if k != "models"}
+    argv = ["train", "--closed-loop", "--init", "x", "--out", "y"]
+    for k, v in settings.items():
+        argv += [f"--{k.replace('_', '-')}", str(v)]
+    args = build_parser().parse_args(argv)
+    ClosedLoopConfig(frames=args.frames, settle_frames=args.settle_frames, batch=args.sims,
+                     updates_per_epoch=args.updates_per_epoch, epochs=args.epochs, lr=args.lr,
+                     val_sims=args.val_sims, val_steps=args.val_steps, switch_frame=args.switch_frame)

@@ -74,6 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cl.add_argument("--sims", type=positive_int, default=4, help="simulations per update")
     cl.add_argument("--command-penalty", type=finite_float, default=0.0, help="weight of the mean squared command (per nm^2)")
     cl.add_argument("--val-sims", type=positive_int, default=8, help="held-out closed loops scored after every epoch")
+    cl.add_argument("--switch-frame", type=positive_int, default=100,
+                    help="frames of the POL integrator before the network takes over (paper: 100)")
+    cl.add_argument("--val-steps", type=positive_int, default=300, help="frames of each validation loop")
 
 
 def _datasets(store: str, history: int):
@@ -100,7 +103,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
     cfg = ClosedLoopConfig(frames=args.frames, settle_frames=args.settle_frames, batch=args.sims,
                            updates_per_epoch=args.updates_per_epoch, epochs=args.epochs or 5,
                            lr=args.lr or 1e-5, command_penalty=args.command_penalty, seed=args.seed + 1,
-                           val_sims=args.val_sims)
+                           val_sims=args.val_sims, switch_frame=args.switch_frame, val_steps=args.val_steps)
     trainer = ClosedLoopTrainer(cfg, args.init, args.out, progress=not args.no_progress)
     rows = trainer.fit(resume=True if args.resume else ("if-present" if args.resume_if_present else False))
     print(f"closed-loop fine-tune of {args.init}: validation K Strehl "
