@@ -116,3 +116,12 @@ def test_every_presets_closed_loop_settings_are_valid_cli_options(preset_name):
     ClosedLoopConfig(frames=args.frames, settle_frames=args.settle_frames, batch=args.sims,
                      updates_per_epoch=args.updates_per_epoch, epochs=args.epochs, lr=args.lr,
                      val_sims=args.val_sims, val_steps=args.val_steps, switch_frame=args.switch_frame)
+
+
+def test_bench_closed_loop_quick_reports_time_and_memory():
+    from aocompanion.train.closed_loop_bench import bench_closed_loop
+
+    out = bench_closed_loop(quick=True)
+    (p,) = out["points"]
+    assert p["seconds_per_update_p50"] > 0 and p["peak_rss_mib"] > 0 and p["frames"] == 4
+    assert out["_meta"]["cpu_model"]

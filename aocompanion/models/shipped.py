@@ -367,16 +367,14 @@ def _metrics_csv(checkpoint: Path) -> Path | None:
 
 def _prepare_network(checkpoint: Path, model_name: str) -> tuple[dict, dict, dict]:
     """(the checkpoint, the shipped payload, entry fields) of a training checkpoint."""
-    from aocompanion.models import build_predictor
-    from aocompanion.models.weights import load_checkpoint, non_finite_count
+    from aocompanion.models.weights import predictor_from_checkpoint
 
-    ck = load_checkpoint(checkpoint)
-    bad, total = non_finite_count(ck["model"])
-    if bad:
-        raise ValueError(f"source = {checkpoint} holds non-finite weights ({bad} of {total} values are nan or inf): "
-                         f"its training diverged; ship a checkpoint written before that")
-    net = build_predictor(ck["kind"], ck["model_config"], mask=ck["mask"])
-    net.load_state_dict(ck["model"])  # the weights fit the architecture the manifest will describe
+    try:  # the weights are finite and fit the architecture the manifest will describe
+        net, ck = predictor_from_checkpoint(checkpoint)
+    except CheckpointError as err:
+        if "non-finite" not in str(err):
+            raise
+        raise ValueError(f"source = {checkpoint}: {err}; ship a checkpoint written before that") from err
     payload = {k: ck[k] for k in NETWORK_KEYS if k in ck}
     tc = ck.get("train_config")
     prior = None if tc is None else bool(tc.get("prior", True)) and float(tc.get("gamma", 1.0)) > 0

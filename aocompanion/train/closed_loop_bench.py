@@ -13,7 +13,6 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import os
-import platform
 import statistics
 import time
 
@@ -74,18 +73,9 @@ def bench_closed_loop(quick: bool = False, device: str | None = None) -> dict:
         p.join()
         log.info("closed-loop update %s", res)
         out.append(res)
-    return {"_meta": {"cpu_model": _cpu_model(), "threads": 1, "loadavg_before": list(os.getloadavg()),
+    from aocompanion.machine import cpu_model
+
+    return {"_meta": {"cpu_model": cpu_model(), "threads": 1, "loadavg_before": list(os.getloadavg()),
                       "what": "one update = POL integrator to the switch frame, settle frames, K differentiated "
                               "frames, backward, Adam step; dense CNN, Gemini system, photon noise on"},
             "points": out}
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
