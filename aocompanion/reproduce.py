@@ -40,10 +40,14 @@ def notebook_order(only: list[str] | None = None) -> list[Path]:
 
 
 def headline_preset() -> str:
-    """``medium`` when its trained weights are shipped, else ``quick`` (module docstring)."""
+    """``medium`` when its complete set of trained weights is shipped, else ``quick`` (module
+    docstring): a part of the set (a sitting's finished networks) does not regenerate the figures."""
     from .models import shipped
 
-    return "medium" if shipped.list_models("medium") else "quick"
+    gaps = shipped.missing("medium")
+    if gaps and len(gaps) < len(shipped.COMPLETE_SETS["medium"]):
+        log.info("medium weights shipped in part (missing %s): the headline preset stays quick", ", ".join(gaps))
+    return "quick" if gaps else "medium"
 
 
 def _declares(nb: Path, name: str) -> bool:

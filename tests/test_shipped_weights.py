@@ -272,3 +272,15 @@ def test_import_aocompanion_stays_light():
     code = "import sys, aocompanion; assert 'torch' not in sys.modules; print(callable(aocompanion.load_predictor))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "True"
+
+
+def test_a_partial_medium_set_does_not_make_medium_the_headline(tmp_path, monkeypatch):
+    from aocompanion.reproduce import headline_preset
+
+    monkeypatch.setenv("AOC_HOME", str(tmp_path))
+    assert shipped.missing("medium") == list(shipped.COMPLETE_SETS["medium"])
+    assert headline_preset() == "quick"
+    monkeypatch.setattr(shipped, "list_models", lambda preset=None: [{"name": f"medium/{m}"} for m in shipped.COMPLETE_SETS["medium"][:3]])
+    assert shipped.missing("medium") == list(shipped.COMPLETE_SETS["medium"][3:]) and headline_preset() == "quick"
+    monkeypatch.setattr(shipped, "list_models", lambda preset=None: [{"name": f"medium/{m}"} for m in shipped.COMPLETE_SETS["medium"]])
+    assert shipped.missing("medium") == [] and headline_preset() == "medium"

@@ -58,8 +58,11 @@ from aocompanion.models.weights import CheckpointError
 
 log = logging.getLogger(__name__)
 
-# presets whose trained weights the repository ships (02_training ships them after a retrain)
+# presets whose trained weights the repository ships (02_training ships them after a retrain),
+# and what a complete set holds: every network and baseline the figures of that preset use
 SHIPPED_PRESETS = ("medium",)
+COMPLETE_SETS = {"medium": ("dense", "lstm", "dense_noprior", "lstm_noprior", "dense_linskip", "lstm_linskip",
+                            "linear", "noise_aware", "spatiotemporal", "gain_scan")}
 FORMAT = "aocompanion-weights-manifest"
 VERSION = 1
 TYPES = ("network", "linear", "gain_scan")
@@ -181,6 +184,15 @@ def list_models(preset: str | None = None) -> list[dict]:
         paths.check_preset(preset)
     models = _read_manifest()
     return [copy.deepcopy(models[n]) for n in sorted(models) if preset is None or n.split("/")[0] == preset]
+
+
+def missing(preset: str) -> list[str]:
+    """The models of ``preset``'s complete set (:data:`COMPLETE_SETS`) it does not ship; empty
+    when complete. A preset without a declared set is complete once it ships anything."""
+    have = {e["name"].split("/", 1)[1] for e in list_models(preset)}
+    if preset not in COMPLETE_SETS:
+        return [] if have else ["(everything)"]
+    return [m for m in COMPLETE_SETS[preset] if m not in have]
 
 
 def entry(name: str) -> dict:
