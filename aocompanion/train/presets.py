@@ -12,7 +12,7 @@
   (a random subset of the training set, a different one each epoch).
 - ``medium``: the paper's dense CNN (3 x 5 x 32) and a ConvLSTM at ``MEDIUM_LSTM_ENCODER``
   filters (the paper's 128 trains at 23 samples/s in bf16 on one core here, ``aoc bench
-  train``: a single pass over the medium campaign's ~230 000 training samples would take
+  train``, ``results/bench/lstm_width.json``: 64 filters 51, 32 filters 87 samples/s; a single pass over the medium campaign's ~230 000 training samples would take
   ~3 h, so the widest that converges in about 90 minutes is used instead), the paper's skip
   (newest input frame), the paper's discriminator, trained to convergence: epochs of
   ``max_steps_per_epoch`` steps (random subsets) until the validation L1 has not improved
