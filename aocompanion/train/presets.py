@@ -11,9 +11,10 @@
   discriminator 16-32-64-128. Each epoch is capped at ``max_steps_per_epoch`` optimiser steps
   (a random subset of the training set, a different one each epoch).
 - ``medium``: the paper's dense CNN (3 x 5 x 32) and a ConvLSTM at ``MEDIUM_LSTM_ENCODER``
-  filters (the paper's 128 trains at 23 samples/s in bf16 on one core here, ``aoc bench
-  train``, ``results/bench/lstm_width.json``: 64 filters 51, 32 filters 87 samples/s; a single pass over the medium campaign's ~230 000 training samples would take
-  ~3 h, so the widest that converges in about 90 minutes is used instead), the paper's skip
+  filters (the paper's 128 trains at 23 samples/s in bf16 on one core here, 64 filters at 51
+  and 32 at 87, ``results/bench/lstm_width.json``: a single pass of the 128-filter network over
+  the medium campaign's ~230 000 training samples would take ~3 h, while in about 90 minutes on
+  2 cores the 32-filter one makes ~3 passes, so 32 is used), the paper's skip
   (newest input frame), the paper's discriminator, trained to convergence: epochs of
   ``max_steps_per_epoch`` steps (random subsets) until the validation L1 has not improved
   for ``patience`` epochs. The quick design (linear-predictor skip) is trained at the same
