@@ -62,6 +62,7 @@ log = logging.getLogger(__name__)
 # and what a complete set holds: every network and baseline the figures of that preset use
 SHIPPED_PRESETS = ("medium",)
 COMPLETE_SETS = {"medium": ("dense", "lstm", "dense_noprior", "lstm_noprior", "dense_linskip", "lstm_linskip",
+                            "dense_closed_loop", "dense_noprior_closed_loop",  # 20_closed_loop_training
                             "linear", "noise_aware", "spatiotemporal", "gain_scan")}
 FORMAT = "aocompanion-weights-manifest"
 VERSION = 1
