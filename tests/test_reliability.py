@@ -297,7 +297,7 @@ def test_experiments_refuse_missing_controllers_unless_asked(tmp_path, monkeypat
     with pytest.raises(FileNotFoundError, match="trained model 'dense'"):
         experiments.preset_controllers("smoke", models=("dense",), baselines=False)
     ctrls = experiments.preset_controllers("smoke", models=("dense",), missing="skip")
-    assert set(ctrls) == {"integrator", "oracle"}
+    assert set(ctrls) == {"integrator", "oracle", "dm-best-fit"}  # the references stay
 
 
 def test_summary_only_without_results_is_an_error(tmp_path, monkeypatch, capsys):
