@@ -14,7 +14,9 @@ What carries no gradient, and why:
 - the photon noise. Photon counts are integers, so ``d counts / d image`` does not exist. The
   estimator is straight-through on the expectation: the forward pass uses the same Poisson
   counts as :meth:`AOSystem.run` (same seeds, same uniforms), the backward pass the gradient
-  of their mean, ``counts = N·img + (counts − N·img).detach()``. Why this one: the
+  of their mean, ``counts = N·img + (counts − N·img).detach()`` — in
+  :meth:`ShackHartmann.measure` itself, which returns the counts unchanged when nothing needs a
+  gradient, so the loop here calls the WFS as :meth:`AOSystem.run` does. Why this one: the
   centre-of-gravity is nearly linear in the counts, so the gradient of the mean image is the
   gradient of the mean slope to first order, it is unbiased where the noise is additive, and
   it costs nothing; the score-function (REINFORCE) term it drops — how a change of the spot
@@ -44,10 +46,8 @@ from ..batching import matmul_right
 from ..control.base import Controller, Observation
 from ..control.integrator import POLIntegrator
 from ..control.switch import Switched
-from . import kernels, rng
 from .loop import AOSystem
 from .params import SimParams
-from .wfs import _TAG_PHOTON
 
 
 @dataclass
@@ -87,37 +87,6 @@ def in_dtype(system: AOSystem, dtype: torch.dtype) -> AOSystem:
     out.context = dataclasses.replace(system.context, interaction_matrix=out.calibration.interaction_matrix,
                                       command_matrix=out.calibration.command_matrix)
     return out
-
-
-def measure(system: AOSystem, opd_nm: torch.Tensor, photons: torch.Tensor, seeds: torch.Tensor, frame: int,
-            noise: bool = True) -> torch.Tensor:
-    """Slopes [B, n_slopes] arcsec of the residual OPD [B, n, n], differentiable in it; the
-    forward values are :meth:`ShackHartmann.measure`'s (same photon counts), the photon noise
-    straight-through on the expectation (module docstring). Diffraction mode with Poisson noise
-    and no read noise (the configuration of every experiment), or geometric mode."""
-    wfs = system.wfs
-    w = wfs.cfg.wfs
-    if w.mode == "geometric":  # additive noise, independent of the OPD: its gradient is exact
-        return wfs.measure(opd_nm, photons, seeds, frame, noise=noise)
-    if noise and (w.photon_noise != "poisson" or w.read_noise_e != 0):
-        raise NotImplementedError(f"the differentiable loop models Poisson photon noise without read noise; "
-                                  f"wfs.photon_noise = {w.photon_noise!r}, wfs.read_noise_e = {w.read_noise_e!r}")
-    photons = photons.to(opd_nm.dtype)
-    keys = rng.stream_key(seeds, _TAG_PHOTON, frame) if noise else None
-    scale = wfs._scale_t().to(opd_nm.dtype)
-    out, i = [], 0
-    for f in wfs._fine_fields(opd_nm):
-        b = f.shape[0]
-        img = kernels.spot_images(f, wfs.pixel_x.to(opd_nm.dtype), wfs._norm_t.to(opd_nm.dtype))
-        mean = img * photons[i:i + b, None, None, None]
-        if noise:
-            with torch.no_grad():
-                u = kernels.pixel_uniforms(keys[i:i + b], img.float())
-                counts = kernels.photon_counts(img.float().detach(), photons[i:i + b].float(), u).to(img.dtype)
-            mean = mean + (counts - mean).detach()
-        out.append(kernels.centroid(mean, wfs.pixel_x.to(opd_nm.dtype), wfs._threshold_t.to(opd_nm.dtype), scale))
-        i += b
-    return torch.cat(out)
 
 
 def rollout(system: AOSystem, params: SimParams, controller: Controller, frames: int, *,
@@ -170,7 +139,8 @@ def rollout(system: AOSystem, params: SimParams, controller: Controller, frames:
         with torch.set_grad_enabled(grad):
             c = queue.popleft()
             resid, _, _, var_t, _ = sc.residual(phi, system.dm.surface_nm(c))
-            s_res = measure(system, resid, photons, seeds, t, noise=noise)
+            # differentiable in the residual, photon noise straight-through (ShackHartmann.measure)
+            s_res = system.wfs.measure(resid, photons, seeds, t, noise=noise)
             s_pol = s_res + matmul_right(c, D.T)
             queue.append(ctrl.step(Observation(t, s_pol, s_res, c)))
             if t >= start:

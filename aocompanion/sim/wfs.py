@@ -21,6 +21,15 @@ _TAG_READ = 22
 _TAG_GEOM = 23
 
 
+def _straight_through(mean: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    """Photon ``counts`` in the forward pass, the gradient of their ``mean`` in the backward one
+    (closed-loop training, :mod:`aocompanion.sim.differentiable`, says why); ``counts`` itself,
+    bit for bit, when ``mean`` carries no gradient (the ordinary no-grad loop)."""
+    if not mean.requires_grad:
+        return counts
+    return mean + (counts.to(mean.dtype) - mean).detach()
+
+
 def photons_per_subaperture(cfg: SystemConfig, magnitude: torch.Tensor | float) -> torch.Tensor:
     """Photons per (full, unobscured) subaperture per frame at the WFS for an R magnitude."""
     gs = cfg.guide_star
@@ -152,15 +161,17 @@ class ShackHartmann:
             for f in self._fine_fields(opd_nm):
                 b = f.shape[0]
                 img = kernels.spot_images(f, self.pixel_x, self._norm_t)
-                u = kernels.pixel_uniforms(keys[i:i + b], img)
-                counts = kernels.photon_counts(img, photons[i:i + b], u)
+                with torch.no_grad():
+                    u = kernels.pixel_uniforms(keys[i:i + b], img)
+                    counts = kernels.photon_counts(img.detach(), photons[i:i + b], u)
+                counts = _straight_through(img * photons[i:i + b, None, None, None], counts)
                 out.append(kernels.centroid(counts, self.pixel_x, self._threshold_t, scale))
                 i += b
             return torch.cat(out)
         img = self.spots(opd_nm) * photons[:, None, None, None]
         if noise and seeds is not None:
             if w.photon_noise == "poisson":
-                img = rng.poisson(img, rng.stream_key(seeds, _TAG_PHOTON, frame))
+                img = _straight_through(img, rng.poisson(img.detach(), rng.stream_key(seeds, _TAG_PHOTON, frame)))
             elif w.photon_noise == "gaussian":
                 z = rng.normal(rng.stream_key(seeds, _TAG_PHOTON, frame), img[0].numel()).reshape(img.shape)
                 img = img + img.clamp_min(0).sqrt() * z
