@@ -33,10 +33,10 @@ test-notebooks: $(STAMP)
 	else echo "no notebooks yet"; fi
 
 reproduce: $(STAMP)
-	$(BIN)/aoc reproduce --preset auto
+	$(BIN)/aoc reproduce --preset auto --jobs 2
 
 reproduce-quick: $(STAMP)
-	$(BIN)/aoc reproduce --preset quick
+	$(BIN)/aoc reproduce --preset quick --jobs 2
 
 # the notebooks find the project through aocompanion.paths, whatever directory Lab starts in
 lab: $(STAMP)

@@ -61,14 +61,33 @@ def _declares(nb: Path, name: str) -> bool:
     return False
 
 
+def notebook_stages(nbs: list[Path]) -> list[list[Path]]:
+    """Split ``nbs`` into stages that run one after another: the set-up notebooks (``0*``:
+    system, campaign, training), the figures (``1*``-``8*``, which read only the set-up's
+    outputs, so they may run side by side), and the notebooks that read the figures' results
+    (``9*``: the claims)."""
+    first = lambda p: p.name[:1]
+    stages = [[p for p in nbs if first(p) == "0"], [p for p in nbs if first(p) not in "09"],
+              [p for p in nbs if first(p) == "9"]]
+    return [s for s in stages if s]
+
+
 def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bool = True,
-              retrain: bool = False) -> Path:
+              retrain: bool = False, jobs: int = 1) -> Path:
     """Execute the notebooks for ``preset`` (``"auto"``: :func:`headline_preset`); with
     ``retrain``, presets with shipped weights regenerate their campaign and retrain instead of
-    installing the weights. Returns the summary path."""
+    installing the weights. ``jobs``: figure notebooks executed at once (each in its own kernel
+    process; :func:`notebook_stages`), e.g. one per core with ``OMP_NUM_THREADS=1`` — the
+    experiments are many small batched simulations, which scale better over processes than
+    over torch threads. Returns the summary path."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
     import papermill
     from tqdm.auto import tqdm
 
+    if not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs = {jobs!r} must be an integer >= 1")
     if preset == "auto":
         preset = headline_preset()
         log.info("headline preset: %s", preset)
@@ -77,7 +96,11 @@ def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bo
     out_dir.mkdir(parents=True, exist_ok=True)
     env_backend = os.environ.setdefault("MPLBACKEND", "Agg")
     nbs = notebook_order(only)
-    for nb in tqdm(nbs, desc=f"notebooks ({preset})", unit="nb", disable=not progress):
+    lock = threading.Lock()
+    bar = tqdm(total=len(nbs), desc=f"notebooks ({preset})", unit="nb", disable=not progress)
+    t_all = time.perf_counter()
+
+    def execute(nb: Path) -> None:
         t = time.perf_counter()
         log.info("running %s", nb.name)
         try:
@@ -88,9 +111,41 @@ def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bo
             raise RuntimeError(f"notebook {nb.name} failed in cell {err.exec_count}: {err.ename}: "
                                f"{str(err.evalue).splitlines()[0] if err.evalue else ''} "
                                f"(executed copy: {out_dir / nb.name})") from err
-        _record_timing(preset, nb.stem, time.perf_counter() - t)
+        with lock:
+            _record_timing(preset, nb.stem, time.perf_counter() - t)
+            bar.update(1)
+
+    try:
+        for stage in notebook_stages(nbs):
+            if jobs == 1 or len(stage) == 1:
+                for nb in stage:
+                    execute(nb)
+                continue
+            with ThreadPoolExecutor(max_workers=jobs) as pool:
+                futures = [pool.submit(execute, nb) for nb in stage]
+                errors = [f.exception() for f in futures]  # waits for every notebook of the stage
+            failed = [e for e in errors if e is not None]
+            if failed:
+                for e in failed[1:]:
+                    log.error("%s", e)
+                raise failed[0]
+    finally:
+        bar.close()
+    if only is None:  # a whole run: its wall time, beside the per-notebook times
+        _record_wall(preset, time.perf_counter() - t_all, jobs)
     log.info("MPLBACKEND=%s", env_backend)
     return write_summary(preset)
+
+
+def _record_wall(preset: str, seconds: float, jobs: int) -> None:
+    """The wall time of the latest whole run (``results/<preset>/reproduce_wall.json``), with
+    the machine it ran on: with ``jobs`` > 1 it is less than the sum of the notebooks' times."""
+    from .machine import cpu_model
+
+    path = paths.results_dir(preset) / "reproduce_wall.json"
+    path.write_text(json.dumps({"wall_s": round(seconds, 1), "jobs": jobs, "cpu_model": cpu_model(),
+                                "cores": len(os.sched_getaffinity(0)), "loadavg_after": list(os.getloadavg()),
+                                "omp_num_threads": os.environ.get("OMP_NUM_THREADS")}, indent=1))
 
 
 def _record_timing(preset: str, name: str, seconds: float) -> None:
@@ -234,6 +289,11 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
         lines += ["## Run times (latest run of each notebook)", "", "| notebook | seconds |", "|---|---|"]
         lines += [f"| {k} | {v:.0f} |" for k, v in timings.items()]
         lines.append(f"| total | {sum(timings.values()):.0f} |")
+        wall = res / "reproduce_wall.json"
+        if wall.exists():
+            w = json.loads(wall.read_text())
+            lines += ["", f"Latest whole run: {w['wall_s'] / 60:.1f} min wall with {w['jobs']} notebook(s) at once "
+                          f"on {w['cores']} cores ({w['cpu_model']})."]
     out = res / "summary.md"
     out.write_text("\n".join(lines) + "\n")
     return out
@@ -347,6 +407,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="presets with shipped weights: regenerate the campaign and retrain every network instead")
     p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="notebooks to run (e.g. 12_single_runs or single_runs)")
     p.add_argument("--summary-only", action="store_true", help="rewrite results/summary.md from existing results")
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="figure notebooks run at once, each in its own kernel (default 1; e.g. one per core)")
 
 
 RESUME = "again"  # notebooks whose outputs exist continue where they stopped (02_training resumes)
@@ -356,6 +418,6 @@ def run(args: argparse.Namespace) -> int:
     if args.summary_only:
         print(write_summary(headline_preset() if args.preset == "auto" else args.preset))
         return 0
-    out = reproduce(args.preset, args.only, retrain=args.retrain)
+    out = reproduce(args.preset, args.only, retrain=args.retrain, jobs=args.jobs)
     print(out.read_text())
     return 0

@@ -1,0 +1,89 @@
+"""``aoc reproduce --jobs N``: the set-up notebooks first, one at a time; the figures side by
+side, at most N at once; the claims last. papermill is replaced by a recorder, so the test
+checks the scheduling, not the notebooks (those are nbval's)."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import papermill
+import pytest
+
+from aocompanion import paths
+from aocompanion import reproduce as R
+
+NAMES = ("00_system", "01_campaign", "02_training", "10_a", "11_b", "12_c", "13_d", "90_claims")
+
+
+@pytest.fixture
+def project(tmp_path, monkeypatch):
+    monkeypatch.setenv("AOC_HOME", str(tmp_path))
+    (tmp_path / "notebooks").mkdir()
+    for n in NAMES:
+        (tmp_path / "notebooks" / f"{n}.ipynb").write_text(json.dumps({"cells": []}))
+    monkeypatch.setattr(R, "write_summary", lambda preset: tmp_path / "summary.md")
+    return tmp_path
+
+
+def _recorder(monkeypatch, fail=None):
+    events, running, lock = [], [0], threading.Lock()
+    peak = [0]
+
+    def execute(src, dst, **kw):
+        name = src.rsplit("/", 1)[-1][:-6]
+        with lock:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+            events.append(("start", name))
+        time.sleep(0.05)
+        with lock:
+            running[0] -= 1
+            events.append(("end", name))
+        if name == fail:
+            raise papermill.PapermillExecutionError(2, 3, "boom", "ValueError", "bad thing", [])
+
+    monkeypatch.setattr(papermill, "execute_notebook", execute)
+    return events, peak
+
+
+def test_stages_keep_setup_first_and_claims_last():
+    stages = R.notebook_stages([paths.notebooks_dir() / f"{n}.ipynb" for n in NAMES])
+    assert [[p.stem for p in s] for s in stages] == [list(NAMES[:3]), list(NAMES[3:7]), ["90_claims"]]
+
+
+def test_jobs_run_figures_side_by_side_and_never_before_the_setup(project, monkeypatch):
+    events, peak = _recorder(monkeypatch)
+    R.reproduce("smoke", progress=False, jobs=2)
+    order = [n for e, n in events if e == "start"]
+    ends = {n: i for i, (e, n) in enumerate(events) if e == "end"}
+    starts = {n: i for i, (e, n) in enumerate(events) if e == "start"}
+    assert peak[0] == 2  # two at once, never more
+    assert all(starts[f] > ends["02_training"] for f in NAMES[3:7])  # figures after every set-up notebook
+    assert all(starts["90_claims"] > ends[f] for f in NAMES[3:7])  # claims after every figure
+    assert order[:3] == list(NAMES[:3])
+    timings = json.loads((paths.results_dir("smoke") / "timings.json").read_text())
+    assert set(timings) == set(NAMES)
+    wall = json.loads((paths.results_dir("smoke") / "reproduce_wall.json").read_text())
+    assert wall["jobs"] == 2 and wall["wall_s"] > 0
+
+
+def test_one_job_runs_one_at_a_time(project, monkeypatch):
+    events, peak = _recorder(monkeypatch)
+    R.reproduce("smoke", progress=False, jobs=1)
+    assert peak[0] == 1 and [n for e, n in events if e == "start"] == list(NAMES)
+
+
+def test_a_failed_figure_names_itself_after_the_others_finish(project, monkeypatch):
+    events, _ = _recorder(monkeypatch, fail="11_b")
+    with pytest.raises(RuntimeError, match="11_b.ipynb failed in cell 3: ValueError: bad thing"):
+        R.reproduce("smoke", progress=False, jobs=2)
+    ended = {n for e, n in events if e == "end"}
+    assert set(NAMES[3:7]) <= ended and "90_claims" not in ended
+
+
+@pytest.mark.parametrize("jobs", [0, -1, 1.5])
+def test_jobs_must_be_a_positive_integer(project, jobs):
+    with pytest.raises(ValueError, match="jobs"):
+        R.reproduce("smoke", progress=False, jobs=jobs)
