@@ -396,8 +396,9 @@ CLOSED_LOOP_TRAINING = {
               "val_sims": 1, "val_steps": 130, "lr": 1e-4},
     "quick": {"models": ("dense",), "frames": 20, "settle_frames": 10, "updates_per_epoch": 20, "sims": 4,
               "epochs": 5, "val_sims": 8, "val_steps": 300, "lr": 3e-5},
-    "medium": {"models": ("dense", "dense_noprior"), "frames": 20, "settle_frames": 10, "updates_per_epoch": 25,
-               "sims": 4, "epochs": 8, "val_sims": 8, "val_steps": 300, "lr": 3e-5},
+    # quick's 100 updates: ~5 s each at paper width on one core (results/bench/closed_loop.json)
+    "medium": {"models": ("dense", "dense_noprior"), "frames": 20, "settle_frames": 10, "updates_per_epoch": 20,
+               "sims": 4, "epochs": 5, "val_sims": 8, "val_steps": 300, "lr": 3e-5},
     "paper": {"models": ("dense", "dense_noprior", "lstm", "lstm_noprior"), "frames": 20, "settle_frames": 10,
               "updates_per_epoch": 50, "sims": 8, "epochs": 10, "val_sims": 16, "val_steps": 500, "lr": 3e-5},
 }

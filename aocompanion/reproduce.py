@@ -121,6 +121,10 @@ def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bo
                 for nb in stage:
                     execute(nb)
                 continue
+            # longest first (the previous run's times; unknown ones first), so that the long
+            # notebooks do not start last and leave a core idle at the end
+            last = _timings(preset)
+            stage = sorted(stage, key=lambda nb: -last.get(nb.stem, float("inf")))
             with ThreadPoolExecutor(max_workers=jobs) as pool:
                 futures = [pool.submit(execute, nb) for nb in stage]
                 errors = [f.exception() for f in futures]  # waits for every notebook of the stage
@@ -146,6 +150,11 @@ def _record_wall(preset: str, seconds: float, jobs: int) -> None:
     path.write_text(json.dumps({"wall_s": round(seconds, 1), "jobs": jobs, "cpu_model": cpu_model(),
                                 "cores": len(os.sched_getaffinity(0)), "loadavg_after": list(os.getloadavg()),
                                 "omp_num_threads": os.environ.get("OMP_NUM_THREADS")}, indent=1))
+
+
+def _timings(preset: str) -> dict[str, float]:
+    path = paths.results_dir(preset) / "timings.json"
+    return json.loads(path.read_text()) if path.exists() else {}
 
 
 def _record_timing(preset: str, name: str, seconds: float) -> None:

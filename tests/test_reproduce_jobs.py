@@ -87,3 +87,13 @@ def test_a_failed_figure_names_itself_after_the_others_finish(project, monkeypat
 def test_jobs_must_be_a_positive_integer(project, jobs):
     with pytest.raises(ValueError, match="jobs"):
         R.reproduce("smoke", progress=False, jobs=jobs)
+
+
+def test_the_longest_figures_of_the_last_run_start_first(project, monkeypatch):
+    events, _ = _recorder(monkeypatch)
+    paths.results_dir("smoke").mkdir(parents=True, exist_ok=True)
+    (paths.results_dir("smoke") / "timings.json").write_text(json.dumps({"10_a": 1, "11_b": 50, "12_c": 5}))
+    R.reproduce("smoke", progress=False, jobs=2)
+    figures = [n for e, n in events if e == "start" and n in NAMES[3:7]]
+    # two start at once (in either order): 13_d (never timed) and 11_b; then 12_c and 10_a
+    assert set(figures[:2]) == {"13_d", "11_b"} and set(figures[2:]) == {"12_c", "10_a"}
