@@ -7,7 +7,47 @@ import platform
 import subprocess
 
 
+# the instruction sets that change which matmul kernels run (and so the last bits of a result,
+# and whether bf16 training is native); listed in cpu_model() as present or absent
+KERNEL_FLAGS = ("avx512f", "avx512_bf16", "amx_bf16", "amx_int8")
+
+
 def cpu_model() -> str:
+    """The CPU's model name with its family/model numbers and :data:`KERNEL_FLAGS`, e.g.
+    ``"Intel(R) Xeon(R) Processor @ 2.00GHz [6/85; avx512f; no avx512_bf16, amx_bf16, amx_int8]"``.
+
+    Why more than the name: virtual machines here report one name ("Intel(R) Xeon(R)
+    Processor") for a Skylake-class part without bf16 and a Sapphire-Rapids-class one with AMX,
+    which give other bits and other training speeds. The identification comes from
+    /proc/cpuinfo; where that is missing, the bare name (lscpu, else the platform string)."""
+    name = _cpu_name()
+    info = _cpuinfo()
+    if not info:
+        return name
+    flags = set(info.get("flags", "").split())
+    have = [f for f in KERNEL_FLAGS if f in flags]
+    lack = [f for f in KERNEL_FLAGS if f not in flags]
+    ident = f"{info.get('cpu family', '?')}/{info.get('model', '?')}"
+    return f"{name} [{ident}; {', '.join(have) or 'none of ' + KERNEL_FLAGS[0]}" + \
+        (f"; no {', '.join(lack)}]" if lack else "]")
+
+
+def _cpuinfo() -> dict[str, str]:
+    """The first processor's fields of /proc/cpuinfo ({} where unreadable)."""
+    out: dict[str, str] = {}
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if not line.strip():
+                    break
+                k, _, v = line.partition(":")
+                out[k.strip()] = v.strip()
+    except OSError:
+        return {}
+    return out
+
+
+def _cpu_name() -> str:
     """The CPU's model name (lscpu "Model name", else /proc/cpuinfo, else the platform's
     processor string, else "unknown")."""
     try:
