@@ -125,3 +125,29 @@ def test_bench_closed_loop_quick_reports_time_and_memory():
     (p,) = out["points"]
     assert p["seconds_per_update_p50"] > 0 and p["peak_rss_mib"] > 0 and p["frames"] == 4
     assert out["_meta"]["cpu_model"]
+
+
+def test_a_convlstm_fine_tunes_through_its_carried_state_and_resumes_bit_identically(tiny, tmp_path):
+    """The ConvLSTM's gradient also flows through the state it carries from frame to frame."""
+    from aocompanion.models.convlstm import ConvLSTMPredictor, LSTMConfig
+
+    torch.manual_seed(0)
+    cfg = LSTMConfig(encoder=3, predictor=2, n_sub=4, history=4)
+    net = ConvLSTMPredictor(cfg, mask=tiny.wfs.valid)
+    init = tmp_path / "init_lstm" / "best.pt"
+    save_checkpoint(init, {"kind": "lstm", "model_config": cfg.to_dict(), "mask": tiny.wfs.valid.clone(),
+                           "scale_arcsec": 0.2, "history": 4, "lead": 2, "model": net.state_dict(),
+                           "train_config": {"prior": True}})
+    cfg = ClosedLoopConfig(frames=3, settle_frames=2, switch_frame=5, batch=2, updates_per_epoch=2, epochs=1,
+                           lr=1e-3, val_sims=1, val_steps=8)
+    straight = ClosedLoopTrainer(cfg, init, tmp_path / "straight", system=tiny, progress=False)
+    w0 = {k: v.clone() for k, v in straight.model.state_dict().items()}
+    straight.fit()
+    moved = [k for k, v in straight.model.state_dict().items() if not torch.equal(w0[k], v)]
+    assert any(k.startswith("encoder") for k in moved), moved  # the recurrent layer learns, not only the head
+    killed = ClosedLoopTrainer(cfg, init, tmp_path / "killed", system=tiny, progress=False)
+    killed.fit(stop_after_updates=1)
+    resumed = ClosedLoopTrainer(cfg, init, tmp_path / "killed", system=tiny, progress=False)
+    resumed.fit(resume=True)
+    _same(straight.model.state_dict(), resumed.model.state_dict())
+    assert load_controller(tmp_path / "killed").name == "lstm"
