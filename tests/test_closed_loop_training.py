@@ -151,3 +151,34 @@ def test_a_convlstm_fine_tunes_through_its_carried_state_and_resumes_bit_identic
     resumed.fit(resume=True)
     _same(straight.model.state_dict(), resumed.model.state_dict())
     assert load_controller(tmp_path / "killed").name == "lstm"
+
+
+def test_the_linear_predictor_fine_tunes_its_taps_and_resumes_bit_identically(tiny, tmp_path):
+    """--init a fitted linear predictor file: its taps are the parameters; the best ones come
+    back as a plain linear predictor file and as a controller."""
+    from aocompanion.control.linear import LinearPredictiveController, LinearPredictor, modal_basis
+    from aocompanion.control.trainable_linear import TrainableLinearPredictor
+
+    basis = modal_basis(tiny.context.command_matrix)
+    weights = torch.zeros(basis.shape[1], 4)
+    weights[:, -1] = 1.0  # persistence: the newest POL frame
+    init = tmp_path / "linear.pt"
+    LinearPredictor(basis, weights, history=4, lead=2).save(init)
+    fitted = LinearPredictor.load(init)
+    module = TrainableLinearPredictor(fitted)
+    h = torch.randn(3, 4, fitted.n_slopes)
+    assert torch.equal(module.predict(h), fitted.predict(h))  # the same arithmetic, before any update
+    cfg = ClosedLoopConfig(frames=3, settle_frames=2, switch_frame=5, batch=2, updates_per_epoch=2, epochs=1,
+                           lr=1e-2, val_sims=1, val_steps=8)
+    straight = ClosedLoopTrainer(cfg, init, tmp_path / "straight", system=tiny, progress=False)
+    straight.fit()
+    assert not torch.equal(straight.model.weights.detach(), weights)
+    killed = ClosedLoopTrainer(cfg, init, tmp_path / "killed", system=tiny, progress=False)
+    killed.fit(stop_after_updates=1)
+    resumed = ClosedLoopTrainer(cfg, init, tmp_path / "killed", system=tiny, progress=False)
+    resumed.fit(resume=True)
+    assert torch.equal(straight.model.weights, resumed.model.weights)
+    ctrl = load_controller(tmp_path / "killed")
+    assert isinstance(ctrl, LinearPredictiveController) and ctrl.name == "linear"
+    best = LinearPredictor.load(tmp_path / "killed" / "linear.pt")
+    assert torch.equal(best.weights, ctrl.predictor.weights)

@@ -172,7 +172,16 @@ def load_controller(checkpoint_dir_or_file: str | os.PathLike, kind: str | None 
     """
     from aocompanion.models.weights import CheckpointError, predictor_from_checkpoint, resolve_checkpoint
 
+    from aocompanion.models.weights import load_checkpoint
+
     path = resolve_checkpoint(checkpoint_dir_or_file)
+    head = load_checkpoint(path)
+    if head["kind"] == "linear":  # a linear predictor fine-tuned in closed loop (train.closed_loop)
+        from aocompanion.control.linear import LinearPredictiveController, LinearPredictor
+
+        if kind is not None and kind != "linear":
+            raise CheckpointError(f"checkpoint {path} holds a 'linear' predictor, not {kind!r}")
+        return LinearPredictiveController(LinearPredictor.from_state(head["linear"]), name=name or "linear")
     model, ck = predictor_from_checkpoint(path)
     if kind is not None and ck["kind"] != kind:
         raise CheckpointError(f"checkpoint {path} holds a {ck['kind']!r} model, not {kind!r}")

@@ -46,3 +46,50 @@ class TappedPOLController(nn.Module):
         self.past = ([obs.pol_slopes] + self.past)[: self.history]
         s = sum(a * x for a, x in zip(self.taps.to(obs.pol_slopes.dtype), self.past))
         return matmul_right(s, self.M.T)
+
+
+class TrainableLinearPredictor(nn.Module):
+    """A fitted :class:`~aocompanion.control.linear.LinearPredictor` whose filter taps are a
+    torch parameter, so closed-loop training can fine-tune it (issue 14) like a network.
+
+    It computes exactly what the predictor computes (the same modal projection and reduction),
+    and stands in for it wherever a ``LinearPredictor`` is used (``LinearPredictiveController``
+    takes either). ``basis`` [n_slopes, K] is a fixed buffer; ``weights`` ([K, H] modal, or
+    [H·K, K] full) the parameter. :meth:`to_predictor` gives a plain ``LinearPredictor`` back.
+    """
+
+    def __init__(self, predictor) -> None:
+        super().__init__()
+        self.register_buffer("basis", predictor.basis.detach().clone())
+        self.weights = nn.Parameter(predictor.weights.detach().clone())
+        self.history, self.lead, self.structure = predictor.history, predictor.lead, predictor.structure
+        self.ridge, self.fit_report = predictor.ridge, dict(predictor.fit_report)
+
+    @property
+    def n_slopes(self) -> int:
+        return int(self.basis.shape[0])
+
+    @property
+    def n_modes(self) -> int:
+        return int(self.basis.shape[1])
+
+    def predict_modes(self, history: torch.Tensor) -> torch.Tensor:
+        """[B, H, n_slopes] POL history (arcsec, oldest first) -> [B, K] modal coefficients."""
+        if history.ndim != 3 or tuple(history.shape[1:]) != (self.history, self.n_slopes):
+            raise ValueError(f"history must be [B, {self.history}, {self.n_slopes}], got {tuple(history.shape)}")
+        a = matmul_right(history.to(self.basis.dtype), self.basis)  # [B, H, K]
+        if self.structure == "modal":
+            return (a * self.weights.T.unsqueeze(0)).sum(1)
+        return matmul_right(a.reshape(a.shape[0], 1, -1), self.weights).squeeze(1)
+
+    def predict(self, history: torch.Tensor) -> torch.Tensor:
+        """[B, H, n_slopes] POL history (arcsec) -> [B, n_slopes] ŝ(t+lead), arcsec."""
+        return matmul_right(self.predict_modes(history), self.basis.T)
+
+    def to_predictor(self):
+        """The plain (untrainable) ``LinearPredictor`` with the current taps."""
+        from .linear import LinearPredictor
+
+        return LinearPredictor(self.basis.cpu(), self.weights.detach().cpu(), history=self.history, lead=self.lead,
+                               structure=self.structure, ridge=self.ridge,
+                               fit_report={**self.fit_report, "closed_loop_fine_tuned": True})

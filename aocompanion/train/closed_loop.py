@@ -18,6 +18,12 @@ counters and the metrics; ``last.pt`` is written after every update.
 
 The checkpoints are predictor checkpoints (:mod:`aocompanion.models.weights`): they load as
 controllers (``control.learned.load_controller``) and ship (``aoc ship``) like any other.
+
+``init`` may also be a fitted linear MMSE predictor file (``aoc fit-linear``'s ``linear.pt``):
+its filter taps become the trained parameters
+(:class:`~aocompanion.control.trainable_linear.TrainableLinearPredictor`) and the checkpoints
+hold kind ``"linear"``; the best taps are also written as a plain linear predictor file,
+``<out>/linear.pt``, usable wherever a fitted one is.
 """
 
 from __future__ import annotations
@@ -83,6 +89,23 @@ class ClosedLoopConfig:
             raise ValueError(f"ClosedLoopConfig.command_penalty must be a finite number >= 0, got {self.command_penalty!r}")
 
 
+def _linear_predictor_file(path: str | Path):
+    """The :class:`LinearPredictor` in ``path`` when it is a fitted linear predictor file, else
+    None (a predictor checkpoint or a training directory)."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # not a torch file: predictor_from_checkpoint names the problem
+        return None
+    if not (isinstance(data, dict) and data.get("format") == "aocompanion.linear_predictor/1"):
+        return None
+    from aocompanion.control.linear import LinearPredictor
+
+    return LinearPredictor.load(path)  # checksum and finiteness checked
+
+
 def _draw(seed: int, n: int):
     from aocompanion.data.campaign import ParameterDistributions, draw_parameters
 
@@ -101,9 +124,21 @@ class ClosedLoopTrainer:
 
         self.config, self.out_dir, self.progress = config, Path(out_dir), progress
         self.system = system or AOSystem.cached(system_preset())
-        self.model, self.init_ck = predictor_from_checkpoint(init)
         self.init_path = str(init)
-        self.controller = controller_from_model(self.model, float(self.init_ck["scale_arcsec"]), self.init_ck["kind"])
+        linear = _linear_predictor_file(init)
+        if linear is not None:
+            from aocompanion.control.linear import LinearPredictiveController
+            from aocompanion.control.trainable_linear import TrainableLinearPredictor
+
+            self.model = TrainableLinearPredictor(linear)
+            self.init_ck = {"kind": "linear", "model_config": {"history": linear.history, "lead": linear.lead,
+                                                               "structure": linear.structure},
+                            "mask": None, "scale_arcsec": None, "history": linear.history, "lead": linear.lead,
+                            "train_config": {}}
+            self.controller = LinearPredictiveController(self.model, name="linear")
+        else:
+            self.model, self.init_ck = predictor_from_checkpoint(init)
+            self.controller = controller_from_model(self.model, float(self.init_ck["scale_arcsec"]), self.init_ck["kind"])
         self.opt = torch.optim.Adam(self.model.parameters(), lr=config.lr)
         self.epoch = self.update = 0
         self.sums = {"loss": 0.0, "strehl": 0.0, "n": 0, "seconds": 0.0}
@@ -119,10 +154,13 @@ class ClosedLoopTrainer:
                 "train_config": {**(ck.get("train_config") or {}), "closed_loop": dataclasses.asdict(self.config)},
                 "precision": "fp32", "epoch": self.epoch,
                 "closed_loop": {"update": self.update, "sums": dict(self.sums), "rows": [dict(r) for r in self.rows],
-                                "best_val": self.best_val, "init": self.init_path}}
+                                "best_val": self.best_val, "init": self.init_path},
+                **({"linear": self.model.to_predictor().state_dict()} if ck["kind"] == "linear" else {})}
 
     def _save(self, name: str) -> None:
         save_checkpoint(self.out_dir / name, self._payload())
+        if name == "best.pt" and self.init_ck["kind"] == "linear":
+            self.model.to_predictor().save(self.out_dir / "linear.pt")
 
     def resume_from(self, path: Path) -> None:
         ck = load_checkpoint(path)

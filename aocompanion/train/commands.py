@@ -66,7 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cl = parser.add_argument_group("closed-loop fine-tuning (issue 14; aocompanion.train.closed_loop)")
     cl.add_argument("--closed-loop", action="store_true",
                     help="fine-tune --init in closed loop, back-propagating the residual through the simulator")
-    cl.add_argument("--init", default=None, metavar="CHECKPOINT", help="the trained network to fine-tune")
+    cl.add_argument("--init", default=None, metavar="CHECKPOINT", help="what to fine-tune: a trained network (checkpoint or training directory) or a fitted "
+                         "linear predictor file (aoc fit-linear's linear.pt)")
     cl.add_argument("--frames", type=positive_int, default=20, help="differentiated frames per update (K)")
     cl.add_argument("--settle-frames", type=non_negative_int, default=10,
                     help="the network's own frames before each window, without gradient")
@@ -95,7 +96,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
     from aocompanion.train.closed_loop import ClosedLoopConfig, ClosedLoopTrainer
 
     if not args.init:
-        raise ValueError("--closed-loop needs --init CHECKPOINT: the trained network to fine-tune")
+        raise ValueError("--closed-loop needs --init CHECKPOINT: the trained network or linear predictor to fine-tune")
     if not Path(args.init).exists():
         raise FileNotFoundError(f"--init {args.init}: no checkpoint there")
     if args.command_penalty < 0:
