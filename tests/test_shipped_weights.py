@@ -284,3 +284,17 @@ def test_a_partial_medium_set_does_not_make_medium_the_headline(tmp_path, monkey
     assert shipped.missing("medium") == list(shipped.COMPLETE_SETS["medium"][3:]) and headline_preset() == "quick"
     monkeypatch.setattr(shipped, "list_models", lambda preset=None: [{"name": f"medium/{m}"} for m in shipped.COMPLETE_SETS["medium"]])
     assert shipped.missing("medium") == [] and headline_preset() == "medium"
+
+
+def test_how_training_ended_is_read_from_the_curve(tmp_path):
+    from aocompanion.models.shipped import _training_end
+
+    def curve(vals):
+        p = tmp_path / "metrics.csv"
+        p.write_text("epoch,train_l1,val_l1\n" + "".join(f"{i + 1},1.0,{v}\n" for i, v in enumerate(vals)))
+        return p
+
+    assert _training_end(curve([85.4, 87.2, 86.8, 88.4, 89.1]), 4) == {"epochs_trained": 5, "stopped_by": "early stopping"}
+    assert _training_end(curve([81.0, 78.9, 78.1]), 4) == {"epochs_trained": 3, "stopped_by": "not converged"}
+    assert _training_end(curve([81.0, 82.0]), None)["stopped_by"] == "not converged"  # no patience: never judged
+    assert _training_end(None, 4) == {"epochs_trained": None, "stopped_by": None}

@@ -23,7 +23,8 @@ A ``name`` is ``"<preset>/<model>"``: ``preset`` one of :data:`aocompanion.paths
   ``prior`` (trained with the adversarial prior, i.e. ``train_config`` prior and gamma > 0;
   None when the checkpoint has no train_config), ``skip`` (the model_config skip), ``epochs``
   (completed), ``best_val_l1`` (the checkpoint's best_val; None when not finite),
-  ``precision``, and with its training curve ``metrics_file`` / ``metrics_sha256``;
+  ``precision``, and with its training curve ``metrics_file`` / ``metrics_sha256``,
+  ``epochs_trained`` and ``stopped_by`` ("early stopping" or "not converged");
 - linear predictors: ``kind`` ('linear' | 'noise_aware' | 'spatiotemporal'), ``history``,
   ``lead``, ``parameters`` (filter taps);
 - gain scans: ``scan`` (n_sims, first_seed, steps of the scan's own simulations).
@@ -378,6 +379,25 @@ def _metrics_csv(checkpoint: Path) -> Path | None:
     return csv
 
 
+def _training_end(metrics: Path | None, patience: int | None) -> dict:
+    """How a network's training ended, from its curve: ``epochs_trained`` (epochs in
+    metrics.csv) and ``stopped_by``: ``"early stopping"`` when the last ``patience`` epochs did
+    not improve the best validation L1, else ``"not converged"`` (stopped by its epoch count
+    or time budget, with the validation L1 still improving or not yet judged); both None
+    without a curve."""
+    if metrics is None:
+        return {"epochs_trained": None, "stopped_by": None}
+    import csv
+
+    with open(metrics) as f:
+        val = [float(r["val_l1"]) for r in csv.DictReader(f) if r.get("val_l1") not in (None, "")]
+    if not val:
+        return {"epochs_trained": None, "stopped_by": None}
+    since_best = len(val) - 1 - min(range(len(val)), key=val.__getitem__)
+    done = patience is not None and since_best >= int(patience)
+    return {"epochs_trained": len(val), "stopped_by": "early stopping" if done else "not converged"}
+
+
 def _prepare_network(checkpoint: Path, model_name: str) -> tuple[dict, dict, dict]:
     """(the checkpoint, the shipped payload, entry fields) of a training checkpoint."""
     from aocompanion.models.weights import predictor_from_checkpoint
@@ -504,6 +524,8 @@ def ship(name: str, source: str | os.PathLike, *, campaign_store: str | os.PathL
     e = {"name": name, "type": kind, "file": rel, "sha256": sha256_file(out), "bytes": out.stat().st_size,
          **fields, "campaign": campaign, "code_commit": commit if commit is not None else git_head(),
          "shipped_at": datetime.datetime.now(datetime.timezone.utc).date().isoformat()}
+    if kind == "network":
+        e.update(_training_end(metrics, (ck.get("train_config") or {}).get("patience")))
     if metrics is not None:
         e["metrics_file"] = f"{preset}/{model}.metrics.csv"
         _copy_atomic(metrics, weights_dir() / e["metrics_file"])

@@ -40,9 +40,14 @@ def _table(entries: list[dict]) -> str:
     def cell(v, fmt="{}"):
         return "-" if v is None else fmt.format(v)
 
-    rows = [("name", "type", "kind", "parameters", "epochs", "val L1", "size")]
-    rows += [(e["name"], e["type"], cell(e.get("kind")), cell(e.get("parameters"), "{:,}"), cell(e.get("epochs")),
-              cell(e.get("best_val_l1"), "{:.4g}"), _size(int(e["bytes"]))) for e in entries]
+    def epochs(e):  # best epoch / epochs trained, and how the training ended
+        if e.get("epochs_trained") is None:
+            return cell(e.get("epochs"))
+        return f"{cell(e.get('epochs'))}/{e['epochs_trained']}"
+
+    rows = [("name", "type", "kind", "parameters", "best/epochs", "val L1", "size", "ended")]
+    rows += [(e["name"], e["type"], cell(e.get("kind")), cell(e.get("parameters"), "{:,}"), epochs(e),
+              cell(e.get("best_val_l1"), "{:.4g}"), _size(int(e["bytes"])), cell(e.get("stopped_by"))) for e in entries]
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     right = {3, 4, 5, 6}  # numbers
     return "\n".join("  ".join(c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))
