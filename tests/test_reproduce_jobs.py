@@ -27,9 +27,14 @@ def project(tmp_path, monkeypatch):
     return tmp_path
 
 
-def _recorder(monkeypatch, fail=None):
+def _recorder(monkeypatch, fail=None, meet=False):
+    """papermill stand-in recording starts and ends. ``meet``: the first two figure notebooks
+    wait for each other (up to 20 s), so that two at once is observed however loaded the
+    machine is, and a scheduler running one at a time would show as a broken barrier."""
     events, running, lock = [], [0], threading.Lock()
     peak = [0]
+    barrier = threading.Barrier(2, timeout=20)
+    met = []
 
     def execute(src, dst, **kw):
         name = src.rsplit("/", 1)[-1][:-6]
@@ -37,6 +42,11 @@ def _recorder(monkeypatch, fail=None):
             running[0] += 1
             peak[0] = max(peak[0], running[0])
             events.append(("start", name))
+            wait = meet and name[0] not in "09" and len(met) < 2
+            if wait:
+                met.append(name)
+        if wait:
+            barrier.wait()
         time.sleep(0.05)
         with lock:
             running[0] -= 1
@@ -54,7 +64,7 @@ def test_stages_keep_setup_first_and_claims_last():
 
 
 def test_jobs_run_figures_side_by_side_and_never_before_the_setup(project, monkeypatch):
-    events, peak = _recorder(monkeypatch)
+    events, peak = _recorder(monkeypatch, meet=True)
     R.reproduce("smoke", progress=False, jobs=2)
     order = [n for e, n in events if e == "start"]
     ends = {n: i for i, (e, n) in enumerate(events) if e == "end"}
