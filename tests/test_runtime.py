@@ -164,6 +164,17 @@ def test_specs_and_controllers_reject_what_they_cannot_run():
         compile_predictor(torch.nn.Linear(2, 2))
 
 
+def _int8_units() -> bool:
+    """VNNI or AMX-INT8: where onnxruntime's int8 kernels keep their precision (without them,
+    its u8s8 path saturates: 0.109 relative error measured on a Skylake-class Xeon, 6/85)."""
+    from aocompanion.machine import _cpuinfo
+
+    flags = set(_cpuinfo().get("flags", "").split())
+    return bool(flags & {"avx512_vnni", "avx_vnni", "amx_int8"})
+
+
+@pytest.mark.skipif(not _int8_units(), reason="the CPU has no VNNI or AMX-INT8 unit (int8 precision is not "
+                                              "that of the deployment CPUs)")
 def test_onnxruntime_int8_with_calibration_runs_close():
     model = _models()["dense"]
     x = _inputs(model, "dense", 1)
