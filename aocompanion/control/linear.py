@@ -119,6 +119,19 @@ def modal_basis(command_matrix: torch.Tensor, phase: torch.Tensor | None = None,
     return (basis @ rot.T).contiguous()
 
 
+def modal_prediction(p, history: torch.Tensor) -> torch.Tensor:
+    """The predicted modal coefficients [B, K] of ``p`` (anything with ``basis``, ``weights``,
+    ``history``, ``n_slopes`` and ``structure``: a ``LinearPredictor`` or its trainable twin)
+    from a [B, H, n_slopes] POL history; differentiable in ``p.weights``."""
+    if history.ndim != 3 or tuple(history.shape[1:]) != (p.history, p.n_slopes):
+        raise ValueError(f"history must be [B, {p.history}, {p.n_slopes}], got {tuple(history.shape)}")
+    a = matmul_right(history.to(p.basis.dtype), p.basis)  # [B, H, K]
+    if p.structure == "modal":
+        # elementwise product and a reduction over the lag axis: no cross-simulation GEMM
+        return (a * p.weights.T.unsqueeze(0)).sum(1)
+    return matmul_right(a.reshape(a.shape[0], 1, -1), p.weights).squeeze(1)
+
+
 class LinearPredictor:
     """ŝ(t+lead) = B · W(Bᵀ s(t-H+1 … t)) — see the module docstring.
 
@@ -170,13 +183,7 @@ class LinearPredictor:
     def predict_modes(self, history: torch.Tensor) -> torch.Tensor:
         """[B, H, n_slopes] POL history (arcsec, oldest first) -> [B, K] predicted modal
         coefficients of s*(t+lead). Computed per simulation (batch-independent)."""
-        if history.ndim != 3 or tuple(history.shape[1:]) != (self.history, self.n_slopes):
-            raise ValueError(f"history must be [B, {self.history}, {self.n_slopes}], got {tuple(history.shape)}")
-        a = matmul_right(history.to(self.basis.dtype), self.basis)  # [B, H, K]
-        if self.structure == "modal":
-            # elementwise product and a reduction over the lag axis: no cross-simulation GEMM
-            return (a * self.weights.T.unsqueeze(0)).sum(1)
-        return matmul_right(a.reshape(a.shape[0], 1, -1), self.weights).squeeze(1)
+        return modal_prediction(self, history)
 
     def predict(self, history: torch.Tensor) -> torch.Tensor:
         """[B, H, n_slopes] POL history (arcsec) -> [B, n_slopes] ŝ(t+lead) in arcsec."""

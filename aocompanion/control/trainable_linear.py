@@ -75,12 +75,9 @@ class TrainableLinearPredictor(nn.Module):
 
     def predict_modes(self, history: torch.Tensor) -> torch.Tensor:
         """[B, H, n_slopes] POL history (arcsec, oldest first) -> [B, K] modal coefficients."""
-        if history.ndim != 3 or tuple(history.shape[1:]) != (self.history, self.n_slopes):
-            raise ValueError(f"history must be [B, {self.history}, {self.n_slopes}], got {tuple(history.shape)}")
-        a = matmul_right(history.to(self.basis.dtype), self.basis)  # [B, H, K]
-        if self.structure == "modal":
-            return (a * self.weights.T.unsqueeze(0)).sum(1)
-        return matmul_right(a.reshape(a.shape[0], 1, -1), self.weights).squeeze(1)
+        from .linear import modal_prediction
+
+        return modal_prediction(self, history)
 
     def predict(self, history: torch.Tensor) -> torch.Tensor:
         """[B, H, n_slopes] POL history (arcsec) -> [B, n_slopes] ŝ(t+lead), arcsec."""
