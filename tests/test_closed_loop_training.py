@@ -12,7 +12,7 @@ from aocompanion.config import preset
 from aocompanion.control.learned import load_controller
 from aocompanion.models import DenseCNN
 from aocompanion.models.dense import DenseConfig
-from aocompanion.models.weights import save_checkpoint
+from aocompanion.models.weights import load_checkpoint, save_checkpoint
 from aocompanion.sim.loop import AOSystem
 from aocompanion.train.closed_loop import ClosedLoopConfig, ClosedLoopTrainer
 
@@ -66,6 +66,28 @@ def test_fine_tune_moves_the_network_and_resumes_bit_identically(tiny, init, tmp
         assert [int(r["epoch"]) for r in csv.DictReader(f)] == [0, 1, 2]
     ctrl = load_controller(tmp_path / "killed")  # best.pt, a predictor checkpoint like any other
     assert ctrl.name == "dense"
+
+
+def test_a_kill_while_best_pt_is_written_loses_no_best_weights(tiny, init, tmp_path):
+    """An epoch's last.pt is written after its best.pt (see the open-loop trainer's twin test)."""
+    straight = ClosedLoopTrainer(CFG, init, tmp_path / "straight", system=tiny, progress=False)
+    rows = straight.fit()
+    best_epoch = max(rows, key=lambda r: r["val_strehl_k"])["epoch"]
+    assert best_epoch >= 1, "the tiny fine-tune must improve on its start for this test to bite"
+    killed = ClosedLoopTrainer(CFG, init, tmp_path / "killed", system=tiny, progress=False)
+    save = killed._save
+
+    def dies_writing_best(name):
+        if name == "best.pt" and killed.epoch == best_epoch:  # the epoch whose best.pt is final
+            raise KeyboardInterrupt
+        return save(name)
+
+    killed._save = dies_writing_best
+    with pytest.raises(KeyboardInterrupt):
+        killed.fit()
+    ClosedLoopTrainer(CFG, init, tmp_path / "killed", system=tiny, progress=False).fit(resume="if-present")
+    _same(load_checkpoint(tmp_path / "straight" / "best.pt")["model"],
+          load_checkpoint(tmp_path / "killed" / "best.pt")["model"])
 
 
 def test_resume_refuses_another_configuration_and_a_taken_directory(tiny, init, tmp_path):

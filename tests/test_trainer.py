@@ -319,6 +319,29 @@ def test_resume_after_kill_is_bit_identical(tmp_path, precision):
     assert all(v.dtype == torch.float32 for v in ck["model"].values() if v.is_floating_point())
 
 
+def test_a_kill_while_best_pt_is_written_loses_no_best_weights(tmp_path):
+    """last.pt commits an epoch, so it is written after best.pt: killed between the two, the
+    run redoes the epoch's end on resume. Written first, such a kill left a best_val in last.pt
+    whose weights no best.pt held (it happened to a closed-loop run in session 7)."""
+    straight = _small_trainer(tmp_path / "straight")
+    rows = straight.fit().history
+    best_epoch = min(rows, key=lambda r: r["val_l1"])["epoch"]  # the epoch whose best.pt is final
+    killed = _small_trainer(tmp_path / "killed")
+    save = killed._save
+
+    def dies_writing_best(name):
+        if name == "best.pt" and killed.epoch == best_epoch:
+            raise KeyboardInterrupt
+        return save(name)
+
+    killed._save = dies_writing_best
+    with pytest.raises(KeyboardInterrupt):
+        killed.fit()
+    _small_trainer(tmp_path / "killed").fit(resume="if-present")  # no last.pt yet if killed in epoch 1
+    _assert_same_state(load_checkpoint(tmp_path / "straight" / "best.pt")["model"],
+                       load_checkpoint(tmp_path / "killed" / "best.pt")["model"])
+
+
 def test_bf16_runs_the_forward_passes_in_bf16_on_float32_weights(tmp_path):
     """precision='bf16': the predictor's and the discriminator's layers compute in bf16 while
     training (seen by forward hooks; the validation pass stays float32), the master weights and Adam's moments stay float32, the losses are

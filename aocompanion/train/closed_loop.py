@@ -260,10 +260,11 @@ class ClosedLoopTrainer:
             improved = val > self.best_val
             if improved:
                 self.best_val = val
-            self._save("last.pt")
+            # last.pt last: it commits the epoch (see Trainer._finish_epoch)
             if improved:
                 self._save("best.pt")
             self._write_metrics()
+            self._save("last.pt")
         return self.rows
 
     def _write_metrics(self) -> None:

@@ -757,10 +757,13 @@ class Trainer:
         improved = score < self.best_val
         if improved:
             self.best_val = score
-        self._save("last.pt")
+        # last.pt is the commit point of the epoch, so it goes last: a run killed before it
+        # resumes at the epoch's end and redoes best.pt and metrics identically; written first,
+        # a kill before best.pt left a best_val whose weights were never saved
         if improved:
             self._save("best.pt")
         self._write_metrics()
+        self._save("last.pt")
 
     def epochs_since_best(self) -> int:
         """Completed epochs since the one of lowest score (validation L1, else training L1)."""
