@@ -204,3 +204,19 @@ def test_the_linear_predictor_fine_tunes_its_taps_and_resumes_bit_identically(ti
     assert isinstance(ctrl, LinearPredictiveController) and ctrl.name == "linear"
     best = LinearPredictor.load(tmp_path / "killed" / "linear.pt")
     assert torch.equal(best.weights, ctrl.predictor.weights)
+
+
+def test_overwrite_replaces_a_run_and_never_the_init(tiny, init, tmp_path):
+    run = tmp_path / "run"
+    ClosedLoopTrainer(CFG, init, run, system=tiny, progress=False).fit(stop_after_updates=1)
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        ClosedLoopTrainer(CFG, init, run, system=tiny, progress=False).fit()
+    # replaced, the old last.pt is gone at once: a new run killed before its first update
+    # leaves nothing a later --resume would take for its own
+    fresh = ClosedLoopTrainer(CFG, init, run, system=tiny, progress=False)
+    fresh.validate = lambda: (_ for _ in ()).throw(KeyboardInterrupt)  # dies in its starting validation
+    with pytest.raises(KeyboardInterrupt):
+        fresh.fit(overwrite=True)
+    assert not (run / "last.pt").exists() and not (run / "best.pt").exists()
+    with pytest.raises(ValueError, match="--init"):
+        ClosedLoopTrainer(CFG, init, init.parent, system=tiny, progress=False)

@@ -580,3 +580,14 @@ def test_early_stopping_on_the_validation_l1_and_after_a_resume(tmp_path, monkey
 def test_patience_is_validated():
     with pytest.raises(ValueError, match="TrainConfig.patience must be None or an integer >= 1"):
         TrainConfig(patience=0)
+
+
+def test_overwrite_removes_the_old_runs_checkpoints_first(tmp_path):
+    _small_trainer(tmp_path, epochs=1).fit()
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        _small_trainer(tmp_path, epochs=1).fit()
+    fresh = _small_trainer(tmp_path, epochs=1)
+    fresh.evaluate = lambda: (_ for _ in ()).throw(KeyboardInterrupt)  # killed in its first epoch's end
+    with pytest.raises(KeyboardInterrupt):
+        fresh.fit(overwrite=True)
+    assert not (tmp_path / "last.pt").exists(), "a --resume would take the replaced run's last.pt for this one"

@@ -24,7 +24,26 @@ from aocompanion.models.weights import (  # re-exported: __all__
 )
 
 __all__ = ["FORMAT", "REQUIRED", "VERSION", "CheckpointError", "load_checkpoint", "non_finite_count",
-           "predictor_from_checkpoint", "resolve_checkpoint", "save_checkpoint", "rng_state", "set_rng_state"]
+           "predictor_from_checkpoint", "resolve_checkpoint", "save_checkpoint", "rng_state", "set_rng_state",
+           "RUN_FILES", "clear_run"]
+
+# what a training run writes into its directory (open-loop and closed-loop trainers)
+RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "metrics.png", "linear.pt")
+
+
+def clear_run(out_dir) -> list[str]:
+    """Remove a run's files from ``out_dir`` before a run that replaces it (``--overwrite``):
+    left in place, the old ``last.pt`` would be resumed by a later ``--resume`` if the new run
+    were killed before its first checkpoint. Other files are left alone. Returns the names removed."""
+    from pathlib import Path
+
+    removed = []
+    for name in RUN_FILES:
+        f = Path(out_dir) / name
+        if f.exists():
+            f.unlink()
+            removed.append(name)
+    return removed
 
 
 def rng_state() -> dict[str, Any]:

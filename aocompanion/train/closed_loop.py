@@ -39,6 +39,7 @@ from pathlib import Path
 import torch
 
 from aocompanion.models.weights import CheckpointError, load_checkpoint, predictor_from_checkpoint, save_checkpoint
+from aocompanion.train.checkpoint import RUN_FILES, clear_run
 
 log = logging.getLogger(__name__)
 
@@ -125,6 +126,10 @@ class ClosedLoopTrainer:
         self.config, self.out_dir, self.progress = config, Path(out_dir), progress
         self.system = system or AOSystem.cached(system_preset())
         self.init_path = str(init)
+        init_dir = Path(init).resolve() if Path(init).is_dir() else Path(init).resolve().parent
+        if init_dir == self.out_dir.resolve():
+            raise ValueError(f"--out {out_dir} is where --init {init} lives: the fine-tune writes best.pt and "
+                             f"last.pt there; give it a directory of its own")
         linear = _linear_predictor_file(init)
         if linear is not None:
             from aocompanion.control.linear import LinearPredictiveController
@@ -212,18 +217,24 @@ class ClosedLoopTrainer:
                              warmup=POLIntegrator(0.35), switch_frame=c.switch_frame, record_frames=[])
         return float(ds.strehl_k.mean())
 
-    def fit(self, resume: bool | str = False, stop_after_updates: int | None = None) -> list[dict]:
-        """Train to ``config.epochs``; ``resume`` True / "if-present" continues ``last.pt``.
+    def fit(self, resume: bool | str = False, stop_after_updates: int | None = None,
+            overwrite: bool = False) -> list[dict]:
+        """Train to ``config.epochs``; ``resume`` True / "if-present" continues ``last.pt``;
+        ``overwrite``: a new run replaces the run files already in ``out_dir``.
         ``stop_after_updates``: stop (as if killed) after that many updates of this call."""
         from tqdm.auto import tqdm
 
         last = self.out_dir / "last.pt"
+        existing = [n for n in RUN_FILES if (self.out_dir / n).exists()]
         if resume and last.exists():
             self.resume_from(last)
         elif resume is True:
             raise FileNotFoundError(f"--resume: {last} does not exist, there is no closed-loop run to resume")
-        elif last.exists():
-            raise FileExistsError(f"{self.out_dir} already holds a closed-loop run; pass --resume to continue it")
+        elif existing and not overwrite:
+            raise FileExistsError(f"{self.out_dir} already holds a closed-loop run ({', '.join(existing)}); pass "
+                                  f"--resume to continue it, --overwrite to replace it, or another --out")
+        elif existing:
+            log.info("--overwrite: removed %s from %s", ", ".join(clear_run(self.out_dir)), self.out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         c, done = self.config, 0
         if not self.rows and self.update == 0 and self.epoch == 0:

@@ -106,7 +106,8 @@ def _closed_loop(args: argparse.Namespace) -> int:
                            lr=args.lr or 1e-5, command_penalty=args.command_penalty, seed=args.seed + 1,
                            val_sims=args.val_sims, switch_frame=args.switch_frame, val_steps=args.val_steps)
     trainer = ClosedLoopTrainer(cfg, args.init, args.out, progress=not args.no_progress)
-    rows = trainer.fit(resume=True if args.resume else ("if-present" if args.resume_if_present else False))
+    rows = trainer.fit(resume=True if args.resume else ("if-present" if args.resume_if_present else False),
+                       overwrite=args.overwrite)
     print(f"closed-loop fine-tune of {args.init}: validation K Strehl "
           + " -> ".join(f"{r['val_strehl_k']:.4f}" for r in rows) + f" (best {trainer.best_val:.4f}) -> {args.out}")
     return 0

@@ -64,6 +64,7 @@ from aocompanion.models import MODEL_KINDS, build_predictor
 from aocompanion.models.discriminator import Discriminator, DiscriminatorConfig
 from aocompanion.train.checkpoint import (
     CheckpointError,
+    clear_run,
     load_checkpoint,
     non_finite_count,
     rng_state,
@@ -680,6 +681,8 @@ class Trainer:
         elif existing and not overwrite:
             raise FileExistsError(f"{self.out_dir} already holds a training run ({', '.join(existing)}); pass "
                                   f"--resume to continue it, --overwrite to replace it, or another --out")
+        elif existing and self.rank == 0:
+            log.info("--overwrite: removed %s from %s", ", ".join(clear_run(self.out_dir)), self.out_dir)
         self.model.train()
         if self.disc is not None:
             self.disc.train()
