@@ -24,13 +24,23 @@ $(STAMP): environment.lock pyproject.toml
 
 test: test-unit test-notebooks
 
-test-unit: $(STAMP)
-	$(BIN)/python -m pytest -p no:nbval tests
+# CI has two cores and every test runs on one thread, so the suite runs on TEST_JOBS pytest-xdist
+# workers (in one pytest process CI took 2 610 s of its 90 minutes on a 2-core part; make TEST_JOBS=0 runs
+# it in one process). --dist loadfile keeps a file's tests, and so its module fixtures, on one worker.
+TEST_JOBS ?= 2
+XDIST = $(if $(filter-out 0,$(TEST_JOBS)),-n $(TEST_JOBS) --dist loadfile)
+NBVAL = AOC_PRESET=smoke $(BIN)/python -m pytest --nbval-lax -p no:cacheprovider
 
+test-unit: $(STAMP)
+	$(BIN)/python -m pytest -p no:nbval $(XDIST) tests
+
+# the notebooks in aoc reproduce's stages: the set-up ones (0*) in order, as each feeds the next;
+# the figures (1*, 2*) TEST_JOBS at once, each notebook's cells in one kernel on one worker; the
+# claims (9*), which read every figure's results, last
 test-notebooks: $(STAMP)
-	@if ls notebooks/*.ipynb >/dev/null 2>&1; then \
-		AOC_PRESET=smoke $(BIN)/python -m pytest --nbval-lax -p no:cacheprovider notebooks; \
-	else echo "no notebooks yet"; fi
+	$(NBVAL) notebooks/0*.ipynb
+	$(NBVAL) $(XDIST) notebooks/[1-8]*.ipynb
+	$(NBVAL) notebooks/9*.ipynb
 
 reproduce: $(STAMP)
 	$(BIN)/aoc reproduce --preset auto --jobs 2
