@@ -298,3 +298,29 @@ def test_how_training_ended_is_read_from_the_curve(tmp_path):
     assert _training_end(curve([81.0, 78.9, 78.1]), 4) == {"epochs_trained": 3, "stopped_by": "not converged"}
     assert _training_end(curve([81.0, 82.0]), None)["stopped_by"] == "not converged"  # no patience: never judged
     assert _training_end(None, 4) == {"epochs_trained": None, "stopped_by": None}
+
+
+def test_a_closed_loop_fine_tune_ships_with_its_strehl_curve_and_starting_network(home, trained, tmp_path, capsys):
+    """A fine-tune's best_val is a validation K Strehl: the entry says so (fine_tune) and
+    claims no validation L1."""
+    from aocompanion.models.weights import save_checkpoint
+
+    ck = load_checkpoint(trained / "best.pt")
+    run = tmp_path / "dense_closed_loop"
+    cl_cfg = {"frames": 20, "settle_frames": 10, "epochs": 3, "lr": 3e-5}
+    save_checkpoint(run / "best.pt", {**{k: ck[k] for k in ("kind", "model_config", "mask", "scale_arcsec", "history",
+                                                          "lead", "model")},
+                                      "train_config": {**ck["train_config"], "closed_loop": cl_cfg}, "epoch": 2,
+                                      "closed_loop": {"update": 0, "rows": [], "best_val": 0.8196,
+                                                      "init": str(trained)}})
+    (run / "metrics.csv").write_text("epoch,updates,train_loss,train_strehl_marechal,val_strehl_k,seconds\n"
+                                     "0,0,nan,nan,0.7994,0.0\n1,20,0.29,0.76,0.8125,200\n"
+                                     "2,40,0.25,0.79,0.8196,190\n3,60,0.24,0.80,0.8100,185\n")
+    e = shipped.ship("smoke/dense_closed_loop", run)
+    assert e["best_val_l1"] is None and e["epochs_trained"] == 3 and e["stopped_by"] == "epoch budget"
+    ft = e["fine_tune"]
+    assert ft["val_strehl_k"] == [0.7994, 0.8125, 0.8196, 0.81] and ft["best_epoch"] == 2
+    assert ft["best_val_strehl_k"] == pytest.approx(0.8196) and ft["init"] == str(trained) and ft["config"] == cl_cfg
+    rc, out, _ = _aoc(capsys, "models", "--preset", "smoke")
+    line = next(l for l in out.splitlines() if l.startswith("smoke/dense_closed_loop"))
+    assert rc == 0 and "2/3" in line and "SK 0.8196" in line and "epoch budget" in line

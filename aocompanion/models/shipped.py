@@ -24,7 +24,9 @@ A ``name`` is ``"<preset>/<model>"``: ``preset`` one of :data:`aocompanion.paths
   None when the checkpoint has no train_config), ``skip`` (the model_config skip), ``epochs``
   (completed), ``best_val_l1`` (the checkpoint's best_val; None when not finite),
   ``precision``, and with its training curve ``metrics_file`` / ``metrics_sha256``,
-  ``epochs_trained`` and ``stopped_by`` ("early stopping" or "not converged");
+  ``epochs_trained`` and ``stopped_by`` ("early stopping" or "not converged"); a closed-loop
+  fine-tune also ``fine_tune`` (its starting network, configuration and validation K Strehl
+  per epoch, epoch 0 the start), ``stopped_by`` "epoch budget" and no ``best_val_l1``;
 - linear predictors: ``kind`` ('linear' | 'noise_aware' | 'spatiotemporal'), ``history``,
   ``lead``, ``parameters`` (filter taps);
 - gain scans: ``scan`` (n_sims, first_seed, steps of the scan's own simulations).
@@ -367,13 +369,14 @@ def _source_type(source: Path) -> tuple[str, Path, str | None]:
 
 
 def _metrics_csv(checkpoint: Path) -> Path | None:
-    """The trainer's metrics.csv beside ``checkpoint``, when there is one."""
+    """The trainer's metrics.csv beside ``checkpoint``, when there is one (the open-loop
+    trainer's, with ``val_l1``, or the closed-loop one's, with ``val_strehl_k``)."""
     csv = checkpoint.parent / "metrics.csv"
     if not csv.is_file():
         return None
     with open(csv) as f:
         header = f.readline().strip().split(",")
-    if header[:1] != ["epoch"] or "val_l1" not in header:  # someone else's csv
+    if header[:1] != ["epoch"] or not {"val_l1", "val_strehl_k"} & set(header):  # someone else's csv
         log.warning("%s is not a training curve (header %s): not shipped", csv, header)
         return None
     return csv
@@ -396,6 +399,28 @@ def _training_end(metrics: Path | None, patience: int | None) -> dict:
     since_best = len(val) - 1 - min(range(len(val)), key=val.__getitem__)
     done = patience is not None and since_best >= int(patience)
     return {"epochs_trained": len(val), "stopped_by": "early stopping" if done else "not converged"}
+
+
+def _fine_tune_fields(ck: dict, metrics: Path | None) -> dict:
+    """Entry fields of a closed-loop fine-tune (``aoc train --closed-loop``): its curve is a
+    validation K Strehl (higher is better), not an L1, and it runs a fixed number of epochs
+    (no early stopping), keeping the best; ``best_val_l1`` is None for it."""
+    import csv
+
+    state = ck["closed_loop"]
+    rows = state.get("rows") or []
+    if metrics is not None:  # best.pt holds the rows up to the best epoch; the curve has them all
+        with open(metrics) as f:
+            rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    curve = [float(r["val_strehl_k"]) for r in rows]
+    best = max(range(len(curve)), key=curve.__getitem__) if curve else None
+    return {"best_val_l1": None, "epochs_trained": max(len(curve) - 1, 0) if curve else None,
+            "stopped_by": "epoch budget" if curve else None,
+            "fine_tune": {"method": "closed loop, back-propagated through the simulator (aoc train --closed-loop)",
+                          "init": str(state.get("init")),
+                          "config": dict((ck.get("train_config") or {}).get("closed_loop") or {}),
+                          "val_strehl_k": curve, "best_epoch": best,
+                          "best_val_strehl_k": _finite_or_none(state.get("best_val"))}}
 
 
 def _prepare_network(checkpoint: Path, model_name: str) -> tuple[dict, dict, dict]:
@@ -526,6 +551,8 @@ def ship(name: str, source: str | os.PathLike, *, campaign_store: str | os.PathL
          "shipped_at": datetime.datetime.now(datetime.timezone.utc).date().isoformat()}
     if kind == "network":
         e.update(_training_end(metrics, (ck.get("train_config") or {}).get("patience")))
+        if ck.get("closed_loop") is not None:
+            e.update(_fine_tune_fields(ck, metrics))
     if metrics is not None:
         e["metrics_file"] = f"{preset}/{model}.metrics.csv"
         _copy_atomic(metrics, weights_dir() / e["metrics_file"])

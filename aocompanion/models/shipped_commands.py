@@ -45,9 +45,21 @@ def _table(entries: list[dict]) -> str:
             return cell(e.get("epochs"))
         return f"{cell(e.get('epochs'))}/{e['epochs_trained']}"
 
+    def val(e):  # an open-loop run's validation L1; a closed-loop fine-tune's validation K Strehl
+        ft = e.get("fine_tune")
+        if ft is not None:
+            return cell(ft.get("best_val_strehl_k"), "SK {:.4f}")
+        return cell(e.get("best_val_l1"), "{:.4g}")
+
+    def epochs_ft(e):
+        ft = e.get("fine_tune")
+        if ft is not None and ft.get("best_epoch") is not None:
+            return f"{ft['best_epoch']}/{e['epochs_trained']}"
+        return epochs(e)
+
     rows = [("name", "type", "kind", "parameters", "best/epochs", "val L1", "size", "ended")]
-    rows += [(e["name"], e["type"], cell(e.get("kind")), cell(e.get("parameters"), "{:,}"), epochs(e),
-              cell(e.get("best_val_l1"), "{:.4g}"), _size(int(e["bytes"])), cell(e.get("stopped_by"))) for e in entries]
+    rows += [(e["name"], e["type"], cell(e.get("kind")), cell(e.get("parameters"), "{:,}"), epochs_ft(e),
+              val(e), _size(int(e["bytes"])), cell(e.get("stopped_by"))) for e in entries]
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     right = {3, 4, 5, 6}  # numbers
     return "\n".join("  ".join(c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))
