@@ -31,6 +31,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "models": ("aocompanion.models.shipped_commands", "list and verify the shipped trained weights (weights/)"),
     "ship": ("aocompanion.models.shipped_commands", "add trained weights to the shipped weights (weights/)"),
     "reproduce": ("aocompanion.reproduce", "run the figure notebooks with papermill"),
+    "headline-points": ("aocompanion.headline_points",
+                        "paired gains of each network at magnitude 16 and at magnitude 8 with the winds x 5"),
 }
 
 # benchmark name -> "module:function"; the function takes keyword arguments parsed from

@@ -178,7 +178,7 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
 
     res = paths.results_dir(preset)
     result_names = ("11_strehl_vs_magnitude", "12_single_runs", "13_wind_speed", "14_r0", "17_outer_scale",
-                    "02_training_open_loop", "19_error_budget")
+                    "02_training_open_loop", "19_error_budget", "headline_points", "20_closed_loop_training")
     if not any((res / f"{n}.nc").exists() for n in result_names):
         raise FileNotFoundError(f"no results in {res} to summarise (none of {', '.join(n + '.nc' for n in result_names)}); "
                                 f"run aoc reproduce --preset {preset} first")
@@ -244,6 +244,15 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
                 lines.append(f"| {mag:g} | {ph:.2f} | " + " | ".join(cells) + " |")
             lines.append(f"\nPaper (full scale): > {100 * PAPER['headline_relative_gain_mag16']:.0f} % at mag 16.")
         lines.append("")
+    f = res / "headline_points.nc"
+    if f.exists():  # issue 12's two operating points, run on their own (aocompanion.headline_points)
+        from .headline_points import gains_table
+
+        ds = xr.load_dataset(f, engine="h5netcdf")
+        lines += ["## Paired K-Strehl gains at magnitude 16 and at magnitude 8 with the winds × 5",
+                  f"Each network over the integrator, the optimised integrator and the linear predictor, mean and "
+                  f"95 % CI over {ds.attrs.get('n_sims')} paired simulations (`aoc headline-points`; "
+                  f"CPU {ds.attrs.get('cpu')}).", "", gains_table(ds)[0], ""]
     f = res / "11_strehl_vs_magnitude.nc"
     if f.exists():
         lines += _versus_best_linear(xr.load_dataset(f, engine="h5netcdf"), ["magnitude"], "NGS magnitude")

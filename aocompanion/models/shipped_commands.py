@@ -57,7 +57,7 @@ def _table(entries: list[dict]) -> str:
             return f"{ft['best_epoch']}/{e['epochs_trained']}"
         return epochs(e)
 
-    rows = [("name", "type", "kind", "parameters", "best/epochs", "val L1", "size", "ended")]
+    rows = [("name", "type", "kind", "parameters", "best/epochs", "val L1 | SK", "size", "ended")]
     rows += [(e["name"], e["type"], cell(e.get("kind")), cell(e.get("parameters"), "{:,}"), epochs_ft(e),
               val(e), _size(int(e["bytes"])), cell(e.get("stopped_by"))) for e in entries]
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]

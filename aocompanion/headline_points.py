@@ -1,0 +1,113 @@
+"""The two operating points issue 12 asks a verdict at: magnitude 16 (Table-1 winds) and
+magnitude 8 with the winds × 5, each network's paired K-Strehl gain over the POL integrator,
+the optimised-gain integrator and the linear predictor, mean and 95 % CI over simulations.
+
+The points are those of the figures, on the same simulations: magnitude 16 is
+``11_strehl_vs_magnitude``'s (``experiments.strehl_vs_magnitude`` restricted to one magnitude:
+the same atmospheres at every magnitude), magnitude 8 × 5 is ``13_wind_speed``'s
+(``experiments.wind_speed``: one seed for every point), there with ``n_sims`` simulations (the
+paper gives no size for its wind figure; 25 as at a magnitude point). Run on their own, they
+cost what two magnitude points cost, not the whole figures: on a 2-core machine the medium
+figures take hours (see the README), these two points minutes.
+
+``aoc headline-points --preset medium`` writes
+``results/<preset>/headline_points.nc`` and ``headline_points.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+log = logging.getLogger(__name__)
+
+REFERENCES = ("integrator", "integrator_opt", "linear")
+POINTS = {"mag16": {"magnitude": 16.0, "wind_multiplier": 1.0},
+          "mag8_winds5": {"magnitude": 8.0, "wind_multiplier": 5.0}}
+NOT_NETWORKS = ("integrator", "integrator_opt", "linear", "adaptive", "linear_noise_aware",
+                "linear_spatiotemporal", "oracle", "dm-best-fit")
+
+
+def run_points(controllers, preset: str = "medium", n_sims: int = 25, points=tuple(POINTS), **kw) -> xr.Dataset:
+    """K Strehl of ``controllers`` at ``points`` (keys of :data:`POINTS`); dims (point,
+    controller, sim)."""
+    from . import experiments as E
+
+    unknown = [p for p in points if p not in POINTS]
+    if unknown:
+        raise ValueError(f"points = {unknown} unknown; accepted: {', '.join(POINTS)}")
+    if n_sims < 2:
+        raise ValueError(f"n_sims = {n_sims} must be >= 2 for a confidence interval")
+    parts = []
+    for name in points:
+        pt = POINTS[name]
+        if pt["wind_multiplier"] == 1.0:
+            p = E.experiment_preset(preset, n_sims=n_sims)
+            ds = E.strehl_vs_magnitude(controllers, p, magnitudes=(pt["magnitude"],), **kw).squeeze("magnitude")
+        else:
+            p = E.experiment_preset(preset, sweep_sims=n_sims, sweep_magnitudes=(pt["magnitude"],),
+                                    wind_multipliers=(pt["wind_multiplier"],))
+            ds = E.wind_speed(controllers, p, **kw).squeeze(["magnitude", "wind_multiplier"])
+        ds = ds[["strehl_k"]].drop_vars([c for c in ("magnitude", "wind_multiplier") if c in ds.coords])
+        parts.append(ds.expand_dims(point=[name]))
+    out = xr.concat(parts, dim="point", coords="minimal", compat="override")
+    out["magnitude"] = ("point", [POINTS[p]["magnitude"] for p in points], {"units": "mag"})
+    out["wind_multiplier"] = ("point", [POINTS[p]["wind_multiplier"] for p in points],
+                              {"long_name": "factor on the base winds [5, 10, 25] m/s"})
+    out.attrs.update({"preset": preset, "n_sims": int(n_sims), "what": __doc__.split("\n\n")[0]})
+    return out
+
+
+def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
+    """Markdown table (one row per network and point) and the numbers as a dict."""
+    from .claims import paired_gain
+
+    ctrls = [str(c) for c in ds.controller.values]
+    refs = [r for r in REFERENCES if r in ctrls]
+    nets = [c for c in ctrls if c not in NOT_NETWORKS]
+    lines = ["| point | network | mean K Strehl | " + " | ".join(f"vs {r}" for r in refs) + " |",
+             "|---|---|---|" + "---|" * len(refs)]
+    values: dict = {}
+    for p in ds.point.values:
+        sub = ds.strehl_k.sel(point=p)
+        ref_means = ", ".join(f"{r} {100 * float(sub.sel(controller=r).mean()):.1f} %" for r in refs)
+        lines.append(f"| {p} | *references* | {ref_means} |" + " |" * len(refs))
+        for c in nets:
+            s = sub.sel(controller=c).values
+            g = {r: paired_gain(s, sub.sel(controller=r).values) for r in refs}
+            values.setdefault(str(p), {})[c] = {"mean_strehl_k": float(np.mean(s)),
+                                                **{f"gain_vs_{r}": v.as_dict() for r, v in g.items()}}
+            lines.append(f"| {p} | {c} | {100 * float(np.mean(s)):.1f} % | " + " | ".join(g[r].text() for r in refs) + " |")
+    return "\n".join(lines), values
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--preset", default="medium", help="whose trained networks and experiment sizes (default medium)")
+    ap.add_argument("--n-sims", type=int, default=25, help="paired simulations per point (default 25)")
+    ap.add_argument("--points", nargs="+", default=list(POINTS), choices=list(POINTS))
+    ap.add_argument("--out", default=None, help="default: results/<preset>/headline_points.nc (and .md beside it)")
+    ap.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from . import experiments as E
+    from . import paths
+    from .machine import cpu_model
+
+    models = ("dense", "lstm", "dense_noprior", "lstm_noprior", "dense_closed_loop", "dense_noprior_closed_loop")
+    ctrls = E.preset_controllers(args.preset, models, missing="skip")
+    ds = run_points(ctrls, args.preset, args.n_sims, tuple(args.points), progress=not args.no_progress)
+    ds.attrs["cpu"] = cpu_model()
+    out = Path(args.out) if args.out else paths.results_dir(args.preset) / "headline_points.nc"
+    E.save(ds, out)
+    table, _ = gains_table(ds)
+    out.with_suffix(".md").write_text(
+        f"# Paired K-Strehl gains at the headline points, preset `{args.preset}`\n\n"
+        f"{ds.attrs['what']}\n\nMean and 95 % Student-t CI over {args.n_sims} paired simulations "
+        f"(per simulation S_network / S_reference - 1). CPU: {ds.attrs['cpu']}.\n\n{table}\n")
+    print(table)
+    return 0

@@ -1,0 +1,51 @@
+"""The headline points (issue 12, must-show 4) are the figures' own simulations, and the gains
+table is the paired gains of claims.paired_gain."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from aocompanion import experiments as E
+from aocompanion.claims import paired_gain
+from aocompanion.control.integrator import POLIntegrator
+from aocompanion.headline_points import gains_table, run_points
+
+CTRLS = {"integrator": lambda p: POLIntegrator(0.35), "integrator_opt": lambda p: POLIntegrator(0.5),
+         "linear": lambda p: POLIntegrator(0.2), "net": lambda p: POLIntegrator(0.45)}
+
+
+@pytest.fixture(scope="module")
+def points():
+    return run_points(CTRLS, "smoke", n_sims=2, progress=False)
+
+
+def test_the_points_are_the_figures_simulations(points):
+    # magnitude 16 of 11_strehl_vs_magnitude (its magnitudes 8 and 16 on smoke), bit for bit:
+    # the simulator is batch-invariant and the atmospheres are the same at every magnitude
+    fig = E.strehl_vs_magnitude({"integrator": CTRLS["integrator"]}, E.experiment_preset("smoke", n_sims=2),
+                                progress=False)
+    np.testing.assert_array_equal(points.strehl_k.sel(point="mag16", controller="integrator").values,
+                                  fig.strehl_k.sel(magnitude=16.0, controller="integrator").values)
+    wind = E.wind_speed({"integrator": CTRLS["integrator"]}, E.experiment_preset("smoke", sweep_sims=2), progress=False)
+    np.testing.assert_array_equal(points.strehl_k.sel(point="mag8_winds5", controller="integrator").values,
+                                  wind.strehl_k.sel(magnitude=8.0, wind_multiplier=5.0, controller="integrator").values)
+    assert list(points.magnitude.values) == [16.0, 8.0] and list(points.wind_multiplier.values) == [1.0, 5.0]
+
+
+def test_the_table_holds_each_networks_paired_gains(points):
+    table, values = gains_table(points)
+    # "net", an integrator of another gain, stands in for a network
+    for p in ("mag16", "mag8_winds5"):
+        s = points.strehl_k.sel(point=p)
+        g = paired_gain(s.sel(controller="net").values, s.sel(controller="integrator_opt").values)
+        assert values[p]["net"]["gain_vs_integrator_opt"]["mean"] == pytest.approx(g.mean)
+        assert f"| {p} | net |" in table
+    assert "vs integrator | vs integrator_opt | vs linear" in table
+
+
+def test_bad_points_are_refused():
+    with pytest.raises(ValueError, match="points"):
+        run_points(CTRLS, "smoke", points=("mag12",))
+    with pytest.raises(ValueError, match="n_sims"):
+        run_points(CTRLS, "smoke", n_sims=1)
