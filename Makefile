@@ -32,7 +32,7 @@ XDIST = $(if $(filter-out 0,$(TEST_JOBS)),-n $(TEST_JOBS) --dist loadfile)
 NBVAL = AOC_PRESET=smoke $(BIN)/python -m pytest --nbval-lax -p no:cacheprovider
 
 test-unit: $(STAMP)
-	$(BIN)/python -m pytest -p no:nbval $(XDIST) tests
+	$(BIN)/python -m pytest -p no:nbval $(XDIST) --durations=15 tests
 
 # the notebooks in aoc reproduce's stages: the set-up ones (0*) in order, as each feeds the next;
 # the figures (1*, 2*) TEST_JOBS at once, each notebook's cells in one kernel on one worker; the

@@ -98,11 +98,21 @@ def run(args: argparse.Namespace) -> int:
     from . import paths
     from .machine import cpu_model
 
+    # every input checked before the first simulation
+    if args.preset not in E.EXPERIMENT_PRESETS:
+        raise ValueError(f"--preset {args.preset!r} is not one of {', '.join(E.EXPERIMENT_PRESETS)}")
+    if args.n_sims < 2:
+        raise ValueError(f"--n-sims {args.n_sims} must be >= 2 (a confidence interval needs two simulations)")
+    out = Path(args.out) if args.out else paths.results_dir(args.preset) / "headline_points.nc"
+    if not out.parent.is_dir():
+        raise NotADirectoryError(f"--out {out}: {out.parent} is not a directory")
     models = ("dense", "lstm", "dense_noprior", "lstm_noprior", "dense_closed_loop", "dense_noprior_closed_loop")
     ctrls = E.preset_controllers(args.preset, models, missing="skip")
+    if not [c for c in ctrls if c not in NOT_NETWORKS]:
+        raise FileNotFoundError(f"--preset {args.preset}: no trained network in {paths.data_dir(args.preset) / 'models'} "
+                                f"(aoc reproduce --preset {args.preset} --only 02_training installs or trains them)")
     ds = run_points(ctrls, args.preset, args.n_sims, tuple(args.points), progress=not args.no_progress)
     ds.attrs["cpu"] = cpu_model()
-    out = Path(args.out) if args.out else paths.results_dir(args.preset) / "headline_points.nc"
     E.save(ds, out)
     table, _ = gains_table(ds)
     out.with_suffix(".md").write_text(

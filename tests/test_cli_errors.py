@@ -87,6 +87,10 @@ CASES = [
     ("ship-missing", ["ship", "smoke/dense", "{w}/nowhere"], "nowhere"),
     ("ship-damaged", ["ship", "smoke/dense", "{w}/damaged.pt"], "damaged.pt"),
     ("ship-bad-value", ["ship", "dense", "{w}/run"], "PRESET/MODEL"),
+    # headline-points
+    ("headline-points-bad-value", ["headline-points", "--preset", "smoke", "--n-sims", "1"], "--n-sims"),
+    ("headline-points-bad-preset", ["headline-points", "--preset", "huge"], "--preset"),
+    ("headline-points-missing-dir", ["headline-points", "--preset", "smoke", "--out", "{w}/a_file/h.nc"], "a_file"),
     # bench
     ("bench-bad-value", ["bench", "warp"], "warp"),
     ("bench-bad-device", ["bench", "sim", "--quick", "--device", "tpu"], "--device"),
