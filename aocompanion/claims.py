@@ -242,6 +242,10 @@ def _missing(preset: str, name: str) -> str:
     d = _results_dir(preset)
     if d is None:
         return f"preset {preset!r} is unknown to aocompanion.paths"
+    try:  # the table is committed: a path in the repository, not one of this machine
+        d = d.relative_to(paths.root())
+    except ValueError:
+        pass
     return f"{name}.nc not found in {d}"
 
 

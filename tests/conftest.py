@@ -43,3 +43,11 @@ def campaign(tmp_path_factory):
     assert main(["train", "--model", "dense", "--data", str(store), "--out", str(run), "--preset", "smoke",
                  "--max-steps-per-epoch", "2", "--skip-from", str(lin), "--no-progress"]) == 0
     return {"store": store, "other": other, "linear": lin, "dense": run, "dir": d}
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Files with a slow physics check run first, each file's tests in their order: under
+    pytest-xdist (``make test``, ``--dist loadfile``) a long file handed out last leaves one
+    worker alone at the end (a fresh-clone run spent its last 8 minutes on one core so)."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)  # stable: order within a file kept
