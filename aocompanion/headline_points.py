@@ -66,22 +66,32 @@ def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
     """Markdown table (one row per network and point) and the numbers as a dict."""
     from .claims import paired_gain
 
+    from .claims import LINEAR_CONTROLLERS
+
     ctrls = [str(c) for c in ds.controller.values]
     refs = [r for r in REFERENCES if r in ctrls]
+    linear = [c for c in LINEAR_CONTROLLERS if c in ctrls]
     nets = [c for c in ctrls if c not in NOT_NETWORKS]
-    lines = ["| point | network | mean K Strehl | " + " | ".join(f"vs {r}" for r in refs) + " |",
-             "|---|---|---|" + "---|" * len(refs)]
+    # the best linear predictor of each point (highest mean K Strehl): issue 13's question of
+    # what nonlinearity buys
+    heads = [f"vs {r}" for r in refs] + (["vs best linear"] if linear else [])
+    lines = ["| point | network | mean K Strehl | " + " | ".join(heads) + " |", "|---|---|---|" + "---|" * len(heads)]
     values: dict = {}
     for p in ds.point.values:
         sub = ds.strehl_k.sel(point=p)
+        best = max(linear, key=lambda c: float(sub.sel(controller=c).mean())) if linear else None
+        cols = refs + ([best] if best else [])
         ref_means = ", ".join(f"{r} {100 * float(sub.sel(controller=r).mean()):.1f} %" for r in refs)
-        lines.append(f"| {p} | *references* | {ref_means} |" + " |" * len(refs))
+        if best:
+            ref_means += f"; best linear: {best} {100 * float(sub.sel(controller=best).mean()):.1f} %"
+        lines.append(f"| {p} | *references* | {ref_means} |" + " |" * len(heads))
         for c in nets:
             s = sub.sel(controller=c).values
-            g = {r: paired_gain(s, sub.sel(controller=r).values) for r in refs}
+            g = {r: paired_gain(s, sub.sel(controller=r).values) for r in cols}
             values.setdefault(str(p), {})[c] = {"mean_strehl_k": float(np.mean(s)),
-                                                **{f"gain_vs_{r}": v.as_dict() for r, v in g.items()}}
-            lines.append(f"| {p} | {c} | {100 * float(np.mean(s)):.1f} % | " + " | ".join(g[r].text() for r in refs) + " |")
+                                                **{f"gain_vs_{r}": v.as_dict() for r, v in g.items()},
+                                                **({"best_linear": best} if best else {})}
+            lines.append(f"| {p} | {c} | {100 * float(np.mean(s)):.1f} % | " + " | ".join(g[r].text() for r in cols) + " |")
     return "\n".join(lines), values
 
 
@@ -91,6 +101,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--points", nargs="+", default=list(POINTS), choices=list(POINTS))
     ap.add_argument("--out", default=None, help="default: results/<preset>/headline_points.nc (and .md beside it)")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--table-only", action="store_true", help="rewrite the .md from an existing .nc (no simulation)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -98,6 +109,13 @@ def run(args: argparse.Namespace) -> int:
     from . import paths
     from .machine import cpu_model
 
+    if args.table_only:
+        out = Path(args.out) if args.out else paths.results_dir(args.preset) / "headline_points.nc"
+        if not out.is_file():
+            raise FileNotFoundError(f"--table-only: {out} does not exist; run aoc headline-points --preset {args.preset}")
+        ds = xr.load_dataset(out, engine="h5netcdf")
+        _write_table(ds, out, args.preset)
+        return 0
     # every input checked before the first simulation
     if args.preset not in E.EXPERIMENT_PRESETS:
         raise ValueError(f"--preset {args.preset!r} is not one of {', '.join(E.EXPERIMENT_PRESETS)}")
@@ -114,10 +132,14 @@ def run(args: argparse.Namespace) -> int:
     ds = run_points(ctrls, args.preset, args.n_sims, tuple(args.points), progress=not args.no_progress)
     ds.attrs["cpu"] = cpu_model()
     E.save(ds, out)
+    _write_table(ds, out, args.preset)
+    return 0
+
+
+def _write_table(ds: xr.Dataset, out: Path, preset: str) -> None:
     table, _ = gains_table(ds)
     out.with_suffix(".md").write_text(
-        f"# Paired K-Strehl gains at the headline points, preset `{args.preset}`\n\n"
-        f"{ds.attrs['what']}\n\nMean and 95 % Student-t CI over {args.n_sims} paired simulations "
+        f"# Paired K-Strehl gains at the headline points, preset `{preset}`\n\n"
+        f"{ds.attrs['what']}\n\nMean and 95 % Student-t CI over {ds.attrs['n_sims']} paired simulations "
         f"(per simulation S_network / S_reference - 1). CPU: {ds.attrs['cpu']}.\n\n{table}\n")
     print(table)
-    return 0

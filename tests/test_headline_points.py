@@ -41,7 +41,8 @@ def test_the_table_holds_each_networks_paired_gains(points):
         g = paired_gain(s.sel(controller="net").values, s.sel(controller="integrator_opt").values)
         assert values[p]["net"]["gain_vs_integrator_opt"]["mean"] == pytest.approx(g.mean)
         assert f"| {p} | net |" in table
-    assert "vs integrator | vs integrator_opt | vs linear" in table
+    assert "vs integrator | vs integrator_opt | vs linear | vs best linear" in table
+    assert values["mag16"]["net"]["best_linear"] == "linear"  # the only linear predictor here
 
 
 def test_bad_points_are_refused():
