@@ -26,9 +26,11 @@ test: test-unit test-notebooks
 
 # CI has two cores and every test runs on one thread, so the suite runs on TEST_JOBS pytest-xdist
 # workers (in one pytest process CI took 2 610 s of its 90 minutes on a 2-core part; make TEST_JOBS=0 runs
-# it in one process). --dist loadfile keeps a file's tests, and so its module fixtures, on one worker.
+# it in one process). --dist loadfile keeps a file's tests, and so its module fixtures, on one worker;
+# --no-loadscope-reorder keeps the collection order (tests/conftest.py: slow files first) where
+# xdist would hand out the files with the most tests first and a one-test 8-minute file last.
 TEST_JOBS ?= 2
-XDIST = $(if $(filter-out 0,$(TEST_JOBS)),-n $(TEST_JOBS) --dist loadfile)
+XDIST = $(if $(filter-out 0,$(TEST_JOBS)),-n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder)
 NBVAL = AOC_PRESET=smoke $(BIN)/python -m pytest --nbval-lax -p no:cacheprovider
 
 test-unit: $(STAMP)
