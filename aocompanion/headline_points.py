@@ -109,19 +109,18 @@ def run(args: argparse.Namespace) -> int:
     from . import paths
     from .machine import cpu_model
 
+    if args.preset not in E.EXPERIMENT_PRESETS:
+        raise ValueError(f"--preset {args.preset!r} is not one of {', '.join(E.EXPERIMENT_PRESETS)}")
+    out = Path(args.out) if args.out else paths.results_dir(args.preset) / "headline_points.nc"
     if args.table_only:
-        out = Path(args.out) if args.out else paths.results_dir(args.preset) / "headline_points.nc"
         if not out.is_file():
             raise FileNotFoundError(f"--table-only: {out} does not exist; run aoc headline-points --preset {args.preset}")
         ds = xr.load_dataset(out, engine="h5netcdf")
         _write_table(ds, out, args.preset)
         return 0
     # every input checked before the first simulation
-    if args.preset not in E.EXPERIMENT_PRESETS:
-        raise ValueError(f"--preset {args.preset!r} is not one of {', '.join(E.EXPERIMENT_PRESETS)}")
     if args.n_sims < 2:
         raise ValueError(f"--n-sims {args.n_sims} must be >= 2 (a confidence interval needs two simulations)")
-    out = Path(args.out) if args.out else paths.results_dir(args.preset) / "headline_points.nc"
     if not out.parent.is_dir():
         raise NotADirectoryError(f"--out {out}: {out.parent} is not a directory")
     models = ("dense", "lstm", "dense_noprior", "lstm_noprior", "dense_closed_loop", "dense_noprior_closed_loop")

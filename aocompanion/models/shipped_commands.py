@@ -40,7 +40,10 @@ def _table(entries: list[dict]) -> str:
     def cell(v, fmt="{}"):
         return "-" if v is None else fmt.format(v)
 
-    def epochs(e):  # best epoch / epochs trained, and how the training ended
+    def epochs(e):  # best epoch / epochs trained (a fine-tune's best epoch is in fine_tune)
+        ft = e.get("fine_tune")
+        if ft is not None and ft.get("best_epoch") is not None:
+            return f"{ft['best_epoch']}/{e['epochs_trained']}"
         if e.get("epochs_trained") is None:
             return cell(e.get("epochs"))
         return f"{cell(e.get('epochs'))}/{e['epochs_trained']}"
@@ -51,14 +54,8 @@ def _table(entries: list[dict]) -> str:
             return cell(ft.get("best_val_strehl_k"), "SK {:.4f}")
         return cell(e.get("best_val_l1"), "{:.4g}")
 
-    def epochs_ft(e):
-        ft = e.get("fine_tune")
-        if ft is not None and ft.get("best_epoch") is not None:
-            return f"{ft['best_epoch']}/{e['epochs_trained']}"
-        return epochs(e)
-
     rows = [("name", "type", "kind", "parameters", "best/epochs", "val L1 | SK", "size", "ended")]
-    rows += [(e["name"], e["type"], cell(e.get("kind")), cell(e.get("parameters"), "{:,}"), epochs_ft(e),
+    rows += [(e["name"], e["type"], cell(e.get("kind")), cell(e.get("parameters"), "{:,}"), epochs(e),
               val(e), _size(int(e["bytes"])), cell(e.get("stopped_by"))) for e in entries]
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     right = {3, 4, 5, 6}  # numbers

@@ -27,18 +27,19 @@ __all__ = ["FORMAT", "REQUIRED", "VERSION", "CheckpointError", "load_checkpoint"
            "predictor_from_checkpoint", "resolve_checkpoint", "save_checkpoint", "rng_state", "set_rng_state",
            "RUN_FILES", "clear_run"]
 
-# what a training run writes into its directory (open-loop and closed-loop trainers)
-RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "metrics.png", "linear.pt")
+# what the open-loop trainer writes into its run directory; the closed-loop one adds linear.pt
+RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "metrics.png")
 
 
-def clear_run(out_dir) -> list[str]:
+def clear_run(out_dir, names=RUN_FILES) -> list[str]:
     """Remove a run's files from ``out_dir`` before a run that replaces it (``--overwrite``):
     left in place, the old ``last.pt`` would be resumed by a later ``--resume`` if the new run
-    were killed before its first checkpoint. Other files are left alone. Returns the names removed."""
+    were killed before its first checkpoint. Only ``names`` are removed (a file the trainer does
+    not write, e.g. a linear predictor beside it, is left alone). Returns the names removed."""
     from pathlib import Path
 
     removed = []
-    for name in RUN_FILES:
+    for name in names:
         f = Path(out_dir) / name
         if f.exists():
             f.unlink()

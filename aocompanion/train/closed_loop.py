@@ -41,6 +41,8 @@ import torch
 from aocompanion.models.weights import CheckpointError, load_checkpoint, predictor_from_checkpoint, save_checkpoint
 from aocompanion.train.checkpoint import RUN_FILES, clear_run
 
+CLOSED_LOOP_FILES = RUN_FILES + ("linear.pt",)  # a fine-tuned linear predictor's taps
+
 log = logging.getLogger(__name__)
 
 METRICS = ("epoch", "updates", "train_loss", "train_strehl_marechal", "val_strehl_k", "seconds")
@@ -225,7 +227,7 @@ class ClosedLoopTrainer:
         from tqdm.auto import tqdm
 
         last = self.out_dir / "last.pt"
-        existing = [n for n in RUN_FILES if (self.out_dir / n).exists()]
+        existing = [n for n in CLOSED_LOOP_FILES if (self.out_dir / n).exists()]
         if resume and last.exists():
             self.resume_from(last)
         elif resume is True:
@@ -234,7 +236,8 @@ class ClosedLoopTrainer:
             raise FileExistsError(f"{self.out_dir} already holds a closed-loop run ({', '.join(existing)}); pass "
                                   f"--resume to continue it, --overwrite to replace it, or another --out")
         elif existing:
-            log.info("--overwrite: removed %s from %s", ", ".join(clear_run(self.out_dir)), self.out_dir)
+            removed = clear_run(self.out_dir, CLOSED_LOOP_FILES)
+            log.info("--overwrite: removed %s from %s", ", ".join(removed), self.out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         c, done = self.config, 0
         if not self.rows and self.update == 0 and self.epoch == 0:
