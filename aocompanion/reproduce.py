@@ -117,7 +117,9 @@ def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bo
 
     try:
         for stage in notebook_stages(nbs):
-            if jobs == 1 or len(stage) == 1:
+            # only the figures run side by side: each set-up notebook feeds the next (the
+            # campaign before the training that reads it)
+            if jobs == 1 or len(stage) == 1 or stage[0].name[:1] == "0":
                 for nb in stage:
                     execute(nb)
                 continue

@@ -73,6 +73,8 @@ def test_jobs_run_figures_side_by_side_and_never_before_the_setup(project, monke
     assert all(starts[f] > ends["02_training"] for f in NAMES[3:7])  # figures after every set-up notebook
     assert all(starts["90_claims"] > ends[f] for f in NAMES[3:7])  # claims after every figure
     assert order[:3] == list(NAMES[:3])
+    # the set-up notebooks one after another, each feeding the next, whatever jobs says
+    assert all(ends[a] < starts[b] for a, b in zip(NAMES[:2], NAMES[1:3]))
     timings = json.loads((paths.results_dir("smoke") / "timings.json").read_text())
     assert set(timings) == set(NAMES)
     wall = json.loads((paths.results_dir("smoke") / "reproduce_wall.json").read_text())
