@@ -254,43 +254,57 @@ def _named(ctrl, name):
 def run_paired(cfg: SystemConfig, params: SimParams, controllers: Mapping[str, ControllerFactory], *,
                steps: int, switch_frame: int = 100, gain: float = 0.35, psd: bool = False,
                wind_changes: list[WindChange] | None = None, batch: int = 64, device: str = "cpu",
-               progress: bool = True, desc: str = "") -> xr.Dataset:
+               progress: bool = True, desc: str = "", shared_warmup: bool = True) -> xr.Dataset:
     """Run every controller on the same simulations; dims (controller, sim, frame).
 
     Non-reference controllers run a POL integrator of ``gain`` until ``switch_frame``.
+    shared_warmup : simulate those warm-up frames once per batch and fork the loop at the
+        switch (``AOSystem.run_forked``; the same bits as one full run per controller, which
+        ``shared_warmup=False`` runs: tests/test_forked_runs.py).
     """
     system = AOSystem.cached(cfg, device)
     B = params.batch
-    out = []
+    parts: dict[str, list[xr.Dataset]] = {name: [] for name in controllers}
     bar = tqdm(total=len(controllers) * B, desc=desc or "paired runs", unit="sim", disable=not progress)
-    for name, factory in controllers.items():
-        parts = []
-        for start in range(0, B, batch):
-            sel = params.select(list(range(start, min(B, start + batch))))
+    keep = ["strehl_k", "strehl_marechal", "rms_nm", "open_loop_rms_nm", "command_max_nm"] + (["psd"] if psd else [])
+
+    def kept(ds, ctrl, start, n):
+        part = ds[keep]
+        # the integrator gains actually used (per simulation for the optimised one)
+        g = getattr(ctrl, "gains", getattr(ctrl, "gain", np.nan))
+        g = np.broadcast_to(np.asarray(torch.as_tensor(g, dtype=torch.float64).reshape(-1).cpu()), (n,))
+        part["integrator_gain"] = ("sim", g.copy(), {"units": "1", "long_name": "POL integrator gain (NaN: not an integrator)"})
+        bar.update(n)
+        return part.assign_coords(sim=np.arange(start, start + n))
+
+    for start in range(0, B, batch):
+        sel = params.select(list(range(start, min(B, start + batch))))
+        changes = None
+        if wind_changes:
+            changes = [WindChange(w.frame, w.wind_speed_mps[start:start + sel.batch],
+                                  w.wind_dir_deg[start:start + sel.batch]) for w in wind_changes]
+        run_kw = dict(steps=steps, burn_in=switch_frame, record_frames=[], psd=psd, wind_changes=changes)
+        switched = []
+        for name, factory in controllers.items():
             ctrl = factory(sel)
-            kw = {}
-            if name not in REFERENCE_CONTROLLERS and getattr(ctrl, "latency", None) != 0:
-                kw = {"warmup": POLIntegrator(gain), "switch_frame": switch_frame}
-            changes = None
-            if wind_changes:
-                changes = [WindChange(w.frame, w.wind_speed_mps[start:start + sel.batch],
-                                      w.wind_dir_deg[start:start + sel.batch]) for w in wind_changes]
-            ds = system.run(sel, ctrl, steps=steps, burn_in=switch_frame, record_frames=[], psd=psd,
-                            wind_changes=changes, **kw)
-            keep = ["strehl_k", "strehl_marechal", "rms_nm", "open_loop_rms_nm", "command_max_nm"]
-            if psd:
-                keep.append("psd")
-            part = ds[keep]
-            # the integrator gains actually used (per simulation for the optimised one)
-            g = getattr(ctrl, "gains", getattr(ctrl, "gain", np.nan))
-            g = np.broadcast_to(np.asarray(torch.as_tensor(g, dtype=torch.float64).reshape(-1).cpu()), (sel.batch,))
-            part["integrator_gain"] = ("sim", g.copy(), {"units": "1", "long_name": "POL integrator gain (NaN: not an integrator)"})
-            parts.append(part.assign_coords(sim=np.arange(start, start + sel.batch)))
-            bar.update(sel.batch)
-        merged = xr.concat(parts, dim="sim")
+            if name in REFERENCE_CONTROLLERS or getattr(ctrl, "latency", None) == 0:
+                parts[name].append(kept(system.run(sel, ctrl, **run_kw), ctrl, start, sel.batch))
+            elif not shared_warmup:
+                ds = system.run(sel, ctrl, warmup=POLIntegrator(gain), switch_frame=switch_frame, **run_kw)
+                parts[name].append(kept(ds, ctrl, start, sel.batch))
+            else:
+                switched.append((name, ctrl))
+        if switched:
+            runs = system.run_forked(sel, POLIntegrator(gain), [c for _, c in switched], switch_frame=switch_frame,
+                                     **run_kw)
+            for (name, ctrl), ds in zip(switched, runs):
+                parts[name].append(kept(ds, ctrl, start, sel.batch))
+    bar.close()
+    out = []
+    for name in controllers:
+        merged = xr.concat(parts[name], dim="sim")
         merged.attrs = {}
         out.append(merged.expand_dims(controller=[name]))
-    bar.close()
     res = xr.concat(out, dim="controller", coords="minimal", compat="override")
     res.attrs.update({
         "config_json": cfg.to_json(),

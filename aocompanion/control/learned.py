@@ -117,6 +117,13 @@ class DenseController(_LearnedController):
         super().reset(context, batch)
         self.buffer = None
 
+    def observe(self, obs: Observation) -> None:
+        """Add the frame to the history without a forward pass (its command would be unused:
+        ``control.switch.watch``). The network is stateless beyond the history, so the commands
+        that follow are the same bit for bit as after ``step``."""
+        with self._grad():
+            self.buffer = push_history(self.buffer, self._to_maps(self._pol(obs)), self.history)
+
     def step(self, obs: Observation) -> torch.Tensor:
         with self._grad():
             frame = self._to_maps(self._pol(obs))  # [B, 2, n, n]

@@ -11,6 +11,7 @@ At frame t, with Phi(t) the atmosphere and c(t) the command on the mirror:
 from __future__ import annotations
 
 import collections
+import copy
 import logging
 import time
 from dataclasses import dataclass
@@ -23,7 +24,7 @@ from tqdm.auto import tqdm
 from .. import __version__
 from ..config import SystemConfig
 from ..control.base import ControlContext, Controller, Observation
-from ..control.switch import Switched
+from ..control.switch import Switched, watch
 from .atmosphere import LayeredAtmosphere
 from ..batching import matmul_right
 from .calibration import Calibration, best_fit_command, calibrate
@@ -125,6 +126,26 @@ class AOSystem:
             wind_dir_deg=params.wind_dir_deg, device=self.device)
 
     # ------------------------------------------------------------------ the loop
+    def _check_run(self, steps, burn_in, record_frames):
+        cfg = self.cfg
+        steps = cfg.loop.steps if steps is None else int(steps)
+        burn_in = cfg.loop.burn_in_frames if burn_in is None else int(burn_in)
+        if steps < 1:
+            raise ValueError(f"steps = {steps} must be >= 1")
+        if not 0 <= burn_in < steps:
+            raise ValueError(f"burn_in = {burn_in} must be in [0, steps) = [0, {steps})")
+        record = np.arange(steps) if record_frames is None else np.asarray(sorted(set(int(f) for f in record_frames)), dtype=int)
+        if record.size and (record.min() < 0 or record.max() >= steps):
+            raise ValueError(f"record_frames must lie in [0, {steps})")
+        return steps, burn_in, record
+
+    def _delay(self, controller: Controller) -> int:
+        delay = controller.latency if controller.latency is not None else self.cfg.loop.delay_frames
+        if delay == 0 and controller.latency != 0:
+            raise ValueError("loop.delay_frames = 0 leaves no time to measure before the command; "
+                             "only zero-latency reference controllers (the oracle) run without delay")
+        return delay
+
     def run(self, params: SimParams, controller: Controller, steps: int | None = None, *,
             burn_in: int | None = None, record_frames=None, warmup: Controller | None = None,
             switch_frame: int | None = None, psd: bool = False, wind_changes: list[WindChange] | None = None,
@@ -143,97 +164,67 @@ class AOSystem:
         psd : accumulate the residual-phase PSD after burn-in.
         wind_changes : wind updates during the run.
         """
-        cfg = self.cfg
-        steps = cfg.loop.steps if steps is None else int(steps)
-        burn_in = cfg.loop.burn_in_frames if burn_in is None else int(burn_in)
-        if steps < 1:
-            raise ValueError(f"steps = {steps} must be >= 1")
-        if not 0 <= burn_in < steps:
-            raise ValueError(f"burn_in = {burn_in} must be in [0, steps) = [0, {steps})")
+        steps, burn_in, record = self._check_run(steps, burn_in, record_frames)
         if warmup is not None:
             if switch_frame is None:
                 switch_frame = burn_in
             controller = Switched(warmup, controller, switch_frame)
-        record = np.arange(steps) if record_frames is None else np.asarray(sorted(set(int(f) for f in record_frames)), dtype=int)
-        if record.size and (record.min() < 0 or record.max() >= steps):
-            raise ValueError(f"record_frames must lie in [0, {steps})")
-        rec_pos = {int(f): i for i, f in enumerate(record)}
-        B, dev = params.batch, self.device
-        delay = controller.latency if controller.latency is not None else cfg.loop.delay_frames
-        if delay == 0 and controller.latency != 0:
-            raise ValueError("loop.delay_frames = 0 leaves no time to measure before the command; "
-                             "only zero-latency reference controllers (the oracle) run without delay")
-        controller.reset(self.context, B)
-        atm = self.atmosphere(params)
-        seeds = params.seed.to(dev)
-        photons = self.photons_per_subaperture(params.magnitude).to(dev, torch.float32)
-        D = self.calibration.interaction_matrix
-        zero_cmd = torch.zeros(B, self.dm.n_act, device=dev)
-        queue = collections.deque([zero_cmd] * delay)
-        changes = {int(w.frame): w for w in (wind_changes or [])}
-        for w in changes.values():
-            self.check_wind(torch.as_tensor(w.wind_speed_mps, dtype=torch.float64))
-
-        n_rec = len(record)
-        pol_rec = torch.zeros(B, n_rec, self.n_slopes)
-        res_rec = torch.zeros(B, n_rec, self.n_slopes)
-        fit_rec = torch.zeros(B, n_rec, self.n_slopes)
-        # per-frame metrics stay on the device and are copied once at the end: no host
-        # synchronisation inside the frame loop (it would bind a CUDA run)
-        per_frame = torch.zeros(5, B, steps, device=dev)
-        rms, ol_rms, cmd_rms, cmd_max, strehl_frame = per_frame.unbind(0)
-        psf_sum = None
-        var_sum = torch.zeros(B, dtype=torch.float64, device=dev)
-        psd_acc = PSDAccumulator(cfg, self.pupil, dev) if psd else None
-        sc = self.science
-        t0 = time.perf_counter()
-        bar = tqdm(range(steps), desc=f"AO loop ({controller.name}, B={B})", disable=not progress, leave=False)
+        delay = self._delay(controller)
+        controller.reset(self.context, params.batch)
+        state = _LoopState(self, params, steps, burn_in, record, delay, psd, wind_changes, noise)
+        bar = tqdm(range(steps), desc=f"AO loop ({controller.name}, B={params.batch})", disable=not progress,
+                   leave=False)
         with torch.no_grad(), kernels.compile_settings():
             for t in bar:
-                if t in changes:
-                    atm.set_wind(changes[t].wind_speed_mps, changes[t].wind_dir_deg)
-                if t > 0:
-                    atm.advance(cfg.loop.dt_s)
-                phi = atm.piston_free_phase_nm(sc.weight)
-                # s* feeds only the zero-latency references and the record: skip it otherwise
-                c_star = s_star = None
-                if delay == 0 or t in rec_pos:
-                    c_star = self.best_fit_command(phi)
-                    s_star = matmul_right(c_star, D.T)
-                if delay == 0:
-                    c = controller.step(Observation(t, None, None, zero_cmd, s_star, c_star))
-                else:
-                    c = queue.popleft()
-                resid, rms[:, t], ol_rms[:, t], var_t, strehl_frame[:, t] = sc.residual(phi, self.dm.surface_nm(c))
-                s_res = self.wfs.measure(resid, photons, seeds, t, noise=noise)
-                s_pol = s_res + matmul_right(c, D.T)
-                if delay > 0:
-                    queue.append(controller.step(Observation(t, s_pol, s_res, c, s_star)))
-                cmd_rms[:, t] = c.pow(2).mean(-1).sqrt()
-                cmd_max[:, t] = c.abs().amax(-1)
-                if t in rec_pos:
-                    i = rec_pos[t]
-                    pol_rec[:, i], res_rec[:, i], fit_rec[:, i] = s_pol.cpu(), s_res.cpu(), s_star.cpu()
-                if t >= burn_in:
-                    # the PSF core (a matrix Fourier transform) only where it is averaged
-                    psf = sc.psf_core(resid)
-                    psf_sum = psf if psf_sum is None else psf_sum + psf
-                    var_sum += var_t.double()
-                    if psd_acc is not None:
-                        psd_acc.add(resid)
-        per_frame = per_frame.cpu()
-        rms, ol_rms, cmd_rms, cmd_max, strehl_frame = per_frame.unbind(0)
-        seconds = time.perf_counter() - t0
-        n_acc = steps - burn_in
-        psf_long = (psf_sum / n_acc).cpu()
-        strehl = psf_long.amax(dim=(-2, -1))
-        marechal = torch.exp(-(var_sum / n_acc)).float().cpu()
-        return self._dataset(params, controller, record, pol_rec, res_rec, fit_rec, rms, ol_rms, cmd_rms, cmd_max,
-                             strehl_frame, psf_long, strehl, marechal, photons.cpu(), burn_in, seconds,
-                             psd_acc, delay)
+                state.frame(t, controller)
+        return state.finish(controller.name)
+
+    def run_forked(self, params: SimParams, warmup: Controller, controllers, steps: int | None = None, *,
+                   switch_frame: int, burn_in: int | None = None, record_frames=None, psd: bool = False,
+                   wind_changes: list[WindChange] | None = None, noise: bool = True):
+        """``run(params, c, warmup=<a fresh copy of warmup>, switch_frame=...)`` for each ``c`` of
+        ``controllers``, bit for bit, with the warm-up frames simulated once.
+
+        Every run under a warm-up controller is the same simulation until ``switch_frame``: the
+        controller that takes over only watches (``Switched``). So the loop runs those frames
+        once under ``warmup``, keeps their observations, and forks its state at the switch;
+        each controller is reset, shown the kept observations in order (``step``, or
+        ``observe`` where it has one, as under ``Switched``), and runs the rest of its loop from
+        its own copy of the state.
+
+        controllers : the controllers (each is reset when its turn comes).
+        Yields one Dataset per controller, in order (a generator: each is complete when yielded).
+        """
+        steps, burn_in, record = self._check_run(steps, burn_in, record_frames)
+        switch_frame = int(switch_frame)
+        if not 0 <= switch_frame < steps:
+            raise ValueError(f"switch_frame = {switch_frame} must be in [0, steps) = [0, {steps})")
+        delay = self._delay(warmup)
+        if delay == 0:
+            raise ValueError("run_forked needs a warm-up controller with a loop delay (latency > 0)")
+        B = params.batch
+        warmup.reset(self.context, B)
+        state = _LoopState(self, params, steps, burn_in, record, delay, psd, wind_changes, noise)
+        kept: list[Observation] = []
+        with torch.no_grad(), kernels.compile_settings():
+            for t in range(switch_frame):
+                kept.append(state.frame(t, warmup))
+        for ctrl in controllers:
+            if warmup.latency != ctrl.latency:  # as Switched
+                raise ValueError(f"both controllers of a switch must have the same latency "
+                                 f"({warmup.name!r}: {warmup.latency}, {ctrl.name!r}: {ctrl.latency})")
+            fork = state.clone()
+            ctrl.reset(self.context, B)
+            with torch.no_grad(), kernels.compile_settings():
+                for obs in kept:
+                    watch(ctrl, obs)
+                for t in range(switch_frame, steps):
+                    fork.frame(t, ctrl)
+            fork.seconds += state.seconds  # the shared frames count for every run
+            yield fork.finish(f"{ctrl.name} (after {warmup.name} until frame {switch_frame})")
 
     # ------------------------------------------------------------------ recorder
-    def _dataset(self, params, controller, record, pol, res, fit, rms, ol_rms, cmd_rms, cmd_max, strehl_frame,
+    def _dataset(self, params, controller_name, record, pol, res, fit, rms, ol_rms, cmd_rms, cmd_max, strehl_frame,
                  psf_long, strehl, marechal, photons, burn_in, seconds, psd_acc, delay) -> xr.Dataset:
         cfg = self.cfg
         B, steps = rms.shape
@@ -293,7 +284,7 @@ class AOSystem:
             coords["fy"] = ("fy", psd_acc.freq.numpy(), {"units": "1/m"})
         ds = xr.Dataset(data, coords=coords)
         ds.attrs.update({
-            "controller": controller.name,
+            "controller": controller_name,
             "config_json": cfg.to_json(),
             "aocompanion_version": __version__,
             "burn_in_frames": int(burn_in),
@@ -306,3 +297,105 @@ class AOSystem:
             "n_slaved_actuators": int(self.calibration.weak.sum()),
         })
         return ds
+
+
+class _LoopState:
+    """One batch of closed loops between frames: the atmosphere, the commands in flight, the
+    per-frame metrics and the long-exposure sums. ``frame`` runs one frame of the timeline
+    (module docstring); ``clone`` forks the state (``AOSystem.run_forked``); ``finish``
+    makes the record."""
+
+    def __init__(self, system: AOSystem, params: SimParams, steps: int, burn_in: int, record: np.ndarray,
+                 delay: int, psd: bool, wind_changes, noise: bool) -> None:
+        cfg = system.cfg
+        self.system, self.params, self.steps, self.burn_in, self.delay, self.noise = \
+            system, params, steps, burn_in, delay, noise
+        self.record = record
+        self.rec_pos = {int(f): i for i, f in enumerate(record)}
+        B, dev = params.batch, system.device
+        self.atm = system.atmosphere(params)
+        self.seeds = params.seed.to(dev)
+        self.photons = system.photons_per_subaperture(params.magnitude).to(dev, torch.float32)
+        self.zero_cmd = torch.zeros(B, system.dm.n_act, device=dev)
+        self.queue = collections.deque([self.zero_cmd] * delay)
+        self.changes = {int(w.frame): w for w in (wind_changes or [])}
+        for w in self.changes.values():
+            system.check_wind(torch.as_tensor(w.wind_speed_mps, dtype=torch.float64))
+        n_rec = len(record)
+        self.pol_rec = torch.zeros(B, n_rec, system.n_slopes)
+        self.res_rec = torch.zeros(B, n_rec, system.n_slopes)
+        self.fit_rec = torch.zeros(B, n_rec, system.n_slopes)
+        # per-frame metrics stay on the device and are copied once at the end: no host
+        # synchronisation inside the frame loop (it would bind a CUDA run)
+        self.per_frame = torch.zeros(5, B, steps, device=dev)
+        self.psf_sum = None
+        self.var_sum = torch.zeros(B, dtype=torch.float64, device=dev)
+        self.psd_acc = PSDAccumulator(cfg, system.pupil, dev) if psd else None
+        self.seconds = 0.0
+
+    def clone(self) -> "_LoopState":
+        """An independent copy (tensors copied; the system and parameters shared)."""
+        new = copy.copy(self)
+        new.atm = copy.deepcopy(self.atm)
+        new.queue = collections.deque(self.queue)  # commands are never changed in place
+        for name in ("pol_rec", "res_rec", "fit_rec", "per_frame", "var_sum"):
+            setattr(new, name, getattr(self, name).clone())
+        new.psf_sum = None if self.psf_sum is None else self.psf_sum.clone()
+        new.psd_acc = copy.deepcopy(self.psd_acc)
+        new.seconds = 0.0
+        return new
+
+    def frame(self, t: int, controller: Controller) -> Observation | None:
+        """Frame ``t`` under ``controller``; returns what the controller was shown."""
+        t0 = time.perf_counter()
+        system, cfg, atm, sc = self.system, self.system.cfg, self.atm, self.system.science
+        D = system.calibration.interaction_matrix
+        rms, ol_rms, cmd_rms, cmd_max, strehl_frame = self.per_frame.unbind(0)
+        if t in self.changes:
+            atm.set_wind(self.changes[t].wind_speed_mps, self.changes[t].wind_dir_deg)
+        if t > 0:
+            atm.advance(cfg.loop.dt_s)
+        phi = atm.piston_free_phase_nm(sc.weight)
+        # s* feeds only the zero-latency references and the record: skip it otherwise
+        c_star = s_star = None
+        if self.delay == 0 or t in self.rec_pos:
+            c_star = system.best_fit_command(phi)
+            s_star = matmul_right(c_star, D.T)
+        obs = None
+        if self.delay == 0:
+            obs = Observation(t, None, None, self.zero_cmd, s_star, c_star)
+            c = controller.step(obs)
+        else:
+            c = self.queue.popleft()
+        resid, rms[:, t], ol_rms[:, t], var_t, strehl_frame[:, t] = sc.residual(phi, system.dm.surface_nm(c))
+        s_res = system.wfs.measure(resid, self.photons, self.seeds, t, noise=self.noise)
+        s_pol = s_res + matmul_right(c, D.T)
+        if self.delay > 0:
+            obs = Observation(t, s_pol, s_res, c, s_star)
+            self.queue.append(controller.step(obs))
+        cmd_rms[:, t] = c.pow(2).mean(-1).sqrt()
+        cmd_max[:, t] = c.abs().amax(-1)
+        if t in self.rec_pos:
+            i = self.rec_pos[t]
+            self.pol_rec[:, i], self.res_rec[:, i], self.fit_rec[:, i] = s_pol.cpu(), s_res.cpu(), s_star.cpu()
+        if t >= self.burn_in:
+            # the PSF core (a matrix Fourier transform) only where it is averaged
+            psf = sc.psf_core(resid)
+            self.psf_sum = psf if self.psf_sum is None else self.psf_sum + psf
+            self.var_sum += var_t.double()
+            if self.psd_acc is not None:
+                self.psd_acc.add(resid)
+        self.seconds += time.perf_counter() - t0
+        return obs
+
+    def finish(self, controller_name: str) -> xr.Dataset:
+        per_frame = self.per_frame.cpu()
+        rms, ol_rms, cmd_rms, cmd_max, strehl_frame = per_frame.unbind(0)
+        n_acc = self.steps - self.burn_in
+        psf_long = (self.psf_sum / n_acc).cpu()
+        strehl = psf_long.amax(dim=(-2, -1))
+        marechal = torch.exp(-(self.var_sum / n_acc)).float().cpu()
+        return self.system._dataset(self.params, controller_name, self.record, self.pol_rec, self.res_rec,
+                                    self.fit_rec, rms, ol_rms, cmd_rms, cmd_max, strehl_frame, psf_long, strehl,
+                                    marechal, self.photons.cpu(), self.burn_in, self.seconds, self.psd_acc,
+                                    self.delay)
