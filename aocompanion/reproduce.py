@@ -61,13 +61,18 @@ def _declares(nb: Path, name: str) -> bool:
     return False
 
 
+def is_setup(nb: Path) -> bool:
+    """A set-up notebook (``0*``): system, campaign, training, each feeding the next."""
+    return nb.name[:1] == "0"
+
+
 def notebook_stages(nbs: list[Path]) -> list[list[Path]]:
     """Split ``nbs`` into stages that run one after another: the set-up notebooks (``0*``:
     system, campaign, training), the figures (``1*``-``8*``, which read only the set-up's
     outputs, so they may run side by side), and the notebooks that read the figures' results
     (``9*``: the claims)."""
     first = lambda p: p.name[:1]
-    stages = [[p for p in nbs if first(p) == "0"], [p for p in nbs if first(p) not in "09"],
+    stages = [[p for p in nbs if is_setup(p)], [p for p in nbs if first(p) not in "09"],
               [p for p in nbs if first(p) == "9"]]
     return [s for s in stages if s]
 
@@ -119,7 +124,7 @@ def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bo
         for stage in notebook_stages(nbs):
             # only the figures run side by side: each set-up notebook feeds the next (the
             # campaign before the training that reads it)
-            if jobs == 1 or len(stage) == 1 or stage[0].name[:1] == "0":
+            if jobs == 1 or len(stage) == 1 or is_setup(stage[0]):
                 for nb in stage:
                     execute(nb)
                 continue

@@ -18,13 +18,10 @@ class Switched:
     def __init__(self, first: Controller, second: Controller, switch_frame: int) -> None:
         if switch_frame < 0:
             raise ValueError(f"switch_frame = {switch_frame} must be >= 0")
-        # None (the loop's delay) and 0 (no delay: the oracle) are different latencies
-        if first.latency != second.latency:
-            raise ValueError(f"both controllers of a switch must have the same latency "
-                             f"({first.name!r}: {first.latency}, {second.name!r}: {second.latency})")
+        check_same_latency(first, second)
         self.first, self.second, self.switch_frame = first, second, int(switch_frame)
         self.latency = first.latency
-        self.name = f"{second.name} (after {first.name} until frame {switch_frame})"
+        self.name = switched_name(first, second, switch_frame)
 
     def reset(self, context: ControlContext, batch: int) -> None:
         self.first.reset(context, batch)
@@ -47,3 +44,15 @@ def watch(controller: Controller, obs: Observation) -> None:
         observe(obs)
     else:
         controller.step(obs)
+
+
+def check_same_latency(first: Controller, second: Controller) -> None:
+    """ValueError unless the two controllers of a switch have the same latency. None (the
+    loop's delay) and 0 (no delay: the oracle) are different latencies."""
+    if first.latency != second.latency:
+        raise ValueError(f"both controllers of a switch must have the same latency "
+                         f"({first.name!r}: {first.latency}, {second.name!r}: {second.latency})")
+
+
+def switched_name(first: Controller, second: Controller, switch_frame: int) -> str:
+    return f"{second.name} (after {first.name} until frame {switch_frame})"

@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 from .. import __version__
 from ..config import SystemConfig
 from ..control.base import ControlContext, Controller, Observation
-from ..control.switch import Switched, watch
+from ..control.switch import Switched, check_same_latency, switched_name, watch
 from .atmosphere import LayeredAtmosphere
 from ..batching import matmul_right
 from .calibration import Calibration, best_fit_command, calibrate
@@ -210,9 +210,7 @@ class AOSystem:
             for t in range(switch_frame):
                 kept.append(state.frame(t, warmup))
         for ctrl in controllers:
-            if warmup.latency != ctrl.latency:  # as Switched
-                raise ValueError(f"both controllers of a switch must have the same latency "
-                                 f"({warmup.name!r}: {warmup.latency}, {ctrl.name!r}: {ctrl.latency})")
+            check_same_latency(warmup, ctrl)
             fork = state.clone()
             ctrl.reset(self.context, B)
             with torch.no_grad(), kernels.compile_settings():
@@ -221,7 +219,7 @@ class AOSystem:
                 for t in range(switch_frame, steps):
                     fork.frame(t, ctrl)
             fork.seconds += state.seconds  # the shared frames count for every run
-            yield fork.finish(f"{ctrl.name} (after {warmup.name} until frame {switch_frame})")
+            yield fork.finish(switched_name(warmup, ctrl, switch_frame))
 
     # ------------------------------------------------------------------ recorder
     def _dataset(self, params, controller_name, record, pol, res, fit, rms, ol_rms, cmd_rms, cmd_max, strehl_frame,
