@@ -206,6 +206,18 @@ def residual_metrics(phi: torch.Tensor, surface: torch.Tensor, weight: torch.Ten
     return r, var_nm2.sqrt(), ol, var_nm2 * rad_per_nm * rad_per_nm, re * re + im * im
 
 
+# ---------------------------------------------------------------------------- DFT products
+@fused(0)
+def dft_transpose(g: torch.Tensor) -> torch.Tensor:
+    """``batching.dft_transpose_eager`` compiled, the same values: the eager permute-copy of the
+    small per-subaperture blocks (8 x 2 x 16 floats) runs element by element and cost more
+    than the two matrix products around it (0.95 ms against 0.28 ms compiled per block of 8
+    simulations, AMX machine)."""
+    from aocompanion.batching import dft_transpose_eager
+
+    return dft_transpose_eager(g)
+
+
 # ---------------------------------------------------------------------------- WFS
 def subapertures(field: torch.Tensor, p: int, valid_index: torch.Tensor) -> torch.Tensor:
     """[B, n, n] -> [B, n_valid, p, p]: the p×p blocks of the valid subapertures (row-major
