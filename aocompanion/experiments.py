@@ -76,6 +76,10 @@ class ExperimentPreset:
     budget_magnitudes: tuple[float, ...] = (6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0)
     budget_sims: int = 8  # per (magnitude, wind multiplier) point of the error budget
     closed_loop_sims: int = 25  # per point of the closed-loop training comparison (issue 14)
+    # the engine that runs the dense networks in the loop (aocompanion.models.runtime, one
+    # thread: the figure notebooks run one per core); eager fp32 is the module itself
+    dense_runtime: str = "eager"
+    dense_precision: str = "fp32"
 
     def __post_init__(self) -> None:
         if self.n_sims < 1:
@@ -84,6 +88,23 @@ class ExperimentPreset:
             raise ValueError(f"switch_frame = {self.switch_frame} must be in [0, steps = {self.steps})")
         if self.psd_length_factor < 1:
             raise ValueError(f"psd_length_factor = {self.psd_length_factor} must be >= 1")
+        from .models.runtime import RuntimeSpec
+
+        try:
+            RuntimeSpec(self.dense_runtime, self.dense_precision, 1)
+        except ValueError as err:
+            raise ValueError(f"dense_runtime = {self.dense_runtime!r}, dense_precision = {self.dense_precision!r}: "
+                             f"{err}") from None
+        if self.dense_precision == "int8":
+            raise ValueError("dense_precision = 'int8' needs calibration data, which a controller does not have; "
+                             "use 'fp32' or 'bf16'")
+
+    @property
+    def dense_runtime_kw(self) -> dict:
+        """``load_controller`` keywords for the dense networks ({} for eager fp32, the module itself)."""
+        if self.dense_runtime == "eager" and self.dense_precision == "fp32":
+            return {}
+        return dict(runtime=self.dense_runtime, precision=self.dense_precision, threads=1)
 
 
 EXPERIMENT_PRESETS = {
@@ -102,10 +123,16 @@ EXPERIMENT_PRESETS = {
     # longer PSD runs) behind the shipped paper-width networks; the wind and r0 sweeps and the
     # error budget, whose sizes the paper does not give, at 5 and 2 simulations per point: the
     # figures from the shipped weights must fit an hour on 2 cores, and at ~2 000 simulated
-    # frames/s with 14 controllers the paper-size figures alone take ~3.9 M frames (~35 min)
+    # frames/s with 14 controllers the paper-size figures alone take ~3.9 M frames (~35 min).
+    # The paper-width dense networks run in OpenVINO fp32: at batch 25 a forward pass takes
+    # 67 ms in eager fp32 and 41 ms there (AMX machine, one thread; eager forwards were ~16 %
+    # of a magnitude point of figure 11), the same arithmetic to 3e-6. Not bf16 (8.7 ms): in
+    # closed loop the shipped dense network gains 0.003 K Strehl at magnitude 8 in bf16 (9 of
+    # 10 paired runs), beyond the 0.002 a runtime may move it (control.learned). Both
+    # parities: results/bench/medium_dense_parity.json
     "medium": ExperimentPreset("medium", n_sims=25, steps=500, sweep_sims=5,
                                r0_values_m=(0.05, 0.10, 0.15, 0.20), L0_sims=5, psd_length_factor=20,
-                               budget_sims=2),
+                               budget_sims=2, dense_runtime="openvino", dense_precision="fp32"),
     # the paper's sizes (25 simulations per magnitude, 20x longer PSD runs)
     "paper": ExperimentPreset("paper", n_sims=25, steps=500, L0_sims=5, psd_length_factor=20, budget_sims=25),
 }
@@ -128,10 +155,28 @@ def _missing(what: str, path, missing: str) -> None:
                             f"or pass missing='skip' to make the figure without it")
 
 
+def learned_factory(checkpoint, name: str, preset: str | ExperimentPreset | None = None) -> ControllerFactory:
+    """A factory of the controller of a trained network (a training directory or checkpoint
+    file), named ``name``; a dense network runs in ``preset``'s engine
+    (``ExperimentPreset.dense_runtime`` / ``dense_precision``; None: eager fp32)."""
+    from .control.learned import load_controller
+    from .models.weights import load_checkpoint, resolve_checkpoint
+
+    path = resolve_checkpoint(checkpoint)
+    runtime = {}
+    if preset is not None:
+        runtime = (experiment_preset(preset) if isinstance(preset, str) else preset).dense_runtime_kw
+        if runtime and load_checkpoint(path)["kind"] != "dense":
+            runtime = {}  # the ConvLSTM (and a linear fine-tune) run as they are
+    return lambda p: _named(load_controller(path, name=name, **runtime), name)
+
+
 def standard_controllers(model_dirs: Mapping[str, str] | None = None, gain: float = 0.35,
-                         oracle: bool = True, missing: str = "error") -> dict[str, ControllerFactory]:
+                         oracle: bool = True, missing: str = "error",
+                         preset: str | ExperimentPreset | None = None) -> dict[str, ControllerFactory]:
     """The paper-gain integrator, the oracle and one learned controller per model directory
-    (``{"dense": path, "lstm": path, ...}``).
+    (``{"dense": path, "lstm": path, ...}``); the dense networks in ``preset``'s engine
+    (:func:`learned_factory`).
 
     missing : ``"error"`` (default): a directory without ``best.pt`` is a FileNotFoundError;
         ``"skip"``: it is left out with a warning (a figure made before every model is
@@ -143,14 +188,12 @@ def standard_controllers(model_dirs: Mapping[str, str] | None = None, gain: floa
     for name, path in (model_dirs or {}).items():
         from pathlib import Path
 
-        from .control.learned import load_controller
-
         p = Path(path)
         ckpt = p / "best.pt" if p.is_dir() else p
         if not ckpt.exists():
             _missing(f"trained model {name!r}", ckpt, missing)
             continue
-        ctrls[name] = (lambda p, c=str(ckpt), n=name: _named(load_controller(c), n))
+        ctrls[name] = learned_factory(ckpt, name, preset)
     if oracle:
         ctrls["oracle"] = lambda p: Oracle()
     return ctrls
@@ -179,7 +222,7 @@ def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35
 
     models = preset_models(preset, models)
     base = standard_controllers({m: paths.model_dir(preset, m) for m in models}, gain=gain, oracle=False,
-                                missing=missing)
+                                missing=missing, preset=preset)
     ctrls = {"integrator": base.pop("integrator")}
     if baselines:
         scan = paths.model_dir(preset, "gain_scan") / "gain_scan.nc"
@@ -258,9 +301,10 @@ def run_paired(cfg: SystemConfig, params: SimParams, controllers: Mapping[str, C
     """Run every controller on the same simulations; dims (controller, sim, frame).
 
     Non-reference controllers run a POL integrator of ``gain`` until ``switch_frame``.
-    shared_warmup : simulate those warm-up frames once per batch and fork the loop at the
-        switch (``AOSystem.run_forked``; the same bits as one full run per controller, which
-        ``shared_warmup=False`` runs: tests/test_forked_runs.py).
+    shared_warmup : simulate the atmosphere once per batch for every controller and the
+        warm-up frames once, forking the loop at the switch (``AOSystem.run_forked``; the same
+        bits as one full run per controller, which ``shared_warmup=False`` runs:
+        tests/test_forked_runs.py).
     """
     system = AOSystem.cached(cfg, device)
     B = params.batch
@@ -284,20 +328,20 @@ def run_paired(cfg: SystemConfig, params: SimParams, controllers: Mapping[str, C
             changes = [WindChange(w.frame, w.wind_speed_mps[start:start + sel.batch],
                                   w.wind_dir_deg[start:start + sel.batch]) for w in wind_changes]
         run_kw = dict(steps=steps, burn_in=switch_frame, record_frames=[], psd=psd, wind_changes=changes)
-        switched = []
+        switched, refs = [], []
         for name, factory in controllers.items():
             ctrl = factory(sel)
-            if name in REFERENCE_CONTROLLERS or getattr(ctrl, "latency", None) == 0:
-                parts[name].append(kept(system.run(sel, ctrl, **run_kw), ctrl, start, sel.batch))
-            elif not shared_warmup:
-                ds = system.run(sel, ctrl, warmup=POLIntegrator(gain), switch_frame=switch_frame, **run_kw)
+            is_ref = name in REFERENCE_CONTROLLERS or getattr(ctrl, "latency", None) == 0
+            if not shared_warmup:
+                ds = system.run(sel, ctrl, **run_kw) if is_ref else \
+                    system.run(sel, ctrl, warmup=POLIntegrator(gain), switch_frame=switch_frame, **run_kw)
                 parts[name].append(kept(ds, ctrl, start, sel.batch))
             else:
-                switched.append((name, ctrl))
-        if switched:
+                (refs if is_ref else switched).append((name, ctrl))
+        if switched or refs:
             runs = system.run_forked(sel, POLIntegrator(gain), [c for _, c in switched], switch_frame=switch_frame,
-                                     **run_kw)
-            for (name, ctrl), ds in zip(switched, runs):
+                                     references=[c for _, c in refs], **run_kw)
+            for (name, ctrl), ds in zip(switched + refs, runs):
                 parts[name].append(kept(ds, ctrl, start, sel.batch))
     bar.close()
     out = []

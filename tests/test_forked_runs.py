@@ -1,6 +1,7 @@
 """The shared warm-up (issue 12: the medium figures in an hour). Every run of a paired
 experiment is the same POL-integrator loop until the switch frame, so ``run_paired``
-simulates those frames once per batch and forks the loop there (``AOSystem.run_forked``).
+simulates those frames once per batch and forks the loop there (``AOSystem.run_forked``);
+every run sees the same atmosphere, so its phase is computed once per frame for all of them.
 It is an optimisation only: the results must be those of one full run per controller, bit
 for bit, so every comparison here is exact equality."""
 
@@ -82,12 +83,24 @@ def test_run_forked_equals_a_switched_run_per_controller(gemini):
     kw = dict(steps=30, burn_in=12, psd=True, wind_changes=changes)
     names = ["gain-0.5", "dense", "lstm", "adaptive"]
     f = _factories(gemini)
-    forked = list(gemini.run_forked(p, POLIntegrator(0.35), [f[n](p) for n in names], switch_frame=15, **kw))
-    assert len(forked) == len(names)
+    # the references run from frame 0 on the same atmosphere: the oracle (zero latency, its
+    # slopes measured only for the record) and an integrator of the loop's delay
+    refs = [Oracle(), POLIntegrator(0.2)]
+    forked = list(gemini.run_forked(p, POLIntegrator(0.35), [f[n](p) for n in names], switch_frame=15,
+                                    references=refs, **kw))
+    assert len(forked) == len(names) + len(refs)
     for name, ds in zip(names, forked):
         ref = gemini.run(p, f[name](p), warmup=POLIntegrator(0.35), switch_frame=15, **kw)
         _assert_same(ds, ref, name)
         assert ds.attrs["controller"] == ref.attrs["controller"]
+    for ctrl, ds in zip([Oracle(), POLIntegrator(0.2)], forked[len(names):]):
+        ref = gemini.run(p, ctrl, **kw)
+        _assert_same(ds, ref, ctrl.name)
+        assert ds.attrs["controller"] == ref.attrs["controller"]
+    # unrecorded, the oracle's slopes are not measured at all: nothing else changes
+    quiet = gemini.run(p, Oracle(), record_frames=[], **kw)
+    slopes = ["pol_slopes", "residual_slopes", "best_fit_slopes"]
+    _assert_same(quiet.drop_vars(slopes), forked[len(names)].drop_vars(slopes), "oracle, no record")
     # and the controllers act: after the switch the gain-0.5 loop is not the 0.35 one
     base = gemini.run(p, POLIntegrator(0.35), **kw)
     assert np.array_equal(forked[0].pol_slopes.values[:, :15], base.pol_slopes.values[:, :15])

@@ -181,19 +181,24 @@ class AOSystem:
 
     def run_forked(self, params: SimParams, warmup: Controller, controllers, steps: int | None = None, *,
                    switch_frame: int, burn_in: int | None = None, record_frames=None, psd: bool = False,
-                   wind_changes: list[WindChange] | None = None, noise: bool = True):
+                   wind_changes: list[WindChange] | None = None, noise: bool = True, references=()):
         """``run(params, c, warmup=<a fresh copy of warmup>, switch_frame=...)`` for each ``c`` of
-        ``controllers``, bit for bit, with the warm-up frames simulated once.
+        ``controllers``, and ``run(params, r)`` for each ``r`` of ``references``, bit for bit,
+        with the atmosphere simulated once and the warm-up frames once.
 
         Every run under a warm-up controller is the same simulation until ``switch_frame``: the
         controller that takes over only watches (``Switched``). So the loop runs those frames
         once under ``warmup``, keeps their observations, and forks its state at the switch;
         each controller is reset, shown the kept observations in order (``step``, or
-        ``observe`` where it has one, as under ``Switched``), and runs the rest of its loop from
-        its own copy of the state.
+        ``observe`` where it has one, as under ``Switched``), and runs the rest of its loop
+        from its own copy of the state. The atmosphere does not depend on the control, so one
+        phase screen per frame serves every run: the forks and the references (controllers run
+        from frame 0, e.g. the zero-latency oracle) step frame by frame side by side.
 
-        controllers : the controllers (each is reset when its turn comes).
-        Yields one Dataset per controller, in order (a generator: each is complete when yielded).
+        controllers : the controllers (each is reset at the switch).
+        references : controllers run on their own from frame 0 (reset at the start).
+        Yields one Dataset per controller, then one per reference, in order (a generator; the
+        runs advance together, so every Dataset is made at the end).
         """
         steps, burn_in, record = self._check_run(steps, burn_in, record_frames)
         switch_frame = int(switch_frame)
@@ -202,24 +207,44 @@ class AOSystem:
         delay = self._delay(warmup)
         if delay == 0:
             raise ValueError("run_forked needs a warm-up controller with a loop delay (latency > 0)")
-        B = params.batch
-        warmup.reset(self.context, B)
-        state = _LoopState(self, params, steps, burn_in, record, delay, psd, wind_changes, noise)
-        kept: list[Observation] = []
-        with torch.no_grad(), kernels.compile_settings():
-            for t in range(switch_frame):
-                kept.append(state.frame(t, warmup))
+        controllers, references = list(controllers), list(references)
         for ctrl in controllers:
             check_same_latency(warmup, ctrl)
-            fork = state.clone()
-            ctrl.reset(self.context, B)
-            with torch.no_grad(), kernels.compile_settings():
-                for obs in kept:
-                    watch(ctrl, obs)
-                for t in range(switch_frame, steps):
-                    fork.frame(t, ctrl)
-            fork.seconds += state.seconds  # the shared frames count for every run
+        B = params.batch
+        warmup.reset(self.context, B)
+        trunk = _LoopState(self, params, steps, burn_in, record, delay, psd, wind_changes, noise)
+        refs = []
+        for ref in references:
+            ref_delay = self._delay(ref)
+            ref.reset(self.context, B)
+            refs.append(_LoopState(self, params, steps, burn_in, record, ref_delay, psd, wind_changes, noise,
+                                   atmosphere=False))
+        kept: list[Observation] = []
+        forks = []
+        with torch.no_grad(), kernels.compile_settings():
+            for t in range(steps):
+                phi = trunk.phase(t)
+                if t < switch_frame:
+                    kept.append(trunk.frame(t, warmup, phi))
+                else:
+                    if t == switch_frame:
+                        for ctrl in controllers:
+                            forks.append(trunk.clone(atmosphere=False))
+                            ctrl.reset(self.context, B)
+                            for obs in kept:
+                                watch(ctrl, obs)
+                        kept.clear()
+                    for fork, ctrl in zip(forks, controllers):
+                        fork.frame(t, ctrl, phi)
+                for state, ref in zip(refs, references):
+                    state.frame(t, ref, phi)
+        # the shared frames (the atmosphere; the warm-up for the forks) count for every run
+        for fork, ctrl in zip(forks, controllers):
+            fork.seconds += trunk.seconds
             yield fork.finish(switched_name(warmup, ctrl, switch_frame))
+        for state, ref in zip(refs, references):
+            state.seconds += trunk.sky_seconds
+            yield state.finish(ref.name)
 
     # ------------------------------------------------------------------ recorder
     def _dataset(self, params, controller_name, record, pol, res, fit, rms, ol_rms, cmd_rms, cmd_max, strehl_frame,
@@ -304,14 +329,15 @@ class _LoopState:
     makes the record."""
 
     def __init__(self, system: AOSystem, params: SimParams, steps: int, burn_in: int, record: np.ndarray,
-                 delay: int, psd: bool, wind_changes, noise: bool) -> None:
+                 delay: int, psd: bool, wind_changes, noise: bool, atmosphere: bool = True) -> None:
         cfg = system.cfg
         self.system, self.params, self.steps, self.burn_in, self.delay, self.noise = \
             system, params, steps, burn_in, delay, noise
         self.record = record
         self.rec_pos = {int(f): i for i, f in enumerate(record)}
         B, dev = params.batch, system.device
-        self.atm = system.atmosphere(params)
+        # atmosphere=False: the phase comes from another state's atmosphere (``frame(..., phi)``)
+        self.atm = system.atmosphere(params) if atmosphere else None
         self.seeds = params.seed.to(dev)
         self.photons = system.photons_per_subaperture(params.magnitude).to(dev, torch.float32)
         self.zero_cmd = torch.zeros(B, system.dm.n_act, device=dev)
@@ -330,30 +356,47 @@ class _LoopState:
         self.var_sum = torch.zeros(B, dtype=torch.float64, device=dev)
         self.psd_acc = PSDAccumulator(cfg, system.pupil, dev) if psd else None
         self.seconds = 0.0
+        self.sky_seconds = 0.0  # of it, moving the atmosphere (``phase``)
 
-    def clone(self) -> "_LoopState":
-        """An independent copy (tensors copied; the system and parameters shared)."""
+    def clone(self, atmosphere: bool = True) -> "_LoopState":
+        """An independent copy (tensors copied; the system and parameters shared); without
+        ``atmosphere``, the copy has none and is given the phase by ``frame``."""
         new = copy.copy(self)
-        new.atm = copy.deepcopy(self.atm)
+        new.atm = copy.deepcopy(self.atm) if atmosphere else None
         new.queue = collections.deque(self.queue)  # commands are never changed in place
         for name in ("pol_rec", "res_rec", "fit_rec", "per_frame", "var_sum"):
             setattr(new, name, getattr(self, name).clone())
         new.psf_sum = None if self.psf_sum is None else self.psf_sum.clone()
         new.psd_acc = copy.deepcopy(self.psd_acc)
-        new.seconds = 0.0
+        new.seconds = new.sky_seconds = 0.0
         return new
 
-    def frame(self, t: int, controller: Controller) -> Observation | None:
-        """Frame ``t`` under ``controller``; returns what the controller was shown."""
+    def phase(self, t: int) -> torch.Tensor:
+        """The atmosphere moved to frame ``t`` (the wind changes applied): its piston-free OPD
+        [B, n, n] nm. Called once per frame, in order."""
         t0 = time.perf_counter()
-        system, cfg, atm, sc = self.system, self.system.cfg, self.atm, self.system.science
-        D = system.calibration.interaction_matrix
-        rms, ol_rms, cmd_rms, cmd_max, strehl_frame = self.per_frame.unbind(0)
+        atm, cfg = self.atm, self.system.cfg
+        if atm is None:
+            raise RuntimeError("this loop state has no atmosphere of its own: pass the phase to frame()")
         if t in self.changes:
             atm.set_wind(self.changes[t].wind_speed_mps, self.changes[t].wind_dir_deg)
         if t > 0:
             atm.advance(cfg.loop.dt_s)
-        phi = atm.piston_free_phase_nm(sc.weight)
+        phi = atm.piston_free_phase_nm(self.system.science.weight)
+        dt = time.perf_counter() - t0
+        self.seconds += dt
+        self.sky_seconds += dt
+        return phi
+
+    def frame(self, t: int, controller: Controller, phi: torch.Tensor | None = None) -> Observation | None:
+        """Frame ``t`` under ``controller``; returns what the controller was shown. ``phi``: the
+        atmosphere's OPD at ``t`` (:meth:`phase`), from this state's own atmosphere when None."""
+        if phi is None:
+            phi = self.phase(t)
+        t0 = time.perf_counter()
+        system, sc = self.system, self.system.science
+        D = system.calibration.interaction_matrix
+        rms, ol_rms, cmd_rms, cmd_max, strehl_frame = self.per_frame.unbind(0)
         # s* feeds only the zero-latency references and the record: skip it otherwise
         c_star = s_star = None
         if self.delay == 0 or t in self.rec_pos:
@@ -366,8 +409,12 @@ class _LoopState:
         else:
             c = self.queue.popleft()
         resid, rms[:, t], ol_rms[:, t], var_t, strehl_frame[:, t] = sc.residual(phi, system.dm.surface_nm(c))
-        s_res = system.wfs.measure(resid, self.photons, self.seeds, t, noise=self.noise)
-        s_pol = s_res + matmul_right(c, D.T)
+        if self.delay > 0 or t in self.rec_pos:
+            # a zero-latency reference (oracle, DM best fit) never sees the WFS: its slopes are
+            # only measured for the record. Skipping them changes nothing else: the photon
+            # noise of (simulation, frame) is drawn from its own key, not from a stream
+            s_res = system.wfs.measure(resid, self.photons, self.seeds, t, noise=self.noise)
+            s_pol = s_res + matmul_right(c, D.T)
         if self.delay > 0:
             obs = Observation(t, s_pol, s_res, c, s_star)
             self.queue.append(controller.step(obs))
