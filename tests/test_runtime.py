@@ -184,3 +184,34 @@ def test_onnxruntime_int8_with_calibration_runs_close():
         expected = model(*x)
     # 8-bit activations and weights: a few % RMS
     assert ((got - expected).pow(2).mean().sqrt() / expected.pow(2).mean().sqrt()) < 0.1
+
+
+def test_experiment_presets_run_dense_networks_in_their_engine(tmp_path):
+    """``ExperimentPreset.dense_runtime`` reaches the dense controllers of the experiments (the
+    ConvLSTM stays the eager module), the engine is named in the results' identity, and a bad
+    engine is refused naming the parameter."""
+    from aocompanion import experiments as E
+    from aocompanion.models.weights import save_checkpoint
+
+    ctx = _context()
+    models = _models(ctx.valid_subapertures)
+    for kind, m in models.items():
+        save_checkpoint(tmp_path / kind / "best.pt", {"kind": kind, "model_config": m.config.to_dict(),
+                                                     "mask": ctx.valid_subapertures, "scale_arcsec": SCALE,
+                                                     "model": m.state_dict(), "train_config": {"prior": True}})
+    engine = E.experiment_preset("smoke", dense_runtime="eager", dense_precision="bf16")
+    ctrls = E.standard_controllers({k: tmp_path / k for k in models}, oracle=False, preset=engine)
+    dense, lstm = ctrls["dense"](None), ctrls["lstm"](None)
+    assert dense.runtime == RuntimeSpec("eager", "bf16", 1) and dense.identity() == "dense (eager-bf16-1t)"
+    assert lstm.runtime.is_reference and lstm.identity() == "lstm"
+    # eager fp32 (every preset but medium) is the module itself, as before
+    ref = E.standard_controllers({"dense": tmp_path / "dense"}, oracle=False, preset="smoke")["dense"](None)
+    assert ref.runtime.is_reference and ref.identity() == "dense"
+    slopes = torch.randn(6, 3, ctx.n_slopes, generator=torch.Generator().manual_seed(2)) * 0.2
+    torch.testing.assert_close(_run(ref, ctx, slopes), _run(DenseController(models["dense"], SCALE), ctx, slopes),
+                               rtol=0, atol=0)
+    assert E.experiment_preset("medium").dense_runtime_kw == dict(runtime="openvino", precision="fp32", threads=1)
+    with pytest.raises(ValueError, match="dense_runtime"):
+        E.experiment_preset("smoke", dense_runtime="tensorrt")
+    with pytest.raises(ValueError, match="dense_precision"):
+        E.experiment_preset("smoke", dense_runtime="eager", dense_precision="int8")

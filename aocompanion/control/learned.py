@@ -54,6 +54,10 @@ class _LearnedController:
         self.batch = 0
         self.trainable = False  # set by closed-loop training: steps keep the autograd graph
 
+    def identity(self) -> str:
+        """The name, with the engine when it is not the module itself (results' controllers_json)."""
+        return self.name if self.runtime.is_reference else f"{self.name} ({self.runtime.label})"
+
     def _grad(self):
         """The autograd mode of a step: on only for a trainable eager controller."""
         if self.trainable and not self.runtime.is_reference:
