@@ -13,6 +13,8 @@ import contextlib
 
 import torch
 
+from .sim.kernels import dft_transpose
+
 
 @contextlib.contextmanager
 def single_threaded():
@@ -45,18 +47,8 @@ def separable_dft(e: torch.Tensor, block: torch.Tensor) -> torch.Tensor:
     """W E Wᵀ for a field E given as e = [Re E | Im E] [B, ..., n, 2n] (y, x), W [m, n]
     complex given as ``block = complex_dft_block(W.T)`` [2n, 2m]: two real GEMMs per leading
     index, the x transform first. Returns [B, ..., m(kx), 2m] as [Re | Im] along ky."""
-    from .sim.kernels import dft_transpose
-
     g = matmul_right(e, block)  # [B, ..., y, (re kx | im kx)]
     return matmul_right(dft_transpose(g), block)  # [B, ..., kx, (re ky | im ky)]
-
-
-def dft_transpose_eager(g: torch.Tensor) -> torch.Tensor:
-    """[B, ..., ny, (Re | Im) m] -> [B, ..., m, (Re | Im) ny]: the transposition between the
-    two products of :func:`separable_dft` (``sim.kernels.dft_transpose`` runs it compiled)."""
-    *lead, ny, two_m = g.shape
-    m, nl = two_m // 2, len(lead)
-    return g.reshape(*lead, ny, 2, m).permute(*range(nl), nl + 2, nl + 1, nl).reshape(*lead, m, 2 * ny)
 
 
 def separable_dft_power(amplitude: torch.Tensor, phase_rad: torch.Tensor, block: torch.Tensor) -> torch.Tensor:

@@ -209,13 +209,14 @@ def residual_metrics(phi: torch.Tensor, surface: torch.Tensor, weight: torch.Ten
 # ---------------------------------------------------------------------------- DFT products
 @fused(0)
 def dft_transpose(g: torch.Tensor) -> torch.Tensor:
-    """``batching.dft_transpose_eager`` compiled, the same values: the eager permute-copy of the
-    small per-subaperture blocks (8 x 2 x 16 floats) runs element by element and cost more
-    than the two matrix products around it (0.95 ms against 0.28 ms compiled per block of 8
-    simulations, AMX machine)."""
-    from aocompanion.batching import dft_transpose_eager
-
-    return dft_transpose_eager(g)
+    """[B, ..., ny, (Re | Im) m] -> [B, ..., m, (Re | Im) ny]: the transposition between the
+    two products of ``batching.separable_dft``. Compiled because the eager permute-copy of
+    the small per-subaperture blocks (8 x 2 x 16 floats) runs element by element and cost
+    more than the two matrix products around it (0.95 ms against 0.28 ms compiled per block
+    of 8 simulations, AMX machine); a copy, so the same values either way."""
+    *lead, ny, two_m = g.shape
+    m, nl = two_m // 2, len(lead)
+    return g.reshape(*lead, ny, 2, m).permute(*range(nl), nl + 2, nl + 1, nl).reshape(*lead, m, 2 * ny)
 
 
 # ---------------------------------------------------------------------------- WFS
