@@ -88,23 +88,23 @@ class ExperimentPreset:
             raise ValueError(f"switch_frame = {self.switch_frame} must be in [0, steps = {self.steps})")
         if self.psd_length_factor < 1:
             raise ValueError(f"psd_length_factor = {self.psd_length_factor} must be >= 1")
-        from .models.runtime import RuntimeSpec
+        self.dense_runtime_spec()  # validates the pair, naming both
+
+    def dense_runtime_spec(self):
+        """The dense networks' engine (``control.learned.controller_runtime``), one thread."""
+        from .control.learned import controller_runtime
 
         try:
-            RuntimeSpec(self.dense_runtime, self.dense_precision, 1)
+            return controller_runtime(self.dense_runtime, self.dense_precision, 1)
         except ValueError as err:
             raise ValueError(f"dense_runtime = {self.dense_runtime!r}, dense_precision = {self.dense_precision!r}: "
                              f"{err}") from None
-        if self.dense_precision == "int8":
-            raise ValueError("dense_precision = 'int8' needs calibration data, which a controller does not have; "
-                             "use 'fp32' or 'bf16'")
 
     @property
     def dense_runtime_kw(self) -> dict:
         """``load_controller`` keywords for the dense networks ({} for eager fp32, the module itself)."""
-        if self.dense_runtime == "eager" and self.dense_precision == "fp32":
-            return {}
-        return dict(runtime=self.dense_runtime, precision=self.dense_precision, threads=1)
+        spec = self.dense_runtime_spec()
+        return {} if spec.is_reference else dict(runtime=spec.runtime, precision=spec.precision, threads=spec.threads)
 
 
 EXPERIMENT_PRESETS = {

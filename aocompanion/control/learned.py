@@ -33,6 +33,15 @@ from aocompanion.models.runtime import CompiledPredictor, RuntimeSpec, compile_p
 log = logging.getLogger(__name__)
 
 
+def controller_runtime(runtime: str = "eager", precision: str = "fp32", threads: int | None = None) -> RuntimeSpec:
+    """The engine of a learned controller: a valid ``RuntimeSpec``, and not int8."""
+    spec = RuntimeSpec(runtime, precision, threads)  # validates the three
+    if spec.precision == "int8":
+        raise ValueError("controller precision 'int8' needs calibration data, which a controller "
+                         "does not have; use 'fp32' or 'bf16'")
+    return spec
+
+
 class _LearnedController:
     """Shared part: normalisation, slopes <-> maps, the command matrix."""
 
@@ -45,10 +54,7 @@ class _LearnedController:
         self.model = model.eval()
         self.scale_arcsec = float(scale_arcsec)
         self.name = name
-        self.runtime = RuntimeSpec(runtime, precision, threads)  # validates the three
-        if self.runtime.precision == "int8":
-            raise ValueError("controller precision 'int8' needs calibration data, which a controller "
-                             "does not have; use 'fp32' or 'bf16'")
+        self.runtime = controller_runtime(runtime, precision, threads)
         self._compiled: CompiledPredictor | None = None
         self.context: ControlContext | None = None
         self.batch = 0
