@@ -1,5 +1,5 @@
 """The adaptive (RLS) linear predictor of issue 13: it converges to the batch least-squares fit
-on stationary data, and runs batch-invariantly in the closed loop."""
+on stationary data (its batch invariance: tests/test_batch_invariance.py)."""
 
 from __future__ import annotations
 
@@ -75,18 +75,6 @@ def persistence(gemini):
     w = torch.zeros(basis.shape[1], 20)
     w[:, -1] = 1.0
     return LinearPredictor(basis, w, history=20, lead=2)
-
-
-def test_adaptive_controller_is_batch_invariant(gemini, persistence):
-    params = SimParams.from_config(preset("gemini"), batch=3, seed=4, magnitude=12.0)
-
-    def run(p):
-        ctrl = AdaptiveLinearController(persistence, forgetting=0.99, prior_frames=20.0)
-        return torch.as_tensor(gemini.run(p, ctrl, steps=60, burn_in=10, record_frames=[]).rms_nm.values)
-
-    together = run(params)
-    for i in range(3):
-        assert torch.equal(run(params.select([i]))[0], together[i])
 
 
 def test_adaptive_controller_argument_checks(persistence):

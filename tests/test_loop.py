@@ -36,30 +36,6 @@ def test_one_simulation_alone_equals_itself_in_a_batch(gemini, two_threads, batc
             assert np.array_equal(a[v].values[i], b[v].values[0]), (i, v)
 
 
-def test_learned_controller_alone_matches_itself_in_a_batch_of_13(gemini, two_threads):
-    """A dense CNN (random weights, small width) takes over at frame 10 and closes the loop:
-    alone and in a batch of 13 it agrees to the learned controllers' stated batch tolerance
-    (1e-5 relative, tests/test_learned_controller.py: oneDNN picks other convolution
-    kernels for other batch sizes, so the network alone is not bitwise batch-invariant).
-    Photon noise off: a last-bit change would otherwise flip single photons, which the
-    comparison could not tell from a real batch dependence."""
-    from aocompanion.control.learned import DenseController
-    from aocompanion.models import DenseCNN
-    from aocompanion.models.dense import DenseConfig
-
-    torch.manual_seed(0)
-    net = DenseCNN(DenseConfig(width=8, blocks=2, layers=2, history=5), mask=gemini.wfs.valid)
-    torch.nn.init.normal_(net.head.weight, std=0.02)
-    p = SimParams.from_config(gemini.cfg, batch=13, seed=7, magnitude=torch.linspace(8, 15, 13))
-    kw = dict(steps=30, burn_in=10, warmup=POLIntegrator(), switch_frame=10, noise=False)
-    a = gemini.run(p, DenseController(net, 0.2), **kw)
-    b = gemini.run(p.select([6]), DenseController(net, 0.2), **kw)
-    ref = gemini.run(p.select([6]), POLIntegrator(), steps=30, burn_in=10, noise=False)
-    assert float(np.abs(b.pol_slopes.values[0, 12:] - ref.pol_slopes.values[0, 12:]).max()) > 1e-3  # it acts
-    for v in ("pol_slopes", "rms_nm", "strehl_k"):
-        np.testing.assert_allclose(a[v].values[6], b[v].values[0], rtol=1e-5, atol=1e-6, err_msg=v)
-
-
 def test_same_seed_same_result_twice(gemini):
     p = SimParams.from_config(gemini.cfg, batch=2, seed=9, magnitude=14.0)
     a = gemini.run(p, POLIntegrator(), steps=30, burn_in=5)

@@ -44,16 +44,6 @@ def test_each_simulation_gets_its_bins_filters_and_equals_the_pooled_controller_
     torch.testing.assert_close(ctrl2.predicted_slopes[0], ref.predicted_slopes[0])
 
 
-def test_batch_invariant(gemini, two_bins):
-    na, _ = two_bins
-    params = SimParams.from_config(preset("gemini"), batch=3, seed=6, magnitude=torch.tensor([9.0, 13.0, 15.0]))
-    together = gemini.run(params, NoiseAwareController(na, params.magnitude), steps=25, burn_in=5, record_frames=[])
-    for i in range(3):
-        sel = params.select([i])
-        alone = gemini.run(sel, NoiseAwareController(na, sel.magnitude), steps=25, burn_in=5, record_frames=[])
-        assert torch.equal(torch.as_tensor(alone.rms_nm.values[0]), torch.as_tensor(together.rms_nm.values[i]))
-
-
 def test_save_load_and_damage(tmp_path, two_bins):
     na, _ = two_bins
     path = tmp_path / "na.pt"
