@@ -70,6 +70,12 @@ class _Fused:
     slower). A new configuration (other sizes) or thread count compiles once more.
     """
 
+    # Compilations retried after a failure before the eager fallback. Why: a trace can fail
+    # for a reason outside it (dynamo's "Global grad_mode state changed while dynamo tracing",
+    # seen once in a Dask worker) and then succeed; the eager fallback would give other last
+    # bits than the compiled kernel for the rest of the process.
+    RETRIES = 1
+
     def __init__(self, fn: Callable, batched: tuple[int, ...]) -> None:
         self.fn = fn
         self.batched = batched
@@ -87,17 +93,23 @@ class _Fused:
             self._compiled = torch.compile(self.fn, fullgraph=True)
         for i in self.batched:
             torch._dynamo.maybe_mark_dynamic(args[i], 0)
-        try:
-            if _settings_depth:
-                out = self._compiled(*args)
-            else:
-                with compile_settings():
+        for attempt in range(1 + self.RETRIES):
+            try:
+                with contextlib.nullcontext() if _settings_depth else compile_settings():
                     out = self._compiled(*args)
-        except Exception as err:  # noqa: BLE001 - any backend failure: run eagerly instead
-            log.warning("torch.compile of %s failed (%s: %s); running it eagerly",
-                        self.__name__, type(err).__name__, err)
-            self._failed = True
-            return self.fn(*args)
+                break
+            except Exception as err:  # noqa: BLE001 - any backend failure: retried, then eager
+                # The call came in under no_grad (checked above); a failed trace may leave the
+                # thread's grad mode changed, and every later kernel would then run eagerly.
+                torch.set_grad_enabled(False)
+                if attempt < self.RETRIES:
+                    log.warning("torch.compile of %s failed (%s: %s); compiling it again",
+                                self.__name__, type(err).__name__, err)
+                    continue
+                log.warning("torch.compile of %s failed again (%s: %s); running it eagerly",
+                            self.__name__, type(err).__name__, err)
+                self._failed = True
+                return self.fn(*args)
         return self._checked_output(args, out)
 
     def _checked_output(self, args, out: torch.Tensor) -> torch.Tensor:
