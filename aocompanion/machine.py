@@ -3,8 +3,11 @@ model only, so every benchmark and committed result records it."""
 
 from __future__ import annotations
 
+import functools
 import platform
 import subprocess
+
+import torch
 
 
 # the instruction sets that change which matmul kernels run (and so the last bits of a result,
@@ -65,3 +68,37 @@ def _cpu_name() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown"
+
+
+@functools.lru_cache(maxsize=None)
+def _cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags from /proc/cpuinfo (empty where there is none, e.g. macOS)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def native_bf16(device: str | torch.device = "cpu") -> bool:
+    """Whether ``device`` does bf16 arithmetic natively, i.e. bf16 training can be faster.
+
+    CUDA: ``torch.cuda.is_bf16_supported()``. CPU: oneDNN must have bf16 kernels
+    (``torch.ops.mkldnn._is_mkldnn_bf16_supported()``, which is already true on AVX-512 CPUs
+    that only emulate bf16 by float32 conversion) *and* the CPU must have AMX-BF16 or
+    AVX512-BF16 (/proc/cpuinfo flags ``amx_bf16`` / ``avx512_bf16``); without them bf16 runs
+    but is slower than float32.
+    """
+    device = torch.device(device)
+    if device.type == "cuda":
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    if device.type != "cpu":
+        return False
+    try:
+        mkldnn = torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        mkldnn = False
+    return mkldnn and bool({"amx_bf16", "avx512_bf16"} & _cpu_flags())

@@ -124,6 +124,7 @@ def test_invalid_configurations_name_the_parameter(bad, message):
 
 
 def test_bench_infer_structure():
+    from aocompanion.machine import native_bf16
     from aocompanion.models.bench import bench_infer
 
     result = bench_infer(quick=True, device="cpu")
@@ -136,6 +137,13 @@ def test_bench_infer_structure():
             assert {"eager", "torchscript", "onnxruntime"} <= set(runtimes)
             for r in runtimes.values():
                 assert 0 < r["p50_ms"] <= r["p99_ms"] and r["gflop_s"] > 0
+            for label, r in runtimes.items():
+                if label != "best":
+                    assert 5 <= r["reps"] <= result["_meta"]["reps"], label
+            # bf16 only where the CPU has native bf16 units (emulated bf16 is not a candidate)
+            has_bf16 = any(r.get("precision") == "bf16" for r in runtimes.values())
+            assert has_bf16 == result["_meta"]["native_bf16"] == native_bf16("cpu")
+    assert ("bf16" in result["_meta"]["not_timed"]) == (not native_bf16("cpu"))
 
 
 def test_dense_linear_skip_starts_as_the_newest_frame_and_counts_its_parameters():

@@ -1,4 +1,5 @@
-"""``aoc bench train``: output structure of the training-throughput benchmark (issue 11 §3)."""
+"""``aoc bench train``: output structure of the training-throughput benchmark; bf16 is timed only
+where the CPU has native bf16 units."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import subprocess
 import sys
 
 from aocompanion.train.bench import cpu_model
-from aocompanion.train.trainer import native_bf16
+from aocompanion.machine import native_bf16
 
 
 def test_bench_train_quick_structure():
@@ -21,15 +22,19 @@ def test_bench_train_quick_structure():
     assert meta["cpu_model"] == cpu_model() and meta["cpu_model"] != "unknown"
     assert meta["threads"] == 1 and meta["batch"] == 32 and meta["widths"] == ["quick"]
     assert meta["native_bf16"] == {"cpu": native_bf16("cpu")}
+    timed = ("fp32", "bf16") if native_bf16("cpu") else ("fp32",)
+    assert meta["precisions"] == {"cpu": list(timed)}
+    assert set(meta["not_timed"]["cpu"]) == {"fp32", "bf16"} - set(timed)
     assert set(res["cpu"]) == {"dense", "lstm"}
     for kind, per_width in res["cpu"].items():
         assert set(per_width) == {"quick"}, kind
         entry = per_width["quick"]
-        assert set(entry) == {"fp32", "bf16", "bf16_speedup"}, kind
-        for precision in ("fp32", "bf16"):
+        assert set(entry) == set(timed) | ({"bf16_speedup"} if "bf16" in timed else set()), kind
+        for precision in timed:
             m = entry[precision]
             assert m["samples_per_s"] > 0 and m["reps"] >= 3
             # samples/s is the batch over the median step time
             assert abs(m["samples_per_s"] * m["step_ms_p50"] / 1e3 - 32) < 0.05, (kind, precision)
-        ratio = entry["bf16"]["samples_per_s"] / entry["fp32"]["samples_per_s"]
-        assert abs(entry["bf16_speedup"] - ratio) < 1e-2 * ratio, kind
+        if "bf16" in timed:
+            ratio = entry["bf16"]["samples_per_s"] / entry["fp32"]["samples_per_s"]
+            assert abs(entry["bf16_speedup"] - ratio) < 1e-2 * ratio, kind

@@ -17,7 +17,7 @@ from torch.utils.data import Dataset
 
 from aocompanion.control.base import maps_to_slopes
 from aocompanion.train.checkpoint import CheckpointError, load_checkpoint
-from aocompanion.train import trainer as trainer_module
+from aocompanion import machine as machine_module
 from aocompanion.train.trainer import METRIC_COLUMNS, EpochSampler, TrainConfig, Trainer, native_bf16
 
 
@@ -382,12 +382,12 @@ def test_resume_refuses_another_precision_and_auto_follows_the_cpu(tmp_path, mon
         _small_trainer(tmp_path, precision="bf16").fit(resume=True)
     # auto: bf16 exactly where the CPU has native bf16 (AMX-BF16 / AVX512-BF16 flags)
     assert _small_trainer(tmp_path / "a", precision="auto").precision == ("bf16" if native_bf16() else "fp32")
-    monkeypatch.setattr(trainer_module, "_cpu_flags", lambda: frozenset({"avx2", "avx512f"}))
+    monkeypatch.setattr(machine_module, "_cpu_flags", lambda: frozenset({"avx2", "avx512f"}))
     assert not native_bf16("cpu")
     auto = _small_trainer(tmp_path / "b", precision="auto")
     assert auto.precision == "fp32" and auto.memory_format == torch.contiguous_format
     if torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported():
-        monkeypatch.setattr(trainer_module, "_cpu_flags", lambda: frozenset({"avx512f", "amx_bf16"}))
+        monkeypatch.setattr(machine_module, "_cpu_flags", lambda: frozenset({"avx512f", "amx_bf16"}))
         assert _small_trainer(tmp_path / "c", precision="auto").precision == "bf16"
 
 

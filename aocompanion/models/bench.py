@@ -19,8 +19,10 @@ the open-loop cost of a reduced precision (the closed-loop one is
 runtime, precision and threads. Weights are random (latency does not depend on their values).
 
 Timing: all predictors are built first, then timed in interleaved rounds (each round times every
-entry ``reps / rounds`` times after ``warmup / rounds`` untimed calls), so that a burst of load
-from another process falls on all of them alike. With ``realtime`` (default) the timing thread
+entry ``reps / rounds`` times after ``warmup / rounds`` untimed calls, both cut short after
+``budget_s_per_entry / rounds`` seconds; ``reps`` per entry says how many were timed), so that a
+burst of load from another process falls on all of them alike. bf16 entries are timed only on a
+CPU with native bf16 units (``_meta.not_timed``). With ``realtime`` (default) the timing thread
 runs under ``SCHED_FIFO`` when the OS permits, as a real-time controller's thread would; worker
 threads of the 2-thread entries keep the normal policy. ``_meta`` records the policy used, the
 CPU model, the thread counts, the load average before and after, and entries that could not run.
@@ -37,7 +39,7 @@ import time
 import numpy as np
 import torch
 
-from aocompanion.machine import cpu_model
+from aocompanion.machine import cpu_model, native_bf16
 
 from aocompanion.models.convlstm import ConvLSTMPredictor, LSTMConfig, lstm_step_flops
 from aocompanion.models.dense import DenseCNN, DenseConfig, dense_flops
@@ -62,7 +64,10 @@ def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def _specs(quick: bool, cores: int, device: str) -> list[RuntimeSpec]:
+def _specs(quick: bool, cores: int, device: str, bf16: bool = True) -> list[RuntimeSpec]:
+    """The entries to time; ``bf16`` False leaves out the bf16 ones (a CPU without native bf16
+    units emulates them, many times slower than fp32: not a candidate, and timing them ran the
+    benchmark past 10 minutes on an AVX2-only part)."""
     if device != "cpu":
         return []
     threads = sorted({1, cores})
@@ -74,7 +79,7 @@ def _specs(quick: bool, cores: int, device: str) -> list[RuntimeSpec]:
                   RuntimeSpec("openvino", "bf16", t)]
     if not quick:
         specs += [RuntimeSpec("inductor", "fp32", 1), RuntimeSpec("inductor", "bf16", 1)]
-    return specs
+    return [s for s in specs if bf16 or s.precision != "bf16"]
 
 
 def _build(kind: str, width: str):
@@ -114,19 +119,29 @@ class _Scheduler:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
-def _time_block(fn, reps: int, warmup: int, sync=None) -> np.ndarray:
+def _time_block(fn, reps: int, warmup: int, sync=None, budget_s: float = float("inf"),
+                min_reps: int = 5) -> np.ndarray:
+    """Call times in s: ``warmup`` untimed calls, then ``reps`` timed ones, both cut short once
+    they have taken ``budget_s`` (at least ``min_reps`` timed calls), so that a slow entry on a
+    slow CPU cannot hold the benchmark for many minutes."""
+    start = time.perf_counter()
     for _ in range(warmup):
         fn()
+        if time.perf_counter() - start > budget_s / 4:
+            break
     if sync:
         sync()
-    times = np.empty(reps)
+    times = []
+    start = time.perf_counter()
     for i in range(reps):
         t0 = time.perf_counter()
         fn()
         if sync:
             sync()
-        times[i] = time.perf_counter() - t0
-    return times
+        times.append(time.perf_counter() - t0)
+        if i + 1 >= min_reps and time.perf_counter() - start > budget_s:
+            break
+    return np.asarray(times)
 
 
 def _deviation(out: tuple[torch.Tensor, ...], ref: tuple[torch.Tensor, ...]) -> dict:
@@ -136,7 +151,7 @@ def _deviation(out: tuple[torch.Tensor, ...], ref: tuple[torch.Tensor, ...]) -> 
 
 
 def _cpu_entries(kind: str, width: str, specs: list[RuntimeSpec], reps: int, warmup: int, rounds: int,
-                 sched: _Scheduler, errors: list[str]) -> dict:
+                 sched: _Scheduler, errors: list[str], budget_s: float = float("inf")) -> dict:
     model, inputs, flops = _build(kind, width)
     with torch.inference_mode():
         ref = export_module(model, kind)[0](*inputs)
@@ -168,11 +183,12 @@ def _cpu_entries(kind: str, width: str, specs: list[RuntimeSpec], reps: int, war
             # the thread count is set outside the timed calls, so _Threads inside does nothing
             torch.set_num_threads(spec.threads)
             with sched:
-                times[label].append(_time_block(lambda: pred(*inputs), per_round, warm_round))
+                times[label].append(_time_block(lambda: pred(*inputs), per_round, warm_round,
+                                                budget_s=budget_s / rounds))
     for label, chunks in times.items():
         t = np.concatenate(chunks)
         p50, p99 = float(np.percentile(t, 50) * 1e3), float(np.percentile(t, 99) * 1e3)
-        out[label].update({"p50_ms": round(p50, 4), "p99_ms": round(p99, 4),
+        out[label].update({"p50_ms": round(p50, 4), "p99_ms": round(p99, 4), "reps": int(t.size),
                            "gflop_s": round(flops / (p50 * 1e-3) / 1e9, 2)})
     cores = max((s.threads for s, _ in built.values()), default=1)
     for name in LEGACY:
@@ -235,13 +251,19 @@ def bench_infer(quick: bool = False, device: str | None = None, realtime: bool =
         if device == "cuda" and not torch.cuda.is_available():
             raise ValueError("device 'cuda' requested but CUDA is not available")
         devices = [device]
-    reps, warmup, rounds = (20, 5, 1) if quick else (2000, 200, 4)
+    # at most ``budget`` seconds of calls per entry (warm-up included): 2000 calls of the
+    # paper-width ConvLSTM step would take minutes on an AVX2-only part
+    reps, warmup, rounds, budget = (20, 5, 1, 2.0) if quick else (2000, 200, 4, 3.0)
+    bf16 = native_bf16("cpu")
     threads = torch.get_num_threads()
     cores = _cores()
     sched = _Scheduler(realtime)
     errors: list[str] = []
     result: dict = {"_meta": {"threads": cores, "thread_counts": sorted({1, cores}), "reps": reps,
-                              "warmup": warmup, "rounds": rounds, "batch": 1, "torch": torch.__version__,
+                              "warmup": warmup, "rounds": rounds, "budget_s_per_entry": budget, "batch": 1,
+                              "torch": torch.__version__, "native_bf16": bf16,
+                              "not_timed": ({} if bf16 else {"bf16": "no native bf16 units on this CPU: emulated, "
+                                                                     "many times slower than fp32"}),
                               "cpu_model": cpu_model(), "sched_policy": sched.policy,
                               "loadavg_before": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
                               "gflop_per_call": {w: {"dense": round(dense_flops(c["dense"]) / 1e9, 4),
@@ -250,8 +272,9 @@ def bench_infer(quick: bool = False, device: str | None = None, realtime: bool =
     try:
         for dev in devices:
             if dev == "cpu":
-                specs = _specs(quick, cores, dev)
-                result[dev] = {kind: {width: _cpu_entries(kind, width, specs, reps, warmup, rounds, sched, errors)
+                specs = _specs(quick, cores, dev, bf16=bf16)
+                result[dev] = {kind: {width: _cpu_entries(kind, width, specs, reps, warmup, rounds, sched, errors,
+                                                          budget_s=budget)
                                       for width in WIDTHS} for kind in ("dense", "lstm")}
             else:
                 torch.set_num_threads(cores)

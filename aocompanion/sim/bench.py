@@ -6,7 +6,8 @@ atmosphere's initial screens to the returned record, divided into B × steps. Be
 ``loop_frames_per_s`` (frame loop only, from the difference of a long and a 2-frame run),
 ``setup_s`` (initial screens and the rest of a run's set-up) and, at the largest batch, one
 row per guide-star magnitude (the photon-noise cost depends on the flux). Medians over
-repeats (the machines are shared and noisy). The per-part split times each stage of one
+repeats (the machines are shared and noisy), fewer where a run is long (``RUN_BUDGET_S``), so
+that the benchmark ends within a few minutes on any CPU. The per-part split times each stage of one
 loop iteration in isolation on the same batch, in ms per batched frame.
 
 Threads: all cores this process may use (as the loop runs in a campaign worker), reported
@@ -37,7 +38,9 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def _median_time(fn, device, repeats: int) -> float:
+def _median_time(fn, device, repeats: int, budget_s: float = float("inf")) -> float:
+    """Median of up to ``repeats`` timings of ``fn``; no further repeat is started once another
+    would take the total past ``budget_s`` (one at least)."""
     times = []
     for _ in range(repeats):
         _sync(device)
@@ -45,6 +48,8 @@ def _median_time(fn, device, repeats: int) -> float:
         fn()
         _sync(device)
         times.append(time.perf_counter() - t)
+        if sum(times) + times[-1] > budget_s:
+            break
     return statistics.median(times)
 
 
@@ -81,6 +86,12 @@ def _parts(system: AOSystem, B: int, repeats: int) -> dict[str, float]:
     return out
 
 
+# seconds of whole-run repeats per (batch, magnitude) beyond the first: a paper-length run at
+# B = 64 takes ~45 s on an AVX2-only part, and three of them per magnitude held the benchmark
+# past 5 minutes there
+RUN_BUDGET_S = 60.0
+
+
 def _rates(system: AOSystem, B: int, magnitude: float, steps: int, burn_in: int, repeats: int) -> dict:
     p = SimParams.from_config(system.cfg, batch=B, magnitude=magnitude)
 
@@ -90,7 +101,7 @@ def _rates(system: AOSystem, B: int, magnitude: float, steps: int, burn_in: int,
     t0 = time.perf_counter()
     run(3, 1)()  # compiles the kernels for this configuration and batch on first use
     first = time.perf_counter() - t0
-    whole = _median_time(run(steps, burn_in), system.device, repeats)
+    whole = _median_time(run(steps, burn_in), system.device, repeats, RUN_BUDGET_S)
     short = _median_time(run(2, 1), system.device, repeats)
     loop = max(whole - short, 1e-9)
     return {"frames_per_s": round(B * steps / whole, 1),

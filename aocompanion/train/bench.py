@@ -21,7 +21,8 @@ and their ratio stays meaningful; each step is timed with ``time.perf_counter`` 
 ``cuda.synchronize`` on CUDA). The number of repetitions adapts to the step time (at least
 ``min_reps``, about ``budget_s`` seconds per (model, width)). Reported per precision: the
 median step time in ms and ``samples_per_s`` = batch / median; per (model, width)
-``bf16_speedup`` = bf16 samples/s / fp32 samples/s. ``_meta`` gives the CPU model (lscpu
+``bf16_speedup`` = bf16 samples/s / fp32 samples/s. bf16 is timed only where the device has
+native bf16 units (``_meta.precisions``; ``_meta.not_timed`` says why another was left out). ``_meta`` gives the CPU model (lscpu
 "Model name"), torch's thread count, whether the device has native bf16, the batch and the
 timing settings. ``quick``: the quick widths only, fewer repetitions (for tests, ~10 s).
 """
@@ -36,10 +37,10 @@ import time
 import torch
 from torch.utils.data import Dataset
 
-from aocompanion.machine import cpu_model
+from aocompanion.machine import cpu_model, native_bf16
 from aocompanion.models.bench import WIDTHS
 from aocompanion.train.presets import PRESETS
-from aocompanion.train.trainer import TrainConfig, Trainer, native_bf16
+from aocompanion.train.trainer import TrainConfig, Trainer
 
 log = logging.getLogger(__name__)
 
@@ -75,13 +76,22 @@ def _trainer(kind: str, width: str, precision: str, device: torch.device, data: 
     return Trainer(cfg, data, None, out_dir, device=str(device))
 
 
+def precisions_timed(device: torch.device) -> tuple[str, ...]:
+    """The precisions worth timing on ``device``: bf16 only where it is native (``native_bf16``);
+    elsewhere it is emulated through float32 conversions, many times slower than fp32, and
+    timing it ran the benchmark past 15 minutes on an AVX2-only part."""
+    return PRECISIONS if native_bf16(device) else ("fp32",)
+
+
 def _measure(kind: str, width: str, device: torch.device, *, warmup: int, min_reps: int, max_reps: int,
              budget_s: float) -> dict:
-    """{precision: {samples_per_s, step_ms_p50, reps}, bf16_speedup} for one model and width."""
+    """{precision: {samples_per_s, step_ms_p50, reps}, bf16_speedup} for one model and width
+    (bf16 and the speed-up only where :func:`precisions_timed` includes it)."""
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     data = _RandomSamples(BATCH, history=WIDTHS[width][kind].history)
+    precisions = precisions_timed(device)
     with tempfile.TemporaryDirectory(prefix="aoc-bench-train-") as tmp:
-        trainers = {p: _trainer(kind, width, p, device, data, tmp) for p in PRECISIONS}
+        trainers = {p: _trainer(kind, width, p, device, data, tmp) for p in precisions}
         x0, y0 = data.x, data.y
         batches = {p: t._batch(x0, y0) for p, t in trainers.items()}
 
@@ -93,7 +103,7 @@ def _measure(kind: str, width: str, device: torch.device, *, warmup: int, min_re
             return time.perf_counter() - t0
 
         last = {}
-        for p in PRECISIONS:
+        for p in precisions:
             spent = 0.0
             # at least two warm-up steps (the first one builds oneDNN's primitives), fewer
             # than ``warmup`` when they would eat more than a quarter of the budget
@@ -103,17 +113,18 @@ def _measure(kind: str, width: str, device: torch.device, *, warmup: int, min_re
                 if i >= 1 and spent > budget_s / 4:
                     break
         reps = int(min(max_reps, max(min_reps, budget_s // max(sum(last.values()), 1e-9))))
-        times: dict[str, list[float]] = {p: [] for p in PRECISIONS}
+        times: dict[str, list[float]] = {p: [] for p in precisions}
         for _ in range(reps):
-            for p in PRECISIONS:  # take turns: a load change hits both precisions alike
+            for p in precisions:  # take turns: a load change hits both precisions alike
                 times[p].append(step(p))
     out: dict = {}
-    for p in PRECISIONS:
+    for p in precisions:
         med = statistics.median(times[p])
         out[p] = {"samples_per_s": round(BATCH / med, 2), "step_ms_p50": round(med * 1e3, 3), "reps": reps}
-    out["bf16_speedup"] = round(out["bf16"]["samples_per_s"] / out["fp32"]["samples_per_s"], 3)
-    log.info("%s %s %s: fp32 %.1f, bf16 %.1f samples/s (x%.2f)", device, kind, width,
-             out["fp32"]["samples_per_s"], out["bf16"]["samples_per_s"], out["bf16_speedup"])
+    if "bf16" in out:
+        out["bf16_speedup"] = round(out["bf16"]["samples_per_s"] / out["fp32"]["samples_per_s"], 3)
+    log.info("%s %s %s: %s", device, kind, width,
+             ", ".join(f"{p} {out[p]['samples_per_s']:.1f} samples/s" for p in precisions))
     return out
 
 
@@ -135,6 +146,9 @@ def bench_train(quick: bool = False, device: str | None = None) -> dict:
             "torch": torch.__version__,
             "batch": BATCH,
             "native_bf16": {str(d): native_bf16(d) for d in devices},
+            "precisions": {str(d): list(precisions_timed(d)) for d in devices},
+            "not_timed": {str(d): {p: "no native bf16 units on this device: emulated, many times slower than fp32"
+                                   for p in PRECISIONS if p not in precisions_timed(d)} for d in devices},
             "widths": list(widths),
             "step": "Trainer._train_step: predictor L1 + gamma x adversarial and discriminator, each with Adam",
             "timing": {**timing, "statistic": "median step time; precisions take turns"},
