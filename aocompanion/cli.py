@@ -44,6 +44,7 @@ BENCHES: dict[str, str] = {
     "train": "aocompanion.train.bench:bench_train",
     "linear": "aocompanion.control.bench:bench_linear",
     "closed-loop": "aocompanion.train.closed_loop_bench:bench_closed_loop",
+    "experiment": "aocompanion.experiment_bench:bench_experiment",
 }
 
 

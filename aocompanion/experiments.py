@@ -212,20 +212,28 @@ def preset_models(preset: str, models=("dense", "lstm")) -> tuple[str, ...]:
 
 
 def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35, oracle: bool = True,
-                       baselines: bool = True, missing: str = "error") -> dict[str, ControllerFactory]:
+                       baselines: bool = True, missing: str = "error",
+                       models_dir=None) -> dict[str, ControllerFactory]:
     """``standard_controllers`` with the models trained for ``preset`` (``paths.model_dir``;
     ``models`` plus the preset's second pair, :func:`preset_models`)
     and, with ``baselines``, the optimised-gain integrator, the linear predictor fitted by
     ``02_training``, its adaptive (RLS) version, the noise-aware (per flux bin) one and the
-    spatio-temporal (neighbourhood filter) one; ``missing`` as in :func:`standard_controllers` for each of them."""
+    spatio-temporal (neighbourhood filter) one; ``missing`` as in :func:`standard_controllers` for each of them.
+    ``models_dir``: where the models are instead of ``paths.data_dir(preset) / "models"`` (as
+    ``models.shipped.install(preset, models_dir)`` lays them out)."""
+    from pathlib import Path
+
     from . import paths
 
+    def model_dir(name: str) -> Path:
+        return Path(models_dir) / name if models_dir is not None else paths.model_dir(preset, name)
+
     models = preset_models(preset, models)
-    base = standard_controllers({m: paths.model_dir(preset, m) for m in models}, gain=gain, oracle=False,
+    base = standard_controllers({m: model_dir(m) for m in models}, gain=gain, oracle=False,
                                 missing=missing, preset=preset)
     ctrls = {"integrator": base.pop("integrator")}
     if baselines:
-        scan = paths.model_dir(preset, "gain_scan") / "gain_scan.nc"
+        scan = model_dir("gain_scan") / "gain_scan.nc"
         if scan.exists():
             from .control.gain_scan import OptimisedIntegrator, best_gains
 
@@ -233,7 +241,7 @@ def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35
             ctrls["integrator_opt"] = lambda p, t=table: OptimisedIntegrator(t, p.magnitude, p.r0_m)
         else:
             _missing("gain scan (optimised integrator)", scan, missing)
-        lin = paths.model_dir(preset, "linear") / "linear.pt"
+        lin = model_dir("linear") / "linear.pt"
         if lin.exists():
             from .control.linear import LinearPredictiveController, LinearPredictor
 
@@ -250,7 +258,7 @@ def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35
                 adapt=adapt_from_photons(AOSystem.cached(system_preset()).photons_per_subaperture(p.magnitude))))
         else:
             _missing("linear predictor", lin, missing)
-        na = paths.model_dir(preset, "linear") / "noise_aware.pt"
+        na = model_dir("linear") / "noise_aware.pt"
         if na.exists():
             from .control.noise_aware_linear import NoiseAwareController, NoiseAwareLinearPredictor
 
@@ -258,7 +266,7 @@ def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35
             ctrls["linear_noise_aware"] = lambda p, q=na_pred: _guarded(NoiseAwareController(q, p.magnitude))
         else:
             _missing("noise-aware linear predictor", na, missing)
-        st = paths.model_dir(preset, "linear") / "spatiotemporal.pt"
+        st = model_dir("linear") / "spatiotemporal.pt"
         if st.exists():
             from .control.spatiotemporal_linear import SpatioTemporalController, SpatioTemporalPredictor
 
