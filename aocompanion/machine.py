@@ -102,3 +102,37 @@ def native_bf16(device: str | torch.device = "cpu") -> bool:
     except (AttributeError, RuntimeError):
         mkldnn = False
     return mkldnn and bool({"amx_bf16", "avx512_bf16"} & _cpu_flags())
+
+
+def nominal_ghz() -> float | None:
+    """The CPU clock /proc/cpuinfo reports ("cpu MHz"), in GHz; None where it reports none. On
+    a virtual machine this is the host's nominal clock, not the turbo one."""
+    try:
+        return float(_cpuinfo()["cpu MHz"]) / 1e3
+    except (KeyError, ValueError):
+        return None
+
+
+def flop_per_cycle(precision: str = "fp32") -> int:
+    """Peak FLOP per cycle and core of the widest unit the CPU's flags show: fp32 64 with
+    AVX-512F (two 16-lane FMA pipes), 32 with AVX2 + FMA (two 8-lane pipes), else 8; bf16 1024
+    with AMX-BF16 (one TMUL tile product a cycle), 128 with AVX512-BF16, else as fp32. An
+    estimate: a VM does not show how many FMA pipes the core has (one on some AVX-512 parts)."""
+    flags = _cpu_flags()
+    if precision == "bf16":
+        if "amx_bf16" in flags:
+            return 1024
+        if "avx512_bf16" in flags:
+            return 128
+    if "avx512f" in flags:
+        return 64
+    if "avx2" in flags and "fma" in flags:
+        return 32
+    return 8
+
+
+def peak_gflop_s(precision: str = "fp32", threads: int = 1) -> float | None:
+    """Nominal peak GFLOP/s of ``threads`` cores: :func:`nominal_ghz` x :func:`flop_per_cycle`
+    x threads (None where the clock is unknown)."""
+    ghz = nominal_ghz()
+    return None if ghz is None else round(ghz * flop_per_cycle(precision) * threads, 1)

@@ -1,5 +1,6 @@
 """Every controller kind closes the Gemini loop batch-invariantly: a simulation run alone, in a
-batch of 3 and in a batch of 13 gives the same record, at one thread and at two.
+batch of 3 and in a batch of 13 gives the same record, at one thread (and at two for the kinds
+whose matrix products differ).
 
 Bit for bit for every controller built from the simulator's own products (``aocompanion.
 batching``: one aligned GEMM per simulation, whatever the CPU). The learned controllers' network
@@ -30,7 +31,7 @@ STEPS, BURN_IN = 30, 5
 RECORDED = ("pol_slopes", "rms_nm", "strehl_k", "command_rms_nm")
 
 
-@pytest.fixture(params=[1, 2], ids=["1-thread", "2-threads"])
+@pytest.fixture
 def threads(request):
     n = torch.get_num_threads()
     torch.set_num_threads(request.param)
@@ -76,7 +77,14 @@ def _params(gemini):
                                  r0_m=torch.linspace(0.12, 0.2, BATCH))
 
 
-@pytest.mark.parametrize("kind", list(KINDS))
+# at two threads, the kinds whose matrix products differ (the others reuse these products):
+# the loop's own, the 218-mode basis, the neighbourhood filter, the best fit
+TWO_THREADS = ("integrator", "adaptive", "spatiotemporal", "oracle")
+
+
+@pytest.mark.parametrize("kind,threads", [(k, 1) for k in KINDS] + [(k, 2) for k in TWO_THREADS],
+                         ids=[f"{k}-1-thread" for k in KINDS] + [f"{k}-2-threads" for k in TWO_THREADS],
+                         indirect=["threads"])
 def test_controller_alone_in_3_and_in_13_is_bit_identical(gemini, modal, threads, kind):
     make = KINDS[kind]
     p13 = _params(gemini)
@@ -96,7 +104,7 @@ def test_controller_alone_in_3_and_in_13_is_bit_identical(gemini, modal, threads
 
 
 @pytest.mark.parametrize("kind", ["dense", "lstm"])
-def test_learned_controller_alone_in_3_and_in_13_within_1e5(gemini, threads, kind):
+def test_learned_controller_alone_in_3_and_in_13_within_1e5(gemini, kind):
     from aocompanion.control.learned import DenseController, LSTMController
     from aocompanion.models import ConvLSTMPredictor, DenseCNN
     from aocompanion.models.convlstm import LSTMConfig

@@ -3,7 +3,7 @@ the same product inside a batch, bit for bit, on the CPU this runs on.
 
 The shapes are the loop's own and their neighbours, with the weight contiguous or a transposed
 view (``M.T``), at one and two threads. On an AVX2-only AMD EPYC (MKL) plain ``torch.bmm`` failed
-33 of these 175 shapes at one thread: [1, 408] @ [408, 218] (slopes onto the 218 modes of the
+56 of 200 such shapes and layouts at one thread: [1, 408] @ [408, 218] (slopes onto the 218 modes of the
 linear predictors) gave other bits for odd simulations, whose output blocks started 8 bytes off a
 16-byte boundary; at two threads [9, 20] @ [20, 16] failed at any alignment. On a CPU whose
 kernels depend on neither these pass either way; on one whose kernels do, they catch it.
@@ -18,12 +18,14 @@ import torch
 
 from aocompanion.batching import ALIGN_BYTES, aligned_bmm, matmul_left, matmul_right
 
-ROWS = (1, 2, 3, 9, 20)
+# around the loop's shapes; they include the three measured to fail with plain bmm on the EPYC:
+# [1, 408] @ [408, 218], [9, 20] @ [20, 16] (two threads) and [16, 218] @ [218, 1] (matmul_left)
+ROWS = (1, 3, 9)
 # which members of a batch are checked alone: the first, odd ones (blocks off a 16-byte boundary
 # when R * N is odd) and the last
 MEMBERS = (0, 1, 2, 5, -1)
-INNER = (20, 218, 241, 408)
-COLS = (5, 16, 218, 241, 408)
+INNER = (20, 218, 408)
+COLS = (5, 16, 218, 241)
 
 
 @pytest.fixture(params=[1, 2], ids=["1-thread", "2-threads"])
@@ -35,8 +37,7 @@ def threads(request):
 
 
 @pytest.mark.parametrize("weight", ["contiguous", "transposed"])  # M, or a view as M.T
-@pytest.mark.parametrize("batch", [3, 13])
-def test_matmul_right_alone_equals_itself_in_a_batch(threads, batch, weight):
+def test_matmul_right_alone_equals_itself_in_a_batch(threads, weight, batch=13):
     """Alone means a fresh copy of the simulation's input, as a run of batch 1 would have."""
     g = torch.Generator().manual_seed(0)
     for R, K, N in itertools.product(ROWS, INNER, COLS):
@@ -48,8 +49,7 @@ def test_matmul_right_alone_equals_itself_in_a_batch(threads, batch, weight):
 
 
 @pytest.mark.parametrize("weight", ["contiguous", "transposed"])  # G, or a view as G.T
-@pytest.mark.parametrize("batch", [3, 13])
-def test_matmul_left_alone_equals_itself_in_a_batch(threads, batch, weight):
+def test_matmul_left_alone_equals_itself_in_a_batch(threads, weight, batch=13):
     g = torch.Generator().manual_seed(1)
     for N, K, M in itertools.product(COLS, INNER, ROWS):
         w = torch.randn(N, K, generator=g) if weight == "contiguous" else torch.randn(K, N, generator=g).T

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -46,16 +47,23 @@ def test_simulate_rejects_bad_input_naming_the_parameter(argv, word, capsys):
     assert word in err, err
 
 
+def _one_cpu() -> None:
+    """Run the child on one CPU: a benchmark takes every core it may use, and two threads
+    beside the other test worker spin against each other (a quick bench took 205 s so)."""
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+
+
 def test_bench_sim_quick_structure():
     out = subprocess.run([sys.executable, "-m", "aocompanion.cli", "bench", "sim", "--quick", "--json"],
-                         capture_output=True, text=True, check=True)
+                         capture_output=True, text=True, check=True, preexec_fn=_one_cpu)
     res = json.loads(out.stdout)
     assert set(res["frames_per_s"]) == {"1", "64"} and all(v > 0 for v in res["frames_per_s"].values())
     assert res["device"] == "cpu"
     assert "wfs_total_ms" in res["devices"]["cpu"]["parts_ms_per_frame"]["64"]
     assert set(res["by_magnitude"]) == {"8", "12", "16"}
     assert all(r["frames_per_s"] > 0 and r["photons_per_subaperture"] > 0 for r in res["by_magnitude"].values())
-    assert res["cpu_model"] and res["torch_threads"] >= 1
+    assert res["cpu_model"] and res["torch_threads"] == 1  # the cores it may use: one here
 
 
 def test_fit_linear_then_train_on_it_from_the_command_line(tmp_path, capsys):

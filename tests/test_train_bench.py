@@ -8,14 +8,24 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from aocompanion.train.bench import cpu_model
 from aocompanion.machine import native_bf16
+
+
+def _one_cpu() -> None:
+    """One CPU for the child: it times every core it may use, and two threads beside the other
+    test worker spin against each other."""
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 
 
 def test_bench_train_quick_structure():
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     out = subprocess.run([sys.executable, "-m", "aocompanion.cli", "bench", "train", "--quick", "--json",
-                          "--device", "cpu"], capture_output=True, text=True, check=True, env=env, timeout=300)
+                          "--device", "cpu"], capture_output=True, text=True, check=True, env=env, timeout=300,
+                         preexec_fn=_one_cpu)
     res = json.loads(out.stdout)
     assert set(res) == {"_meta", "cpu"}
     meta = res["_meta"]
@@ -29,7 +39,7 @@ def test_bench_train_quick_structure():
     for kind, per_width in res["cpu"].items():
         assert set(per_width) == {"quick"}, kind
         entry = per_width["quick"]
-        assert set(entry) == set(timed) | ({"bf16_speedup"} if "bf16" in timed else set()), kind
+        assert set(entry) == set(timed) | {"by_threads", "gflop_per_sample"} | ({"bf16_speedup"} if "bf16" in timed else set()), kind
         for precision in timed:
             m = entry[precision]
             assert m["samples_per_s"] > 0 and m["reps"] >= 3
@@ -38,3 +48,17 @@ def test_bench_train_quick_structure():
         if "bf16" in timed:
             ratio = entry["bf16"]["samples_per_s"] / entry["fp32"]["samples_per_s"]
             assert abs(entry["bf16_speedup"] - ratio) < 1e-2 * ratio, kind
+        # at one thread and at all cores; the top level is the all-cores run
+        counts = meta["thread_counts"]
+        assert counts == [1]  # one thread and all the cores it may use: one here
+        assert set(entry["by_threads"]) == {str(t) for t in counts}
+        for t, run in entry["by_threads"].items():
+            assert all(run[p]["threads"] == int(t) for p in timed)
+        assert entry["fp32"] == entry["by_threads"][str(max(counts))]["fp32"]
+        # the step's FLOPs (the quick dense CNN: a few hundredths of a GFLOP per sample) and the
+        # achieved rate below the nominal peak (1.5: the turbo clock is not the nominal one)
+        assert 0.001 < entry["gflop_per_sample"] < 1.0, kind
+        m = entry["fp32"]
+        assert m["gflop_s"] == pytest.approx(entry["gflop_per_sample"] * m["samples_per_s"], rel=0.02)
+        if meta["peak"]["ghz"]:
+            assert 0 < m["peak_fraction"] < 1.5, (kind, m)

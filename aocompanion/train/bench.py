@@ -22,7 +22,11 @@ and their ratio stays meaningful; each step is timed with ``time.perf_counter`` 
 ``min_reps``, about ``budget_s`` seconds per (model, width)). Reported per precision: the
 median step time in ms and ``samples_per_s`` = batch / median; per (model, width)
 ``bf16_speedup`` = bf16 samples/s / fp32 samples/s. bf16 is timed only where the device has
-native bf16 units (``_meta.precisions``; ``_meta.not_timed`` says why another was left out). ``_meta`` gives the CPU model (lscpu
+native bf16 units (``_meta.precisions``; ``_meta.not_timed`` says why another was left out).
+On the CPU every (model, width) is timed at one thread and at all cores (``by_threads``; the
+top-level precision entries are the all-cores ones). ``gflop_per_sample``: the step's
+convolution and matrix-product FLOPs (``FlopCounterMode``) per sample; per precision ``gflop_s``
+achieved and ``peak_fraction`` of the nominal peak (``_meta.peak`` says how it is derived). ``_meta`` gives the CPU model (lscpu
 "Model name"), torch's thread count, whether the device has native bf16, the batch and the
 timing settings. ``quick``: the quick widths only, fewer repetitions (for tests, ~10 s).
 """
@@ -30,6 +34,7 @@ timing settings. ``quick``: the quick widths only, fewer repetitions (for tests,
 from __future__ import annotations
 
 import logging
+import os
 import statistics
 import tempfile
 import time
@@ -37,7 +42,7 @@ import time
 import torch
 from torch.utils.data import Dataset
 
-from aocompanion.machine import cpu_model, native_bf16
+from aocompanion.machine import cpu_model, flop_per_cycle, native_bf16, nominal_ghz, peak_gflop_s
 from aocompanion.models.bench import WIDTHS
 from aocompanion.train.presets import PRESETS
 from aocompanion.train.trainer import TrainConfig, Trainer
@@ -83,13 +88,42 @@ def precisions_timed(device: torch.device) -> tuple[str, ...]:
     return PRECISIONS if native_bf16(device) else ("fp32",)
 
 
+def step_gflop(kind: str, width: str, device: torch.device | str = "cpu") -> float:
+    """GFLOP of one training step at batch 32 (predictor and discriminator, forward and
+    backward; Adam not counted), by ``torch.utils.flop_counter.FlopCounterMode`` (convolutions
+    and matrix products)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    data = _RandomSamples(BATCH, history=WIDTHS[width][kind].history)
+    with tempfile.TemporaryDirectory(prefix="aoc-bench-train-") as tmp:
+        t = _trainer(kind, width, "fp32", torch.device(device), data, tmp)
+        batch = t._batch(data.x, data.y)
+        counter = FlopCounterMode(display=False)
+        with counter:
+            t._train_step(*batch)
+    return counter.get_total_flops() / 1e9
+
+
 def _measure(kind: str, width: str, device: torch.device, *, warmup: int, min_reps: int, max_reps: int,
-             budget_s: float) -> dict:
-    """{precision: {samples_per_s, step_ms_p50, reps}, bf16_speedup} for one model and width
-    (bf16 and the speed-up only where :func:`precisions_timed` includes it)."""
+             budget_s: float, gflop: float | None = None, threads: int | None = None) -> dict:
+    """{precision: {samples_per_s, step_ms_p50, reps[, gflop_s, peak_fraction]}, bf16_speedup}
+    for one model and width (bf16 and the speed-up only where :func:`precisions_timed` includes
+    it), on ``threads`` torch threads (CPU; None: as set). ``gflop``: of one step, for the
+    achieved GFLOP/s and its fraction of the CPU's nominal peak (``machine.peak_gflop_s``)."""
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     data = _RandomSamples(BATCH, history=WIDTHS[width][kind].history)
     precisions = precisions_timed(device)
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        return _measure_on(kind, width, device, data, precisions, sync, warmup=warmup, min_reps=min_reps,
+                           max_reps=max_reps, budget_s=budget_s, gflop=gflop)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _measure_on(kind, width, device, data, precisions, sync, *, warmup, min_reps, max_reps, budget_s, gflop):
     with tempfile.TemporaryDirectory(prefix="aoc-bench-train-") as tmp:
         trainers = {p: _trainer(kind, width, p, device, data, tmp) for p in precisions}
         x0, y0 = data.x, data.y
@@ -112,7 +146,10 @@ def _measure(kind: str, width: str, device: torch.device, *, warmup: int, min_re
                 spent += last[p]
                 if i >= 1 and spent > budget_s / 4:
                     break
-        reps = int(min(max_reps, max(min_reps, budget_s // max(sum(last.values()), 1e-9))))
+        # a step of over a quarter of the budget (the paper-width ConvLSTM on an AVX2 part:
+        # ~10 s on one thread) gets 3 repetitions, not min_reps
+        floor = 3 if sum(last.values()) > budget_s / 4 else min_reps
+        reps = int(min(max_reps, max(floor, budget_s // max(sum(last.values()), 1e-9))))
         times: dict[str, list[float]] = {p: [] for p in precisions}
         for _ in range(reps):
             for p in precisions:  # take turns: a load change hits both precisions alike
@@ -120,7 +157,13 @@ def _measure(kind: str, width: str, device: torch.device, *, warmup: int, min_re
     out: dict = {}
     for p in precisions:
         med = statistics.median(times[p])
-        out[p] = {"samples_per_s": round(BATCH / med, 2), "step_ms_p50": round(med * 1e3, 3), "reps": reps}
+        out[p] = {"samples_per_s": round(BATCH / med, 2), "step_ms_p50": round(med * 1e3, 3), "reps": reps,
+                  "threads": torch.get_num_threads()}
+        if gflop is not None:
+            out[p]["gflop_s"] = round(gflop / med, 1)
+            peak = peak_gflop_s(p, torch.get_num_threads()) if device.type == "cpu" else None
+            if peak:
+                out[p]["peak_fraction"] = round(gflop / med / peak, 3)
     if "bf16" in out:
         out["bf16_speedup"] = round(out["bf16"]["samples_per_s"] / out["fp32"]["samples_per_s"], 3)
     log.info("%s %s %s: %s", device, kind, width,
@@ -129,7 +172,9 @@ def _measure(kind: str, width: str, device: torch.device, *, warmup: int, min_re
 
 
 def bench_train(quick: bool = False, device: str | None = None) -> dict:
-    """Training samples/s per device -> model -> width -> precision (module docstring).
+    """Training samples/s per device -> model -> width -> precision (module docstring); on the
+    CPU at one thread and at all cores (``by_threads``; the top-level entries are those at all
+    cores), with the step's GFLOP and the fraction of the nominal peak it reaches.
 
     quick : quick widths only and fewer repetitions (well under a minute on 2 CPU cores).
     device : 'cpu' or 'cuda' (default: the CPU, and CUDA when present).
@@ -137,6 +182,8 @@ def bench_train(quick: bool = False, device: str | None = None) -> dict:
     devices = [torch.device(device)] if device else [torch.device("cpu")] + (
         [torch.device("cuda")] if torch.cuda.is_available() else [])
     widths = ("quick",) if quick else tuple(WIDTHS)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    thread_counts = sorted({1, cores})
     timing = (dict(warmup=2, min_reps=3, max_reps=5, budget_s=2.0) if quick
               else dict(warmup=3, min_reps=5, max_reps=25, budget_s=20.0))
     result: dict = {
@@ -152,11 +199,26 @@ def bench_train(quick: bool = False, device: str | None = None) -> dict:
             "widths": list(widths),
             "step": "Trainer._train_step: predictor L1 + gamma x adversarial and discriminator, each with Adam",
             "timing": {**timing, "statistic": "median step time; precisions take turns"},
+            "thread_counts": thread_counts,
+            "peak": {"basis": "nominal: /proc/cpuinfo cpu MHz x peak FLOP per cycle and core of the widest unit "
+                              "the flags show (fp32: AVX-512F 64, AVX2+FMA 32; bf16: AMX 1024, AVX512-BF16 128) x "
+                              "threads; a VM shows neither the turbo clock nor the number of FMA pipes",
+                     "ghz": nominal_ghz(), "flop_per_cycle": {p: flop_per_cycle(p) for p in PRECISIONS},
+                     "gflop_s": {p: {str(t): peak_gflop_s(p, t) for t in thread_counts} for p in PRECISIONS}},
         },
     }
     for dev in devices:
         per_dev = result.setdefault(str(dev), {})
         for kind in MODELS:
             for width in widths:
-                per_dev.setdefault(kind, {})[width] = _measure(kind, width, dev, **timing)
+                gflop = step_gflop(kind, width, dev)
+                entry = {"gflop_per_sample": round(gflop / BATCH, 4)}
+                if dev.type == "cpu":
+                    entry["by_threads"] = {str(t): _measure(kind, width, dev, **timing, gflop=gflop, threads=t)
+                                           for t in thread_counts}
+                    # the entries of earlier versions: the run at all its threads
+                    entry.update(entry["by_threads"][str(max(thread_counts))])
+                else:
+                    entry.update(_measure(kind, width, dev, **timing, gflop=gflop))
+                per_dev.setdefault(kind, {})[width] = entry
     return result
