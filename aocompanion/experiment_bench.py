@@ -33,7 +33,12 @@ from pathlib import Path
 
 import torch
 
+from . import experiments
+from .config import preset as system_preset
 from .machine import cpu_model
+from .models.shipped import install
+from .sim import kernels, loop, wfs
+from .sim.loop import AOSystem
 
 log = logging.getLogger(__name__)
 
@@ -89,8 +94,6 @@ def _timed_factories(controllers: dict, clock: _StageClock) -> dict:
 @contextlib.contextmanager
 def _frame_stages(system, clock: _StageClock):
     """The stages of a frame wrapped (module docstring), restored on exit."""
-    from .sim import kernels, loop, wfs
-
     try:
         clock.wrap(loop._LoopState, "phase", "atmosphere")
         clock.wrap(system.dm, "surface_nm", "dm")
@@ -109,11 +112,6 @@ def _frame_stages(system, clock: _StageClock):
 def bench_experiment(quick: bool = False, device: str | None = None, magnitude: float = 12.0,
                      preset: str = "medium") -> dict:
     """Time one figure point (module docstring). ``device``: the CPU only."""
-    from . import experiments
-    from .config import preset as system_preset
-    from .models.shipped import install
-    from .sim.loop import AOSystem
-
     if device not in (None, "cpu"):
         raise ValueError(f"device = {device!r}: aoc bench experiment runs on the CPU (the figures' engines)")
     p = experiments.experiment_preset(preset)
