@@ -264,7 +264,7 @@ def test_bad_sources_and_commits_are_refused(home, trained, tmp_path, capsys):
     rc, _, err = _aoc(capsys, "ship", "smoke", str(trained))
     assert rc == 2 and err.startswith("aoc ship: name = 'smoke'")
     assert not (home / "weights").exists()
-    with pytest.raises(KeyError, match="shipped: none"):
+    with pytest.raises(KeyError, match="no weights manifest"):
         shipped.entry("smoke/dense")
 
 
@@ -324,3 +324,82 @@ def test_a_closed_loop_fine_tune_ships_with_its_strehl_curve_and_starting_networ
     rc, out, _ = _aoc(capsys, "models", "--preset", "smoke")
     line = next(l for l in out.splitlines() if l.startswith("smoke/dense_closed_loop"))
     assert rc == 0 and "2/3" in line and "SK 0.8196" in line and "epoch budget" in line
+
+
+# --- aoc models --verify: every way a shipped set can be damaged, each exit 2 naming it --------
+
+REPO_WEIGHTS = paths.root() / "weights"
+
+
+@pytest.fixture
+def medium_copy(home):
+    """The repository's shipped weights (the medium set) copied into a temporary AOC_HOME."""
+    shutil.copytree(REPO_WEIGHTS, home / "weights")
+    return home / "weights"
+
+
+def _edit_manifest(weights, edit):
+    path = weights / "manifest.json"
+    doc = json.loads(path.read_text())
+    edit(doc["models"])
+    path.write_text(json.dumps(doc))
+
+
+def _verify(capsys):
+    rc, out, err = _aoc(capsys, "models", "--verify")
+    return rc, out, [line for line in err.splitlines() if line.startswith("aoc models: ")]
+
+
+def test_verify_passes_the_shipped_set_and_says_what_it_checked(medium_copy, capsys):
+    rc, out, problems = _verify(capsys)
+    assert rc == 0 and not problems
+    n = len(json.loads((medium_copy / "manifest.json").read_text())["models"])
+    assert f"checked {n} entries" in out and "all verified" in out and "complete sets" in out
+
+
+@pytest.mark.parametrize("case", ["entry removed", "manifest removed", "name of another + flipped byte",
+                                  "sha256 missing", "bytes not a number", "entry a string", "extra file",
+                                  "size differs"])
+def test_verify_refuses_every_damage_naming_it(medium_copy, capsys, case):
+    """Before: 'entry removed', 'manifest removed' and 'name of another + flipped byte' exited 0
+    ('all 11 verified', 'no shipped weights', 'all 12 verified'); the malformed entries crashed
+    with a KeyError / ValueError / TypeError that named no entry."""
+    w = medium_copy
+    if case == "entry removed":
+        _edit_manifest(w, lambda m: m.pop("medium/lstm"))
+        expect = ["medium/lstm missing", "lstm.pt is in"]
+    elif case == "manifest removed":
+        (w / "manifest.json").unlink()
+        expect = ["no weights manifest"]
+    elif case == "name of another + flipped byte":
+        _edit_manifest(w, lambda m: m["medium/lstm"].update(name="medium/dense"))
+        _flip_weight_byte(w / "medium" / "lstm.pt")
+        expect = ["'medium/lstm'", "differs from its key"]
+    elif case == "sha256 missing":
+        _edit_manifest(w, lambda m: m["medium/linear"].pop("sha256"))
+        expect = ["'medium/linear'", "sha256 = None"]
+    elif case == "bytes not a number":
+        _edit_manifest(w, lambda m: m["medium/linear"].update(bytes="many"))
+        expect = ["'medium/linear'", "bytes = 'many'"]
+    elif case == "entry a string":
+        _edit_manifest(w, lambda m: m.update({"medium/linear": "linear.pt"}))
+        expect = ["'medium/linear'", "is a str"]
+    elif case == "extra file":
+        (w / "medium" / "stray.pt").write_bytes(b"not shipped")
+        expect = ["stray.pt is in", "no manifest entry names it"]
+    else:
+        _edit_manifest(w, lambda m: m["medium/linear"].update(bytes=m["medium/linear"]["bytes"] + 1))
+        expect = ["linear.pt", "bytes, the manifest says"]
+    rc, out, problems = _verify(capsys)
+    assert rc == 2, (case, out, problems)
+    text = "\n".join(problems)
+    for piece in expect:
+        assert piece in text, (case, piece, text)
+    if case != "manifest removed":
+        assert "problems" in out  # the summary line says it did not verify
+
+
+def test_load_predictor_says_the_manifest_is_missing(medium_copy):
+    (medium_copy / "manifest.json").unlink()
+    with pytest.raises(shipped.UnknownWeightsError, match="no weights manifest"):
+        shipped.load_predictor("medium/dense")

@@ -202,6 +202,9 @@ def missing(preset: str) -> list[str]:
 def entry(name: str) -> dict:
     """The manifest entry of ``name``; :class:`UnknownWeightsError` listing the names shipped."""
     models = _read_manifest()
+    if not manifest_path().is_file():
+        raise UnknownWeightsError(f"no shipped weights named {name!r}: there is no weights manifest at "
+                                  f"{manifest_path()} (restore it: git checkout -- weights/manifest.json)")
     if name not in models:
         raise UnknownWeightsError(f"no shipped weights named {name!r} in {manifest_path()}; shipped: "
                                   f"{', '.join(sorted(models)) or 'none'}")
@@ -230,11 +233,103 @@ def _check_file(name: str, rel: str, expected: str) -> Path:
     return path
 
 
+ENTRY_TYPES = ("network", "linear", "gain_scan")
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+
+
+def _malformed(key: str, e: Any) -> list[str]:
+    """What is wrong with the manifest entry ``key`` as a record (each problem naming the
+    field), before any file is read; [] for a well-formed entry."""
+    if not isinstance(e, dict):
+        return [f"is a {type(e).__name__}, not an object"]
+    bad = []
+    try:
+        split_name(key)
+    except ValueError as err:
+        bad.append(f"key: {err}")
+    if e.get("name") != key:
+        bad.append(f"name = {e.get('name')!r} differs from its key {key!r}")
+    if e.get("type") not in ENTRY_TYPES:
+        bad.append(f"type = {e.get('type')!r} is not one of {', '.join(ENTRY_TYPES)}")
+    for field in ("file", "install_as"):
+        if not isinstance(e.get(field), str) or not e.get(field):
+            bad.append(f"{field} = {e.get(field)!r} is not a file name")
+    if isinstance(e.get("install_as"), str) and len(e["install_as"].split("/")) != 2:
+        bad.append(f"install_as = {e['install_as']!r} is not of the form DIRECTORY/FILE")
+    if not isinstance(e.get("sha256"), str) or not _SHA256.fullmatch(e["sha256"]):
+        bad.append(f"sha256 = {e.get('sha256')!r} is not 64 lower-case hex digits")
+    b = e.get("bytes")
+    if isinstance(b, bool) or not isinstance(b, int) or b < 0:
+        bad.append(f"bytes = {b!r} is not a size in bytes (an integer >= 0)")
+    if bool(e.get("metrics_file")) != bool(e.get("metrics_sha256")):
+        bad.append("metrics_file and metrics_sha256 must be given together")
+    elif e.get("metrics_file") and not (isinstance(e["metrics_sha256"], str) and _SHA256.fullmatch(e["metrics_sha256"])):
+        bad.append(f"metrics_sha256 = {e['metrics_sha256']!r} is not 64 lower-case hex digits")
+    return bad
+
+
 def _verify_entry(name: str, e: dict) -> Path:
+    bad = _malformed(name, e)
+    if bad:
+        raise ShippedWeightsError(f"weights manifest {manifest_path()}: entry {name!r}: {'; '.join(bad)}; "
+                                  f"restore it (git checkout -- weights/manifest.json)")
     path = _check_file(name, e["file"], e["sha256"])
+    if path.stat().st_size != e["bytes"]:
+        raise ShippedWeightsError(f"shipped weights file {path} of {name!r} has {path.stat().st_size} bytes, "
+                                  f"the manifest says {e['bytes']}")
     if e.get("metrics_file"):
         _check_file(name, e["metrics_file"], e["metrics_sha256"])
     return path
+
+
+def audit(preset: str | None = None) -> dict:
+    """Everything ``aoc models --verify`` checks, for every preset or ``preset``'s only: the
+    manifest exists and reads; each entry is well-formed (its name its key, each field of the
+    right kind); each file it names exists with the size and sha256 it records; no other file
+    lies in ``weights/``; a preset with a declared complete set (:data:`COMPLETE_SETS`) ships
+    all of it. Returns {"manifest", "entries", "files", "verified": [names], "problems":
+    [one line each]}; nothing raises."""
+    if preset is not None:
+        paths.check_preset(preset)
+    path = manifest_path()
+    out: dict = {"manifest": str(path), "entries": 0, "files": 0, "verified": [], "problems": []}
+    problems = out["problems"]
+    if not path.is_file():
+        problems.append(f"there is no weights manifest at {path} (restore it: git checkout -- weights/manifest.json)")
+        return out
+    try:
+        models = _read_manifest()
+    except ShippedWeightsError as err:
+        problems.append(str(err))
+        return out
+    mine = {k: e for k, e in models.items() if preset is None or k.split("/")[0] == preset}
+    referenced: set[str] = set()
+    for key in sorted(mine):
+        e = mine[key]
+        out["entries"] += 1
+        if isinstance(e, dict):
+            referenced.update(e[f] for f in ("file", "metrics_file") if isinstance(e.get(f), str))
+        try:
+            _verify_entry(key, e)
+        except ShippedWeightsError as err:
+            problems.append(str(err))
+            continue
+        out["files"] += 2 if e.get("metrics_file") else 1
+        out["verified"].append(key)
+    root = weights_dir()
+    under = root / preset if preset is not None else root
+    if under.is_dir():
+        for f in sorted(under.rglob("*")):
+            rel = f.relative_to(root).as_posix()
+            if f.is_file() and rel != "manifest.json" and not f.name.startswith(".") and rel not in referenced:
+                problems.append(f"{f} is in {root} but no manifest entry names it (ship it with aoc ship, or remove it)")
+    for p in ([preset] if preset is not None else sorted({k.split("/")[0] for k in models} | set(COMPLETE_SETS))):
+        if p in COMPLETE_SETS and any(k.split("/")[0] == p for k in models):
+            lacking = [m for m in COMPLETE_SETS[p] if f"{p}/{m}" not in models]
+            if lacking:
+                problems.append(f"preset {p}'s shipped set is incomplete: {', '.join(f'{p}/{m}' for m in lacking)} "
+                                f"missing from {path}")
+    return out
 
 
 def verify(name: str) -> Path:

@@ -26,7 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=PRESETS, default=None, help="only this preset's weights")
     parser.add_argument("--json", action="store_true", help="one JSON object: the manifest path and its entries")
     parser.add_argument("--verify", action="store_true",
-                        help="check every file against the manifest's sha256 (exit 1 on a mismatch)")
+                        help="check the manifest, every entry and file (sha256, size), files no entry names and "
+                             "the complete sets; exit 2 naming each problem")
 
 
 def _size(n: int) -> str:
@@ -55,8 +56,12 @@ def _table(entries: list[dict]) -> str:
         return cell(e.get("best_val_l1"), "{:.4g}")
 
     rows = [("name", "type", "kind", "parameters", "best/epochs", "val L1 | SK", "size", "ended")]
-    rows += [(e["name"], e["type"], cell(e.get("kind")), cell(e.get("parameters"), "{:,}"), epochs(e),
-              val(e), _size(int(e["bytes"])), cell(e.get("stopped_by"))) for e in entries]
+    def size(e):  # a malformed entry's size is the audit's to report, not the table's to crash on
+        b = e.get("bytes")
+        return _size(b) if isinstance(b, int) and not isinstance(b, bool) else "?"
+
+    rows += [(str(e.get("name")), str(e.get("type")), cell(e.get("kind")), cell(e.get("parameters"), "{:,}"),
+              epochs(e), val(e), size(e), cell(e.get("stopped_by"))) for e in entries]
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     right = {3, 4, 5, 6}  # numbers
     return "\n".join("  ".join(c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))
@@ -64,30 +69,38 @@ def _table(entries: list[dict]) -> str:
 
 
 def _models(args: argparse.Namespace) -> int:
-    from aocompanion.cli import one_line
-    from aocompanion.models.shipped import ShippedWeightsError, list_models, manifest_path, verify
+    from aocompanion.models.shipped import audit, list_models, manifest_path
 
-    entries = list_models(args.preset)
-    failures = []
-    if args.verify:
+    report = audit(args.preset) if args.verify else None
+    try:
+        entries = [e for e in list_models(args.preset) if isinstance(e, dict)]
+    except Exception:  # noqa: BLE001 - an unreadable manifest: the audit names it
+        if report is None:
+            raise
+        entries = []
+    if report is not None:
+        ok = set(report["verified"])
         for e in entries:
-            try:
-                verify(e["name"])
-                e["verified"] = True
-            except ShippedWeightsError as err:
-                e["verified"] = False
-                failures.append(one_line(err))
+            e["verified"] = e.get("name") in ok
     if args.json:
-        print(json.dumps({"manifest": str(manifest_path()), "models": entries}, sort_keys=True))
+        doc = {"manifest": str(manifest_path()), "models": entries}
+        if report is not None:
+            doc["verify"] = {k: report[k] for k in ("entries", "files", "problems")}
+        print(json.dumps(doc, sort_keys=True, default=str))
     elif not entries:
-        print(f"no shipped weights{f' for preset {args.preset}' if args.preset else ''} in {manifest_path()}")
+        where = manifest_path() if manifest_path().is_file() else f"{manifest_path()} (no manifest there)"
+        print(f"no shipped weights{f' for preset {args.preset}' if args.preset else ''} in {where}")
     else:
         print(_table(entries))
-        if args.verify and not failures:
-            print(f"all {len(entries)} verified against {manifest_path()}")
-    for message in failures:
+    if report is None:
+        return 0
+    if not args.json:
+        print(f"checked {report['entries']} entries and {report['files']} files of {report['manifest']} "
+              f"(sha256 and size), the files in {manifest_path().parent} and the complete sets: "
+              + ("all verified" if not report["problems"] else f"{len(report['problems'])} problems"))
+    for message in report["problems"]:
         print(f"aoc models: {message}", file=sys.stderr)
-    return 1 if failures else 0
+    return 2 if report["problems"] else 0
 
 
 def _ship(args: argparse.Namespace) -> int:
