@@ -12,7 +12,8 @@ Presets with shipped weights (``weights/manifest.json``, :mod:`aocompanion.model
 install and check them instead of generating the whole campaign and training; ``retrain=True``
 (``aoc reproduce --retrain``) regenerates the campaign and retrains everything from scratch.
 ``--preset auto`` (``make reproduce``) is the headline preset: ``medium`` when its weights are
-shipped, else ``quick`` end to end.
+shipped, else ``quick`` end to end. A shipped set that is incomplete or damaged is refused, naming
+what is wrong (:func:`check_shipped_set`); only ``--retrain`` recomputes it.
 """
 
 from __future__ import annotations
@@ -39,15 +40,50 @@ def notebook_order(only: list[str] | None = None) -> list[Path]:
     return nbs
 
 
-def headline_preset() -> str:
-    """``medium`` when its complete set of trained weights is shipped, else ``quick`` (module
-    docstring): a part of the set (a sitting's finished networks) does not regenerate the figures."""
+def check_shipped_set(preset: str) -> None:
+    """Refuse a preset whose shipped set is incomplete or damaged, naming each problem
+    (``models.shipped.audit``): its figures would otherwise silently regenerate the campaign
+    and retrain (hours on medium) from a set that is meant to be shipped. A preset with a
+    declared complete set (``shipped.COMPLETE_SETS``: medium) is checked even where nothing is
+    shipped; one that ships nothing and declares no set trains itself, as before."""
     from .models import shipped
 
-    gaps = shipped.missing("medium")
-    if gaps and len(gaps) < len(shipped.COMPLETE_SETS["medium"]):
-        log.info("medium weights shipped in part (missing %s): the headline preset stays quick", ", ".join(gaps))
-    return "quick" if gaps else "medium"
+    if preset not in shipped.COMPLETE_SETS and not _ships_anything(preset):
+        return
+    problems = shipped.audit(preset)["problems"]
+    if problems:
+        raise ValueError(f"preset {preset}: its shipped weights are incomplete or damaged: {'; '.join(problems)}. "
+                         f"Restore them (git checkout -- weights/), or pass --retrain to regenerate the campaign "
+                         f"and retrain everything")
+
+
+def _ships_anything(preset: str) -> bool:
+    """Whether the manifest lists weights of ``preset`` or files of it lie in ``weights/`` (a
+    removed manifest does not make a shipped set look unshipped)."""
+    from .models import shipped
+
+    if shipped.manifest_path().is_file():
+        try:
+            if shipped.list_models(preset):
+                return True
+        except shipped.ShippedWeightsError:
+            return True  # an unreadable manifest: check_shipped_set names it
+    d = shipped.weights_dir() / preset
+    return d.is_dir() and any(f.is_file() for f in d.rglob("*"))
+
+
+def headline_preset(retrain: bool = False) -> str:
+    """``medium`` when its shipped set is complete and verified, ``quick`` where the
+    repository ships no medium weights at all; a set that is shipped in part or damaged is
+    refused naming what is wrong (:func:`check_shipped_set`), never silently replaced by quick.
+    With ``retrain`` (everything is recomputed anyway): ``medium`` where any of its weights are
+    shipped, else ``quick``."""
+    if not _ships_anything("medium"):
+        log.info("no medium weights shipped: the headline preset is quick")
+        return "quick"
+    if not retrain:
+        check_shipped_set("medium")
+    return "medium"
 
 
 def _declares(nb: Path, name: str) -> bool:
@@ -94,9 +130,11 @@ def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bo
     if not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs = {jobs!r} must be an integer >= 1")
     if preset == "auto":
-        preset = headline_preset()
+        preset = headline_preset(retrain=retrain)
         log.info("headline preset: %s", preset)
     paths.check_preset(preset)
+    if not retrain:
+        check_shipped_set(preset)
     out_dir = paths.results_dir(preset) / "notebooks"
     out_dir.mkdir(parents=True, exist_ok=True)
     env_backend = os.environ.setdefault("MPLBACKEND", "Agg")

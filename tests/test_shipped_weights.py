@@ -274,16 +274,30 @@ def test_import_aocompanion_stays_light():
     assert out.stdout.strip() == "True"
 
 
-def test_a_partial_medium_set_does_not_make_medium_the_headline(tmp_path, monkeypatch):
-    from aocompanion.reproduce import headline_preset
+def test_a_partial_or_damaged_medium_set_is_refused_not_replaced(home, capsys):
+    """Before: a partial medium set made the headline preset quick, silently, and ``--preset
+    medium`` went on to regenerate the campaign. Now: nothing shipped -> quick; the complete set
+    -> medium; a part of it, or a damaged one, refused naming what is wrong (before any notebook
+    runs), unless --retrain."""
+    from aocompanion.reproduce import headline_preset, reproduce
 
-    monkeypatch.setenv("AOC_HOME", str(tmp_path))
-    assert shipped.missing("medium") == list(shipped.COMPLETE_SETS["medium"])
-    assert headline_preset() == "quick"
-    monkeypatch.setattr(shipped, "list_models", lambda preset=None: [{"name": f"medium/{m}"} for m in shipped.COMPLETE_SETS["medium"][:3]])
-    assert shipped.missing("medium") == list(shipped.COMPLETE_SETS["medium"][3:]) and headline_preset() == "quick"
-    monkeypatch.setattr(shipped, "list_models", lambda preset=None: [{"name": f"medium/{m}"} for m in shipped.COMPLETE_SETS["medium"]])
-    assert shipped.missing("medium") == [] and headline_preset() == "medium"
+    assert headline_preset() == "quick"  # a home without shipped weights
+    with pytest.raises(ValueError, match="no weights manifest"):
+        reproduce("medium", only=["01_campaign"], progress=False)  # medium is meant to be shipped
+    shutil.copytree(REPO_WEIGHTS, home / "weights")
+    assert headline_preset() == "medium"
+    _edit_manifest(home / "weights", lambda m: m.pop("medium/lstm"))
+    for call in (lambda: headline_preset(), lambda: reproduce("auto", only=["01_campaign"], progress=False),
+                 lambda: reproduce("medium", only=["01_campaign"], progress=False)):
+        with pytest.raises(ValueError, match=r"incomplete or damaged.*medium/lstm missing.*--retrain"):
+            call()
+    assert not (home / "results" / "medium" / "notebooks" / "01_campaign.ipynb").exists()
+    assert headline_preset(retrain=True) == "medium"
+    (home / "weights" / "manifest.json").unlink()  # the files still there: damaged, not unshipped
+    with pytest.raises(ValueError, match="no weights manifest"):
+        headline_preset()
+    rc, _, err = _aoc(capsys, "reproduce", "--preset", "auto", "--only", "01_campaign")
+    assert rc == 2 and "no weights manifest" in err and len(err.strip().splitlines()) == 1
 
 
 def test_how_training_ended_is_read_from_the_curve(tmp_path):
