@@ -3,7 +3,8 @@ notebooks run the same whatever papermill's or Jupyter's working directory is.
 
 Results of the ``smoke`` preset (tests, nbval) go under ``results/smoke`` and
 ``figures/smoke`` so a test run never overwrites the committed figures; the ``medium``
-preset's under ``results/medium`` and ``figures/medium``; ``quick`` and ``paper`` at the top.
+preset's under ``results/medium`` and ``figures/medium``, the ``paper`` preset's under
+``results/paper`` and ``figures/paper``; ``quick`` at the top.
 """
 
 from __future__ import annotations
@@ -13,8 +14,9 @@ from pathlib import Path
 
 PRESETS = ("smoke", "quick", "medium", "paper")
 # presets whose results and figures live in their own sub-directory (results/<preset>): the
-# top level holds the quick preset's, committed since before medium existed
-SUBDIR_PRESETS = ("smoke", "medium")
+# top level holds the quick preset's, committed since before medium existed (paper beside
+# quick there let a paper run write over, or a paper summary replace, the committed quick ones)
+SUBDIR_PRESETS = ("smoke", "medium", "paper")
 
 
 def root() -> Path:

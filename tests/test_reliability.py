@@ -308,6 +308,24 @@ def test_summary_only_without_results_is_an_error(tmp_path, monkeypatch, capsys)
     assert not (tmp_path / "results" / "smoke" / "summary.md").exists()
 
 
+def test_a_paper_summary_does_not_replace_the_quick_one(tmp_path, monkeypatch, capsys):
+    """Before: paper's results lay at the top level with quick's, so ``--preset paper
+    --summary-only`` found the quick results and wrote over results/summary.md under the header
+    'preset paper'. Now paper has its own results/paper, where there are none: exit 2."""
+    monkeypatch.setenv("AOC_HOME", str(tmp_path))
+    top = tmp_path / "results"
+    top.mkdir()
+    (top / "11_strehl_vs_magnitude.nc").write_bytes(b"the quick preset's")
+    (top / "summary.md").write_text("quick summary\n")
+    assert main(["reproduce", "--preset", "paper", "--summary-only"]) == 2
+    assert "no results" in _one_line(capsys.readouterr().err, "reproduce")
+    assert (top / "summary.md").read_text() == "quick summary\n"
+    from aocompanion import paths
+
+    assert paths.results_dir("paper", create=False) == top / "paper"
+    assert paths.figures_dir("paper") == tmp_path / "figures" / "paper"
+
+
 def test_json_output_of_simulate_is_strict_json(capsys):
     assert main(["simulate", "--steps", "4", "--burn-in", "1", "--json"]) == 0
     json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"bare {c} in JSON"))
