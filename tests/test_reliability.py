@@ -118,6 +118,24 @@ def test_export_refuses_a_checkpoint_of_non_finite_weights(tmp_path, capsys):
     assert not (tmp_path / "m.ts").exists()
 
 
+def test_export_does_not_replace_an_existing_out_without_overwrite(tmp_path, capsys):
+    """Before: ``aoc export DIR --out model.onnx`` replaced model.onnx and model.json beside it."""
+    t = _trainer(tmp_path / "run", Toy())
+    t.fit()
+    out = tmp_path / "m.ts"
+    assert main(["export", str(tmp_path / "run"), "--out", str(out)]) == 0
+    capsys.readouterr()
+    before = (out.read_bytes(), out.with_suffix(".json").read_bytes())
+    assert main(["export", str(tmp_path / "run"), "--out", str(out)]) == 2
+    assert "--overwrite" in _one_line(capsys.readouterr().err, "export")
+    assert (out.read_bytes(), out.with_suffix(".json").read_bytes()) == before
+    other = tmp_path / "n.ts"
+    other.with_suffix(".json").write_text("{}")  # the metadata file alone is held too
+    assert main(["export", str(tmp_path / "run"), "--out", str(other)]) == 2
+    assert "n.json exists" in _one_line(capsys.readouterr().err, "export") and not other.exists()
+    assert main(["export", str(tmp_path / "run"), "--out", str(out), "--overwrite"]) == 0
+
+
 def test_a_damaged_linear_predictor_is_refused(tmp_path):
     from aocompanion.control.linear import LinearPredictor
 
