@@ -238,17 +238,11 @@ def _not_run(number: int, claim: str, paper: str, why: str) -> Verdict:
     return Verdict(number, claim, paper, "—", "not run", why, {})
 
 
-def _in_project(path: Path) -> Path:
-    """``path`` relative to the project root where it lies inside it: the table and claims.json
-    are committed, so they name a path in the repository, not one of the machine they ran on."""
-    return path.relative_to(paths.root()) if path.is_relative_to(paths.root()) else path
-
-
 def _missing(preset: str, name: str) -> str:
     d = _results_dir(preset)
     if d is None:
         return f"preset {preset!r} is unknown to aocompanion.paths"
-    return f"{name}.nc not found in {_in_project(d)}"
+    return f"{name}.nc not found in {paths.in_project(d)}"
 
 
 def _nets(ds: xr.Dataset) -> list[str]:
@@ -883,7 +877,7 @@ def claim_11_speed(preset: str) -> Verdict:
               f"{'both reach' if verdict == 'holds' else 'only the optimised runtime reaches' if verdict == 'partly' else 'none reaches'} "
               f"{RATE_HZ:.0f} Hz.")
     ours = f"{fastest} {r_fast:.0f} Hz; eager-fp32-1t {r_eager:.0f} Hz (p99, {cpu})"
-    values = {"file": str(_in_project(Path(p))), "width": "paper", "cpu_model": cpu, "fastest": fastest,
+    values = {"file": str(paths.in_project(Path(p))), "width": "paper", "cpu_model": cpu, "fastest": fastest,
               "fastest_rate_p99_hz": r_fast, "fastest_rate_p50_hz": 1000.0 / entries[fastest]["p50_ms"],
               "eager_fp32_1t_rate_p99_hz": r_eager,
               "eager_fp32_1t_rate_p50_hz": 1000.0 / eager["p50_ms"] if eager else math.nan,
@@ -977,7 +971,7 @@ def claims_dataset(preset: str) -> dict:
     """The verdicts as a JSON-able dict (NaN → null), for ``results_dir(preset)/claims.json``."""
     vs = verdicts(preset)
     d = _results_dir(preset)
-    return _jsonable({"preset": preset, "results_dir": str(_in_project(d)) if d is not None else None,
+    return _jsonable({"preset": preset, "results_dir": str(paths.in_project(d)) if d is not None else None,
                       "confidence": CONFIDENCE, "lock_strehl": LOCK_STREHL,
                       "counts": {k: sum(v.verdict == k for v in vs) for k in VERDICTS},
                       "claims": [asdict(v) for v in vs]})

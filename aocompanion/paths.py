@@ -74,3 +74,11 @@ def model_dir(preset: str, name: str, create: bool = False) -> Path:
 
 def notebooks_dir() -> Path:
     return root() / "notebooks"
+
+
+def in_project(path: str | os.PathLike) -> Path:
+    """``path`` relative to the project root where it lies inside it, else as it is: what is
+    committed (results, executed notebooks, tables) names a path in the repository, not one of
+    the machine it ran on."""
+    path = Path(path)
+    return path.relative_to(root()) if path.is_absolute() and path.is_relative_to(root()) else path

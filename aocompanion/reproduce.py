@@ -86,6 +86,19 @@ def headline_preset(retrain: bool = False) -> str:
     return "medium"
 
 
+def relativize_outputs(nb: Path, root: str | None = None) -> None:
+    """Rewrite an executed notebook so that its outputs name paths relative to the project
+    (``root``, default ``paths.root()``) and the interpreter's prefix as ``<python>``: the
+    executed copies are committed, and the directory a run happened in is no reader's."""
+    import sys
+
+    text = nb.read_text()
+    base = str(root or paths.root()).rstrip("/")
+    for prefix, repl in ((sys.prefix.rstrip("/") + "/", "<python>/"), (base + "/", ""), (base, ".")):
+        text = text.replace(json.dumps(prefix)[1:-1], repl)
+    nb.write_text(text)
+
+
 def _declares(nb: Path, name: str) -> bool:
     """Whether ``nb``'s parameters cell assigns ``name`` (papermill injects what it is given
     either way; passing ``retrain`` only where it is read keeps the executed copies clean)."""
@@ -150,6 +163,7 @@ def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bo
             params = {"preset": preset, **({"retrain": True} if retrain and _declares(nb, "retrain") else {})}
             papermill.execute_notebook(str(nb), str(out_dir / nb.name), parameters=params,
                                        kernel_name="python3", cwd=str(paths.notebooks_dir()), progress_bar=False)
+            relativize_outputs(out_dir / nb.name)
         except papermill.PapermillExecutionError as err:  # one line: the notebook, the error, where to look
             raise RuntimeError(f"notebook {nb.name} failed in cell {err.exec_count}: {err.ename}: "
                                f"{str(err.evalue).splitlines()[0] if err.evalue else ''} "

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from pathlib import Path
 
 import papermill
 import pytest
@@ -53,6 +54,7 @@ def _recorder(monkeypatch, fail=None, meet=False):
             events.append(("end", name))
         if name == fail:
             raise papermill.PapermillExecutionError(2, 3, "boom", "ValueError", "bad thing", [])
+        Path(dst).write_text("{}")  # papermill writes the executed copy, which reproduce then reads
 
     monkeypatch.setattr(papermill, "execute_notebook", execute)
     return events, peak
@@ -109,3 +111,17 @@ def test_the_longest_figures_of_the_last_run_start_first(project, monkeypatch):
     figures = [n for e, n in events if e == "start" and n in NAMES[3:7]]
     # two start at once (in either order): 13_d (never timed) and 11_b; then 12_c and 10_a
     assert set(figures[:2]) == {"13_d", "11_b"} and set(figures[2:]) == {"12_c", "10_a"}
+
+
+def test_executed_copies_name_no_path_of_the_machine(tmp_path):
+    """The executed notebooks are committed: the project root and the interpreter's prefix in
+    their outputs become project-relative and ``<python>``."""
+    import sys
+
+    nb = tmp_path / "x.ipynb"
+    root = "/some/run/dir"
+    nb.write_text(json.dumps({"outputs": [f"wrote {root}/results/medium/a.nc", f"in {root}",
+                                          f"{sys.prefix}/lib/python3.11/site-packages/tqdm/auto.py:21"]}))
+    R.relativize_outputs(nb, root=root)
+    assert json.loads(nb.read_text())["outputs"] == ["wrote results/medium/a.nc", "in .",
+                                                     "<python>/lib/python3.11/site-packages/tqdm/auto.py:21"]

@@ -23,6 +23,8 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from aocompanion import paths
+
 log = logging.getLogger(__name__)
 
 # 2-mag bins over the training range: a quick validation split (20 simulations) fills each
@@ -128,6 +130,6 @@ def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Ma
          "n_samples": ("magnitude_bin", counts)},
         coords={"predictor": names, "magnitude_bin": [f"{a:g}-{b:g}" for a, b in zip(lo, hi)],
                 "magnitude_lo": ("magnitude_bin", lo), "magnitude_hi": ("magnitude_bin", hi)},
-        attrs={"split": getattr(samples, "split", ""), "store": str(getattr(samples, "path", "")),
+        attrs={"split": getattr(samples, "split", ""), "store": str(paths.in_project(samples.path)) if getattr(samples, "path", "") else "",
                "n_samples_total": int(len(idx)), "seed": int(seed), "lead_frames": int(getattr(samples, "lead", 2))},
     )
