@@ -35,6 +35,7 @@ import torch
 
 from . import experiments
 from .config import preset as system_preset
+from .batching import single_threaded
 from .machine import cpu_model
 from .models.shipped import install
 from .sim import kernels, loop, wfs
@@ -117,28 +118,23 @@ def bench_experiment(quick: bool = False, device: str | None = None, magnitude: 
     p = experiments.experiment_preset(preset)
     n_sims, steps, switch = (2, 40, 10) if quick else (p.n_sims, p.steps, p.switch_frame)
     cfg = system_preset()
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with tempfile.TemporaryDirectory(prefix="aoc-bench-experiment-") as tmp:
-            install(preset, tmp)
-            ctrls = experiments.preset_controllers(preset, models=FIGURE_MODELS, models_dir=Path(tmp))
-            params = experiments._draw_test_params(cfg, n_sims, p.seed).replace(magnitude=float(magnitude))
-            system = AOSystem.cached(cfg)
-            # compile the loop's kernels and the engines once, outside the timed run
+    with single_threaded(), tempfile.TemporaryDirectory(prefix="aoc-bench-experiment-") as tmp:
+        install(preset, tmp)
+        ctrls = experiments.preset_controllers(preset, models=FIGURE_MODELS, models_dir=Path(tmp))
+        params = experiments._draw_test_params(cfg, n_sims, p.seed).replace(magnitude=float(magnitude))
+        system = AOSystem.cached(cfg)
+        # compile the loop's kernels and the engines once, outside the timed run
+        t0 = time.perf_counter()
+        experiments.run_paired(cfg, params.select([0]), ctrls, steps=switch + 2, switch_frame=switch,
+                               batch=p.batch, progress=False)
+        warm_s = time.perf_counter() - t0
+        clock = _StageClock()
+        timed = _timed_factories(ctrls, clock)
+        with _frame_stages(system, clock):
             t0 = time.perf_counter()
-            experiments.run_paired(cfg, params.select([0]), ctrls, steps=switch + 2, switch_frame=switch,
-                                   batch=p.batch, progress=False)
-            warm_s = time.perf_counter() - t0
-            clock = _StageClock()
-            timed = _timed_factories(ctrls, clock)
-            with _frame_stages(system, clock):
-                t0 = time.perf_counter()
-                ds = experiments.run_paired(cfg, params, timed, steps=steps, switch_frame=switch,
-                                            batch=p.batch, progress=False)
-                wall = time.perf_counter() - t0
-    finally:
-        torch.set_num_threads(threads)
+            ds = experiments.run_paired(cfg, params, timed, steps=steps, switch_frame=switch,
+                                        batch=p.batch, progress=False)
+            wall = time.perf_counter() - t0
     sec = dict(clock.seconds)
     top = ("atmosphere", "dm", "residual", "best_fit", "wfs", "science_psf")
     stages = {k: round(sec.get(k, 0.0), 3) for k in top}

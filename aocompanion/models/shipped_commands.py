@@ -69,12 +69,12 @@ def _table(entries: list[dict]) -> str:
 
 
 def _models(args: argparse.Namespace) -> int:
-    from aocompanion.models.shipped import audit, list_models, manifest_path
+    from aocompanion.models.shipped import ShippedWeightsError, audit, list_models, manifest_path
 
     report = audit(args.preset) if args.verify else None
     try:
         entries = [e for e in list_models(args.preset) if isinstance(e, dict)]
-    except Exception:  # noqa: BLE001 - an unreadable manifest: the audit names it
+    except ShippedWeightsError:  # an unreadable manifest: the audit names it
         if report is None:
             raise
         entries = []

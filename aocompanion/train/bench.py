@@ -26,9 +26,9 @@ native bf16 units (``_meta.precisions``; ``_meta.not_timed`` says why another wa
 On the CPU every (model, width) is timed at one thread and at all cores (``by_threads``; the
 top-level precision entries are the all-cores ones). ``gflop_per_sample``: the step's
 convolution and matrix-product FLOPs (``FlopCounterMode``) per sample; per precision ``gflop_s``
-achieved and ``peak_fraction`` of the nominal peak (``_meta.peak`` says how it is derived). ``_meta`` gives the CPU model (lscpu
-"Model name"), torch's thread count, whether the device has native bf16, the batch and the
-timing settings. ``quick``: the quick widths only, fewer repetitions (for tests, ~10 s).
+achieved and ``peak_fraction`` of the nominal peak (``_meta.peak`` says how it is derived).
+``_meta`` gives the CPU model (lscpu "Model name"), torch's thread count, whether the device
+has native bf16, the batch and the timing settings. ``quick``: the quick widths only, fewer repetitions (for tests, ~10 s).
 """
 
 from __future__ import annotations
