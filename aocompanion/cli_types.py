@@ -56,3 +56,11 @@ def positive_float(text: str) -> float:
     if value <= 0:
         raise argparse.ArgumentTypeError(f"{value:g} must be > 0")
     return value
+
+
+def unit_fraction(text: str) -> float:
+    """A number in [0, 1)."""
+    value = finite_float(text)
+    if not 0 <= value < 1:
+        raise argparse.ArgumentTypeError(f"{value:g} is outside the accepted range [0, 1)")
+    return value

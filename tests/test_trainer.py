@@ -302,7 +302,8 @@ def test_resume_after_kill_is_bit_identical(tmp_path, precision):
     for sa, sb in zip(straight.opt_p.state_dict()["state"].values(), resumed.opt_p.state_dict()["state"].values()):
         _assert_same_state(sa, sb)
     for ra, rb in zip(straight.history_rows, resumed.history_rows):
-        for k in METRIC_COLUMNS:
+        assert set(ra) == set(rb)
+        for k in ra:
             if k not in ("seconds", "samples_per_s"):
                 assert ra[k] == rb[k] or (math.isnan(ra[k]) and math.isnan(rb[k])), k
     # files
@@ -555,10 +556,10 @@ def test_early_stopping_on_the_validation_l1_and_after_a_resume(tmp_path, monkey
     # a scripted validation curve: best at epoch 2, then two epochs without improvement
     curve = [1.0, 0.9, 0.95, 0.92, 0.5, 0.4]
 
-    def scripted(self, data=None):
-        return curve[len(self.history_rows)]
+    def scripted(self):
+        return {"val_l1": curve[len(self.history_rows)]}
 
-    monkeypatch.setattr(Trainer, "evaluate", scripted)
+    monkeypatch.setattr(Trainer, "validate", scripted)
     straight = _small_trainer(tmp_path / "straight", epochs=6, patience=2)
     straight.fit()
     assert [r["val_l1"] for r in straight.history_rows] == [1.0, 0.9, 0.95, 0.92]
@@ -587,7 +588,121 @@ def test_overwrite_removes_the_old_runs_checkpoints_first(tmp_path):
     with pytest.raises(FileExistsError, match="--overwrite"):
         _small_trainer(tmp_path, epochs=1).fit()
     fresh = _small_trainer(tmp_path, epochs=1)
-    fresh.evaluate = lambda: (_ for _ in ()).throw(KeyboardInterrupt)  # killed in its first epoch's end
+    fresh.validate = lambda: (_ for _ in ()).throw(KeyboardInterrupt)  # killed in its first epoch's end
     with pytest.raises(KeyboardInterrupt):
         fresh.fit(overwrite=True)
     assert not (tmp_path / "last.pt").exists(), "a --resume would take the replaced run's last.pt for this one"
+
+
+# --- convergence: the mirror error, the plateau rule, the passes budget --------------------
+def _wave_mirror(data: WaveSamples, n_act: int = 30, seed: int = 0):
+    """A mirror metric for WaveSamples: a random command matrix and phase metric."""
+    from aocompanion.train.mirror import MirrorMetric
+
+    g = torch.Generator().manual_seed(seed)
+    n_slopes = 2 * int(data.mask.sum())
+    M = torch.randn(n_act, n_slopes, generator=g, dtype=torch.float64)
+    A = torch.randn(n_act, n_act, generator=g, dtype=torch.float64)
+    return MirrorMetric.from_matrices(M, A @ A.T / n_act, data.mask, data.scale_arcsec)
+
+
+def test_plateau_schedule_decays_then_stops():
+    from aocompanion.train.trainer import plateau_schedule
+
+    # 0.5 % counts: 0.998 and 0.997 are not improvements on 1.0, 0.99 is
+    scores = [1.0, 0.998, 0.997, 0.99, 0.989, 0.988, 0.987]
+    assert plateau_schedule(scores[:3], patience=2, min_improvement=0.005, max_decays=1) == (1, 0, False)
+    assert plateau_schedule(scores[:4], patience=2, min_improvement=0.005, max_decays=1) == (1, 0, False)
+    assert plateau_schedule(scores[:6], patience=2, min_improvement=0.005, max_decays=1) == (1, 2, True)
+    assert plateau_schedule(scores, patience=None) == (0, 0, False)  # no plateau detection
+    # min_improvement 0, no decays: the old early stopping (epochs since the strict best)
+    assert plateau_schedule([1.0, 0.9, 0.95, 0.92], patience=2) == (0, 2, True)
+
+
+def test_a_plateau_decays_the_learning_rate_then_stops_and_resumes_bit_identically(tmp_path, monkeypatch):
+    # scripted mirror error: improves, plateaus (decay), improves, plateaus (stop)
+    curve = [10.0, 9.0, 8.99, 8.98, 7.0, 6.99, 6.995, 5.0]
+
+    def scripted(self):
+        return {"val_l1": 1.0, "val_mirror_nm": curve[len(self.history_rows)]}
+
+    monkeypatch.setattr(Trainer, "validate", scripted)
+    data = WaveSamples(72)
+    kw = dict(epochs=8, patience=2, lr_decays=1, lr_decay_factor=0.1, min_improvement=0.005)
+
+    def trainer(out, **extra):
+        cfg = TrainConfig(kind="dense", model=dict(width=4, blocks=2, layers=2), discriminator=(4, 8, 8, 8),
+                          batch_size=16, lr=1e-3, progress=False, **kw, **extra)
+        return Trainer(cfg, data, WaveSamples(16, seed=1), out, mirror=_wave_mirror(data))
+
+    straight = trainer(tmp_path / "straight")
+    result = straight.fit()
+    assert result.ended_by == "plateau" and straight.select_on == "val_mirror_nm"
+    assert [r["lr"] for r in straight.history_rows] == pytest.approx([1e-3] * 4 + [1e-4] * 3)
+    assert straight.opt_p.param_groups[0]["lr"] == pytest.approx(1e-4)
+    assert straight.best_val == 6.99 and len(straight.history_rows) == 7
+    assert [r["samples_seen"] for r in straight.history_rows] == [72 * k for k in range(1, 8)]
+    ck = load_checkpoint(tmp_path / "straight" / "last.pt")
+    assert ck["ended_by"] == "plateau" and ck["samples_seen"] == 7 * 72 and ck["select_on"] == "val_mirror_nm"
+    # killed inside epoch 6 (after the decay), the resumed run decays and stops identically
+    killed = trainer(tmp_path / "killed", checkpoint_every=3)
+    assert killed.fit(stop_after_steps=27).stopped_early
+    resumed = trainer(tmp_path / "killed")
+    assert resumed.fit(resume=True).ended_by == "plateau"
+    _assert_same_state(straight.model.state_dict(), resumed.model.state_dict())
+    for sa, sb in zip(straight.opt_p.state_dict()["state"].values(), resumed.opt_p.state_dict()["state"].values()):
+        _assert_same_state(sa, sb)
+    with open(tmp_path / "killed" / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [float(r["lr"]) for r in rows] == pytest.approx([1e-3] * 4 + [1e-4] * 3)
+
+
+def test_a_passes_budget_ends_training_counted_in_samples(tmp_path):
+    t = _small_trainer(tmp_path, epochs=50, max_passes=2.5, max_steps_per_epoch=2)  # 32 of 72 samples an epoch
+    result = t.fit()
+    assert result.ended_by == "passes"
+    assert t.samples_seen == 6 * 32 and t.passes() >= 2.5 > 5 * 32 / 72
+    assert _small_trainer(tmp_path / "b", epochs=2).fit().ended_by == "epochs"
+
+
+def test_modal_mse_training_lowers_the_mirror_error_and_is_selected_on_it(tmp_path):
+    train, val = WaveSamples(256), WaveSamples(48, seed=1)
+    mirror = _wave_mirror(train)
+    cfg = TrainConfig(kind="dense", model=dict(width=8, blocks=2, layers=2), discriminator=DISC, epochs=4,
+                      batch_size=16, lr=2e-3, prior=False, progress=False, loss="modal-mse", val_samples=32)
+    trainer = Trainer(cfg, train, val, tmp_path, mirror=mirror)
+    start = trainer.validate()
+    trainer.fit()
+    rows = trainer.history_rows
+    assert rows[-1]["val_mirror_nm"] < 0.5 * start["val_mirror_nm"]
+    assert trainer.best_val == min(r["val_mirror_nm"] for r in rows)
+    # the training loss is the modal MSE; the L1 is logged beside it
+    assert all(math.isfinite(r["train_l1"]) and r["train_loss"] != r["train_l1"] for r in rows)
+    assert len(trainer.val_subset) == 32
+    with pytest.raises(CheckpointError, match="loss 'modal-mse'"):
+        Trainer(TrainConfig(**{**cfg.to_dict(), "loss": "l1"}), train, val, tmp_path, mirror=mirror).fit(resume=True)
+    with pytest.raises(ValueError, match="needs the system's mirror metric"):
+        Trainer(cfg, train, val, tmp_path / "none")
+
+
+@pytest.mark.parametrize("kw, message", [
+    (dict(loss="l2"), "TrainConfig.loss"),
+    (dict(lr_decay_factor=1.0), "TrainConfig.lr_decay_factor"),
+    (dict(min_improvement=-0.1), "TrainConfig.min_improvement"),
+    (dict(max_passes=0), "TrainConfig.max_passes"),
+    (dict(val_samples=0), "TrainConfig.val_samples"),
+    (dict(lr_decays=-1), "TrainConfig.lr_decays"),
+])
+def test_invalid_convergence_settings(kw, message):
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(**kw)
+
+
+def test_every_sitting_records_its_cpu_and_where_it_started(tmp_path):
+    first = _small_trainer(tmp_path, checkpoint_every=2)
+    first.fit(stop_after_steps=7)
+    resumed = _small_trainer(tmp_path)
+    resumed.fit(resume=True)
+    ck = load_checkpoint(tmp_path / "last.pt")
+    assert [s["samples_seen"] for s in ck["sittings"]] == [0, 7 * 16 - 8]  # epoch 1 ends on a batch of 8
+    assert all(s["cpu"] == machine_module.cpu_model() and s["threads"] >= 1 for s in ck["sittings"])

@@ -11,8 +11,9 @@ import hashlib
 import json
 import logging
 
-from aocompanion.cli_types import finite_float, non_negative_int, positive_float, positive_int, seed
+from aocompanion.cli_types import finite_float, non_negative_int, positive_float, positive_int, seed, unit_fraction
 from aocompanion.train.presets import PRESETS, train_preset
+from aocompanion.train.trainer import LOSSES
 
 log = logging.getLogger(__name__)
 
@@ -43,9 +44,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=positive_float, default=None, help="Adam learning rate (default 1e-4)")
     parser.add_argument("--max-steps-per-epoch", type=positive_int, default=None,
                         help="cap optimiser steps per epoch (default: the preset's)")
+    parser.add_argument("--loss", choices=LOSSES, default="l1",
+                        help="the predictor's data term: l1 (the paper's, default) or modal-mse, the mean "
+                             "square of the mirror-error coefficients in the phase-orthogonal modal basis "
+                             "(nm^2): the error the loop scores")
     parser.add_argument("--patience", type=positive_int, default=None,
-                        help="early stopping: stop after this many epochs without a better validation L1 "
-                             "(default: the preset's; quick and smoke train all epochs)")
+                        help="plateau: epochs without an improvement of --min-improvement of the validation "
+                             "mirror error before the learning rate decays or, after --lr-decays decays, "
+                             "training stops (default: the preset's; quick and smoke train all epochs)")
+    parser.add_argument("--lr-decays", type=non_negative_int, default=None,
+                        help="learning-rate decays (x0.2 each) on a plateau before stopping (default: the preset's)")
+    parser.add_argument("--min-improvement", type=unit_fraction, default=None,
+                        help="relative improvement that counts, in [0, 1), e.g. 0.005 (default: the preset's)")
+    parser.add_argument("--max-passes", type=positive_float, default=None,
+                        help="stop after this many passes over the training split (default: the preset's)")
+    parser.add_argument("--val-samples", type=positive_int, default=None,
+                        help="validate on a fixed random subset of this many samples (default: the preset's; "
+                             "all where it sets none)")
     parser.add_argument("--precision", choices=("fp32", "bf16", "auto"), default="auto",
                         help="training arithmetic: bf16 autocast with float32 master weights, fp32, or "
                              "auto (default): bf16 where the CPU/GPU has native bf16 (AMX-BF16, "
@@ -127,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from aocompanion.device import resolve_device
+    from aocompanion.train.mirror import MirrorMetric
     from aocompanion.train.trainer import TrainConfig, Trainer
 
     resolve_device(args.device, default="auto")  # a clear error now, not inside the first batch
@@ -177,15 +193,24 @@ def run(args: argparse.Namespace) -> int:
         skip_from=args.skip_from,
         precision=args.precision,
         patience=args.patience if args.patience is not None else preset.patience,
+        loss=args.loss,
+        val_samples=args.val_samples if args.val_samples is not None else preset.val_samples,
+        lr_decays=args.lr_decays if args.lr_decays is not None else preset.lr_decays,
+        min_improvement=args.min_improvement if args.min_improvement is not None else preset.min_improvement,
+        max_passes=args.max_passes if args.max_passes is not None else preset.max_passes_for(args.model),
     )
     info = train.describe() if hasattr(train, "describe") else {"store": str(args.data)}
     info["preset"] = args.preset
     info["campaign_id"] = campaign_id(args.data)
-    trainer = Trainer(cfg, train, val, args.out, device=args.device, data_info=info, force_data=args.force)
+    # the mirror error of the system the campaign was simulated with: validation, selection, --loss modal-mse
+    mirror = MirrorMetric.from_store(args.data, train.mask, train.scale_arcsec)
+    trainer = Trainer(cfg, train, val, args.out, device=args.device, data_info=info, force_data=args.force,
+                      mirror=mirror)
     result = trainer.fit(resume=True if args.resume else ("if-present" if args.resume_if_present else False),
                          overwrite=args.overwrite)
     if trainer.rank == 0 and result.history:
         last = result.history[-1]
-        print(f"{args.model} ({args.preset}, {trainer.precision}): {len(result.history)} epochs, train L1 {last['train_l1']:.4g}, "
-              f"val L1 {last['val_l1']:.4g}, best {result.best_val:.4g} -> {args.out}")
+        print(f"{args.model} ({args.preset}, {trainer.precision}, loss {cfg.loss}): {len(result.history)} epochs, "
+              f"{trainer.samples_seen} samples ({trainer.passes():.2f} passes), ended by {result.ended_by or 'interruption'}; "
+              f"val mirror error {last['val_mirror_nm']:.4g} nm, best {result.best_val:.4g} nm -> {args.out}")
     return 0

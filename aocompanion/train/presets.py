@@ -16,8 +16,11 @@
   the medium campaign's ~230 000 training samples would take ~3 h, while in about 90 minutes on
   2 cores the 32-filter one makes ~3 passes, so 32 is used), the paper's skip
   (newest input frame), the paper's discriminator, trained to convergence: epochs of
-  ``max_steps_per_epoch`` steps (random subsets) until the validation L1 has not improved
-  for ``patience`` epochs. The quick design (linear-predictor skip) is trained at the same
+  ``max_steps_per_epoch`` steps (random subsets), selected on the validation **mirror error**
+  (the RMS phase the prediction error leaves on the mirror, :mod:`aocompanion.train.mirror`;
+  the L1 ranks predictors unlike the loop's Strehl), until it plateaus — no improvement of
+  0.5 % in 5 epochs after two learning-rate decays on such plateaus — or 8 passes over the
+  training split were seen (3 for the ConvLSTM, whose steps cost several times more). The quick design (linear-predictor skip) is trained at the same
   widths as a second pair (``aoc train --skip-from``, model names ``*_linskip``).
 - ``smoke``: tiny networks, 1 short epoch — seconds, for tests and notebook checks only.
 
@@ -68,8 +71,15 @@ class TrainPreset:
     linear_skip: bool = False
     # magnitude bins of the noise-aware linear predictor: each bin needs validation simulations
     linear_bins: tuple[float, ...] = (8.0, 10.0, 12.0, 14.0, 15.0, 16.0)
-    # early stopping on the validation L1 (None: all epochs); see TrainConfig.patience
+    # plateau detection on the validation mirror error (None: all epochs); TrainConfig.patience
     patience: int | None = None
+    lr_decays: int = 0
+    min_improvement: float = 0.0
+    # passes over the training split after which training stops (None: no budget); the ConvLSTM's own
+    max_passes: float | None = None
+    lstm_max_passes: float | None = None
+    # validation on a fixed random subset of this many samples (None: the whole split)
+    val_samples: int | None = None
 
     def model_config(self, kind: str) -> dict:
         if kind == "dense":
@@ -83,6 +93,9 @@ class TrainPreset:
 
     def max_steps_for(self, kind: str) -> int | None:
         return self.lstm_max_steps_per_epoch if kind == "lstm" else self.max_steps_per_epoch
+
+    def max_passes_for(self, kind: str) -> float | None:
+        return self.lstm_max_passes if kind == "lstm" else self.max_passes
 
 
 PRESETS: dict[str, TrainPreset] = {
@@ -107,11 +120,15 @@ PRESETS: dict[str, TrainPreset] = {
         dense=DenseConfig(width=32, blocks=3, layers=5),
         lstm=LSTMConfig(encoder=MEDIUM_LSTM_ENCODER, predictor=2),
         discriminator=DiscriminatorConfig(channels=(64, 128, 256, 512)),
-        # 1000 steps x 32 = 32 000 samples per epoch (~1/7 of the training split): ~2.5 min of
-        # paper-width dense training in bf16 on one core, so validation and early stopping
-        # see the curve often; the ConvLSTM's epochs are shorter because each step costs more
-        epochs=60, max_steps_per_epoch=1000, lstm_epochs=60, lstm_max_steps_per_epoch=300,
-        patience=4,
+        # 1000 steps x 32 = 32 000 samples per epoch (~1/7 of the training split), so the
+        # validation sees the curve often; the ConvLSTM's epochs are shorter because each step
+        # costs more. Convergence (module docstring): a plateau of the validation mirror error
+        # (no 0.5 % improvement in 5 epochs, after two learning-rate decays x0.2), or 8 passes
+        # over the training split (the ConvLSTM: 3); the epoch caps are never reached first.
+        # Validation on a fixed 6 000-sample subset (~1 500 per magnitude bin): ~1/5 of an
+        # epoch's cost for the dense CNN.
+        epochs=400, max_steps_per_epoch=1000, lstm_epochs=1000, lstm_max_steps_per_epoch=600,
+        patience=5, lr_decays=2, min_improvement=0.005, max_passes=8.0, lstm_max_passes=3.0, val_samples=6000,
     ),
     "paper": TrainPreset(
         "paper",

@@ -52,16 +52,18 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
 from torch.nn import functional as F
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from aocompanion.machine import native_bf16
+from aocompanion.machine import cpu_model, native_bf16
 from aocompanion.provenance import git_head
 from aocompanion.models import MODEL_KINDS, build_predictor
 from aocompanion.models.discriminator import Discriminator, DiscriminatorConfig
+from aocompanion.train.mirror import MirrorMetric
 from aocompanion.train.checkpoint import (
     CheckpointError,
     clear_run,
@@ -76,8 +78,16 @@ log = logging.getLogger(__name__)
 
 PRIOR_REAL = ("input", "target")
 PRECISIONS = ("fp32", "bf16", "auto")
-METRIC_COLUMNS = ("epoch", "train_l1", "train_adv", "disc_loss", "disc_acc", "val_l1", "seconds",
-                  "samples_per_s")
+LOSSES = ("l1", "modal-mse")
+# how a run ended (TrainResult.ended_by, the checkpoint's "ended_by"): "plateau" (no improvement
+# of min_improvement over patience evaluations after the last learning-rate decay), "passes"
+# (max_passes over the training split), "epochs" (the epoch cap), None while it runs or when it
+# was stopped from outside
+ENDINGS = ("plateau", "passes", "epochs")
+METRIC_COLUMNS = ("epoch", "samples_seen", "lr", "train_loss", "train_l1", "train_adv", "disc_loss", "disc_acc",
+                  "val_l1", "val_mirror_nm", "seconds", "samples_per_s")
+# validation mirror error per guide-star magnitude bin: columns val_mirror_nm_<lo>-<hi>
+MIRROR_BIN_EDGES = (8.0, 10.0, 12.0, 14.0, 16.0)
 
 
 class TrainingDiverged(RuntimeError):
@@ -120,10 +130,23 @@ class TrainConfig:
         weights and losses; module docstring) or ``"auto"``: bf16 where the device has native
         bf16 arithmetic (:func:`native_bf16`), else fp32. What ``"auto"`` became is
         :attr:`Trainer.precision` and is stored in the checkpoint.
-    patience : early stopping: stop once the validation L1 (the training L1 without a
-        validation split) has not improved for this many epochs; ``None``: train all
-        ``epochs``. Counted from the metrics history, so a resumed run stops where the
-        uninterrupted one would have.
+    patience : plateau detection on the selection score (the validation mirror error where the
+        trainer has a :class:`~aocompanion.train.mirror.MirrorMetric`, else the validation L1;
+        the training L1 without a validation split): after this many epochs without an
+        improvement of ``min_improvement``, the learning rate is multiplied by
+        ``lr_decay_factor`` while fewer than ``lr_decays`` decays were made, else training stops
+        (ended by ``"plateau"``). ``None``: no plateau detection. Counted from the metrics
+        history, so a resumed run decays and stops where the uninterrupted one would have.
+    loss : the predictor's data term: ``"l1"`` (the paper's) or ``"modal-mse"``, the mean
+        square of the mirror-error coefficients (nm², :mod:`aocompanion.train.mirror`; needs a
+        mirror metric).
+    val_samples : validate on this many samples of the validation split, a fixed random subset
+        (seed 0; ``None``: all). The same samples every epoch, so epochs compare paired.
+    lr_decays, lr_decay_factor : learning-rate decays on a plateau before stopping (>= 0), and
+        the factor of each (in (0, 1)).
+    min_improvement : relative improvement of the score that counts, in [0, 1) (0.005: 0.5 %).
+    max_passes : stop once this many passes over the training split were seen (ended by
+        ``"passes"``; counted in samples, > 0); ``None``: no such budget.
     """
 
     kind: str = "dense"
@@ -145,6 +168,12 @@ class TrainConfig:
     skip_from: str | None = None
     precision: str = "auto"
     patience: int | None = None
+    loss: str = "l1"
+    val_samples: int | None = None
+    lr_decays: int = 0
+    lr_decay_factor: float = 0.2
+    min_improvement: float = 0.0
+    max_passes: float | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
@@ -177,6 +206,19 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be an integer >= 0, got {v!r}")
         if self.patience is not None and (not isinstance(self.patience, int) or self.patience < 1):
             raise ValueError(f"TrainConfig.patience must be None or an integer >= 1, got {self.patience!r}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"TrainConfig.loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.val_samples is not None and (not isinstance(self.val_samples, int) or self.val_samples < 1):
+            raise ValueError(f"TrainConfig.val_samples must be None or an integer >= 1, got {self.val_samples!r}")
+        if not isinstance(self.lr_decays, int) or self.lr_decays < 0:
+            raise ValueError(f"TrainConfig.lr_decays must be an integer >= 0, got {self.lr_decays!r}")
+        if not (isinstance(self.lr_decay_factor, (int, float)) and 0 < self.lr_decay_factor < 1):
+            raise ValueError(f"TrainConfig.lr_decay_factor must be in (0, 1), got {self.lr_decay_factor!r}")
+        if not (isinstance(self.min_improvement, (int, float)) and 0 <= self.min_improvement < 1):
+            raise ValueError(f"TrainConfig.min_improvement must be in [0, 1), got {self.min_improvement!r}")
+        if self.max_passes is not None and not (isinstance(self.max_passes, (int, float))
+                                                and 0 < self.max_passes and math.isfinite(self.max_passes)):
+            raise ValueError(f"TrainConfig.max_passes must be None or a finite number > 0, got {self.max_passes!r}")
         DiscriminatorConfig(channels=self.discriminator)  # validates the filters
 
     def to_dict(self) -> dict:
@@ -195,6 +237,7 @@ class TrainResult:
     best: Path | None
     best_val: float
     stopped_early: bool = False
+    ended_by: str | None = None
 
 
 class EpochSampler(Sampler[int]):
@@ -295,13 +338,22 @@ class Trainer:
     data_info : JSON-able description of the data, stored in the checkpoint; its
         ``campaign_id`` (when present) identifies the campaign, and a resume on data with
         another id is refused unless ``force_data``.
+    mirror : the mirror-error metric of the data's system (:class:`MirrorMetric`, in the
+        data's normalisation). With it the validation reports the mirror error (pooled, and per
+        guide-star magnitude bin where the validation data knows its campaign), and model
+        selection and plateau detection use it; required by ``loss="modal-mse"``. Without it
+        they use the validation L1.
     """
 
     def __init__(self, config: TrainConfig, train_data: Dataset, val_data: Dataset | None,
                  out_dir: str | os.PathLike, mask: torch.Tensor | None = None,
                  scale_arcsec: float | None = None, device: str | torch.device | None = None,
-                 data_info: dict | None = None, force_data: bool = False) -> None:
+                 data_info: dict | None = None, force_data: bool = False,
+                 mirror: MirrorMetric | None = None) -> None:
         self.config = config
+        if config.loss == "modal-mse" and mirror is None:
+            raise ValueError("TrainConfig.loss = 'modal-mse' needs the system's mirror metric (Trainer(mirror=...), "
+                             "MirrorMetric.from_store)")
         self.force_data = bool(force_data)
         self.out_dir = Path(out_dir)
         self.train_data, self.val_data = train_data, val_data
@@ -329,6 +381,10 @@ class Trainer:
         self.device = torch.device(device)
         if self.device.type == "cuda":
             torch.cuda.set_device(self.device)
+        self.mirror = mirror.to(self.device) if mirror is not None else None
+        # what best.pt and the plateau are judged on: the loop's mirror error where it is known
+        self.select_on = "val_mirror_nm" if mirror is not None else "val_l1"
+        self.val_subset, self.val_magnitudes = self._validation_subset(val_data)
 
         sample_x, sample_y = train_data[0]
         n_sub = int(self.mask.shape[-1])
@@ -382,12 +438,30 @@ class Trainer:
 
         self.epoch = 0  # epochs completed
         self.step = 0  # optimiser steps done
+        self.samples_seen = 0  # training samples consumed, all ranks together
         self.position = 0  # samples of the current epoch consumed on this rank
         self.partial = self._zero_sums()
         self.history_rows: list[dict[str, float]] = []
         self.best_val = math.inf
         head = git_head()
         self.code_commits: list[str] = [head] if head else []
+        # one record per fit() call (a sitting): where and from what the run went on
+        self.sittings: list[dict[str, Any]] = []
+
+    def _validation_subset(self, data: Dataset | None) -> tuple[list[int] | None, np.ndarray | None]:
+        """The validation samples (indices; ``None``: all) and their guide-star magnitudes
+        (``None`` where the data does not know its campaign)."""
+        if data is None or len(data) == 0:
+            return None, None
+        n, k = len(data), self.config.val_samples
+        idx = (sorted(np.random.default_rng(0).choice(n, size=k, replace=False).tolist())
+               if k is not None and k < n else None)
+        mags = None
+        if hasattr(data, "campaign") and hasattr(data, "sample_index"):
+            sim_mag = np.asarray(data.campaign.draw().magnitude, dtype=float)
+            order = idx if idx is not None else range(n)
+            mags = sim_mag[[data.sample_index(int(i))[0] for i in order]]
+        return idx, mags
 
     def _skip_filter(self, path: str, history: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(modes, taps) of the linear predictor at ``path``, checked against the data."""
@@ -426,6 +500,12 @@ class Trainer:
         y = y.to(self.device, non_blocking=True).contiguous(memory_format=self.memory_format)
         return x, y
 
+    def _data_loss(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """The predictor's data term: the paper's L1 or the modal MSE (nm²) of the mirror error."""
+        if self.config.loss == "modal-mse":
+            return self.mirror.modal_mse(pred - target)
+        return self._l1(pred, target)
+
     def _l1(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         # Outside the mask both are zero (the model masks its output, the data is zero
         # there), so summing over the whole map sums over the valid slopes only.
@@ -436,7 +516,7 @@ class Trainer:
 
     @staticmethod
     def _zero_sums() -> dict[str, float]:
-        return {"l1": 0.0, "adv": 0.0, "dloss": 0.0, "dcorrect": 0.0, "n": 0.0, "seconds": 0.0}
+        return {"loss": 0.0, "l1": 0.0, "adv": 0.0, "dloss": 0.0, "dcorrect": 0.0, "n": 0.0, "seconds": 0.0}
 
     def _train_step(self, x: torch.Tensor, y: torch.Tensor) -> dict[str, float]:
         cfg = self.config
@@ -445,10 +525,12 @@ class Trainer:
         with self._autocast():
             pred = self._predict(self.model_ddp, x)
         pred = pred.float()
-        l1 = self._l1(pred, y)
-        out = {"l1": float(l1.detach()), "adv": math.nan, "dloss": math.nan, "dcorrect": math.nan}
+        data_loss = self._data_loss(pred, y)
+        l1 = data_loss if cfg.loss == "l1" else self._l1(pred.detach(), y)
+        out = {"loss": float(data_loss.detach()), "l1": float(l1.detach()), "adv": math.nan, "dloss": math.nan,
+               "dcorrect": math.nan}
         if self.disc is None:
-            loss = l1
+            loss = data_loss
         else:
             # The predictor's adversarial term goes through the bare module with D's weights
             # frozen: only d adv / d pred is needed, so no gradient for D is computed (nor
@@ -458,7 +540,7 @@ class Trainer:
                 logits_p = self.disc(pred)
             adv = F.binary_cross_entropy_with_logits(logits_p.float(), torch.ones(len(x), device=x.device))
             self.disc.requires_grad_(True)
-            loss = l1 + cfg.gamma * adv
+            loss = data_loss + cfg.gamma * adv
             out["adv"] = float(adv.detach())
         self.opt_p.zero_grad(set_to_none=True)
         loss.backward()
@@ -507,6 +589,58 @@ class Trainer:
         self.model.train()
         return float(total[0] / total[1])
 
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        """The validation metrics of an epoch's end, in float32 (as :meth:`evaluate`):
+        ``val_l1`` and, with a mirror metric, ``val_mirror_nm`` (root of the mean σ² over the
+        validation samples, nm) and ``val_mirror_nm_<lo>-<hi>`` per guide-star magnitude bin
+        (:data:`MIRROR_BIN_EDGES`; lo <= mag < hi, the last bin also mag == hi). NaN without a
+        validation split."""
+        out: dict[str, float] = {"val_l1": math.nan}
+        if self.mirror is not None:
+            out["val_mirror_nm"] = math.nan
+        data = self.val_data
+        if data is None or len(data) == 0:
+            return out
+        if self.val_subset is not None:
+            data = torch.utils.data.Subset(data, self.val_subset)
+        self.model.eval()
+        sampler = EpochSampler(len(data), shuffle=False, seed=0, rank=self.rank, world=self.world)
+        loader = DataLoader(data, batch_size=max(self.config.batch_size, 64), sampler=sampler,
+                            num_workers=self.config.num_workers)
+        l1_sum = torch.zeros(2, dtype=torch.float64, device=self.device)
+        var: list[torch.Tensor] = []
+        for x, y in loader:
+            x, y = x.to(self.device), y.to(self.device)
+            pred = self._predict(self.model, x)
+            l1_sum[0] += float(self._l1(pred, y)) * len(x)
+            l1_sum[1] += len(x)
+            if self.mirror is not None:
+                var.append(self.mirror.variance_nm2(pred - y).double())
+        self.model.train()
+        if self.distributed:
+            dist.all_reduce(l1_sum)
+        out["val_l1"] = float(l1_sum[0] / l1_sum[1])
+        if self.mirror is None:
+            return out
+        v = torch.cat(var)
+        if self.distributed:  # every rank's per-sample values, in the sampler's rank order
+            parts = [torch.zeros(int(math.ceil(len(data) / self.world)), dtype=v.dtype, device=v.device)
+                     for _ in range(self.world)]
+            padded = torch.zeros_like(parts[0])
+            padded[: len(v)] = v
+            dist.all_gather(parts, padded)
+            v = torch.stack(parts, 1).reshape(-1)[: len(data)]  # EpochSampler deals i -> rank i % world
+        v = v.cpu().numpy()
+        out["val_mirror_nm"] = float(np.sqrt(v.mean()))
+        if self.val_magnitudes is not None:
+            edges = MIRROR_BIN_EDGES
+            for j, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+                m = self.val_magnitudes
+                sel = (m >= lo) & ((m < hi) | ((m == hi) & (j == len(edges) - 2)))
+                out[f"val_mirror_nm_{lo:g}-{hi:g}"] = float(np.sqrt(v[sel].mean())) if sel.any() else math.nan
+        return out
+
     # --- checkpoints ---------------------------------------------------------------------
     def _payload(self) -> dict[str, Any]:
         return {
@@ -523,6 +657,9 @@ class Trainer:
             "opt_d": self.opt_d.state_dict() if self.opt_d is not None else None,
             "epoch": self.epoch,
             "step": self.step,
+            "samples_seen": self.samples_seen,
+            "select_on": self.select_on,
+            "ended_by": self.ended_by(),
             "position": self.position,
             "partial": dict(self.partial),
             "rng": rng_state(),
@@ -538,6 +675,7 @@ class Trainer:
             # code change shows it); aoc ship records the first in the manifest
             "code_commit": self.code_commits[0] if self.code_commits else None,
             "code_commits": list(self.code_commits),
+            "sittings": [dict(r) for r in self.sittings],
         }
 
     def _save(self, name: str) -> Path | None:
@@ -593,10 +731,22 @@ class Trainer:
         if self.disc is not None:
             self.disc.load_state_dict(ck["discriminator"])
             self.opt_d.load_state_dict(ck["opt_d"])
+        saved_select = ck.get("select_on", "val_l1")
+        if saved_select != self.select_on and ck["history_rows"]:
+            raise CheckpointError(f"checkpoint {path} selected on {saved_select}, this run on {self.select_on} "
+                                  f"(a mirror metric was {'given' if self.mirror is not None else 'not given'}); "
+                                  f"resume it the way it was started")
+        saved_loss = (ck.get("train_config") or {}).get("loss", "l1")
+        if saved_loss != self.config.loss:
+            raise CheckpointError(f"checkpoint {path} was trained with loss {saved_loss!r}, this run has "
+                                  f"{self.config.loss!r}; pass --loss {saved_loss}, or train into another directory")
         self.epoch, self.step, self.position = int(ck["epoch"]), int(ck["step"]), int(ck["position"])
+        # checkpoints before samples were counted: every completed step was a full batch of every rank
+        self.samples_seen = int(ck.get("samples_seen", self.step * self.config.batch_size * self.world))
         self.partial = {k: float(v) for k, v in ck["partial"].items()}
         self.history_rows = [dict(r) for r in ck["history_rows"]]
         self.best_val = float(ck["best_val"])
+        self.sittings = [dict(r) for r in ck.get("sittings") or []]
         here = self.code_commits
         self.code_commits = list(ck.get("code_commits") or [])
         self.code_commits += [c for c in here if c not in self.code_commits]
@@ -610,13 +760,18 @@ class Trainer:
             return
         self.out_dir.mkdir(parents=True, exist_ok=True)
         tmp = self.out_dir / "metrics.csv.tmp"
+        bins = sorted({k for r in self.history_rows for k in r if k.startswith("val_mirror_nm_")},
+                      key=lambda k: float(k.rsplit("_", 1)[1].split("-")[0]))
+        columns = list(METRIC_COLUMNS) + bins
         with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
+            writer = csv.DictWriter(f, fieldnames=columns)
             writer.writeheader()
-            for row in self.history_rows:
-                writer.writerow({k: row[k] for k in METRIC_COLUMNS})
+            for row in self.history_rows:  # rows of older checkpoints lack the newer columns
+                writer.writerow({k: row.get(k, "") for k in columns})
         os.replace(tmp, self.out_dir / "metrics.csv")
-        plot_metrics(self.history_rows, self.out_dir / "metrics.png", title=f"{self.config.kind} predictor")
+        loss = "L1" if self.config.loss == "l1" else "modal MSE"
+        plot_metrics(self.history_rows, self.out_dir / "metrics.png",
+                     title=f"{self.config.kind} predictor ({loss}, {'prior' if self.disc is not None else 'no prior'})")
 
     # --- the loop ------------------------------------------------------------------------
     def fit(self, resume: bool | str = False, stop_after_steps: int | None = None,
@@ -649,11 +804,16 @@ class Trainer:
                                   f"--resume to continue it, --overwrite to replace it, or another --out")
         elif existing and self.rank == 0:
             log.info("--overwrite: removed %s from %s", ", ".join(clear_run(self.out_dir)), self.out_dir)
+        self.sittings.append({"started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                              "cpu": cpu_model(), "threads": torch.get_num_threads(), "world_size": self.world,
+                              "device": str(self.device), "code_commit": git_head(), "epoch": self.epoch,
+                              "samples_seen": self.samples_seen})
         self.model.train()
         if self.disc is not None:
             self.disc.train()
         bar_enabled = cfg.progress and self.rank == 0
-        while self.epoch < cfg.epochs and not self.stopped_early():
+        while self.ended_by() is None:
+            self._set_lr(self.lr_now())
             self.sampler.set_epoch(self.epoch, self.position)
             steps_left = len(self.loader)
             bar = _progress(steps_left, f"epoch {self.epoch + 1}/{cfg.epochs}", bar_enabled)
@@ -672,13 +832,14 @@ class Trainer:
                 b = len(x)
                 self.step += 1
                 self.position += b
+                self.samples_seen += b * self.world
                 self.partial["n"] += b
-                for key in ("l1", "adv", "dloss", "dcorrect"):
+                for key in ("loss", "l1", "adv", "dloss", "dcorrect"):
                     self.partial[key] += m[key] * b
                 self.partial["seconds"] = time.perf_counter() - t0
                 if bar is not None:
                     rate = self.partial["n"] * self.world / max(self.partial["seconds"], 1e-9)
-                    post = {"l1": f"{m['l1']:.4g}", "samples/s": f"{rate:.0f}"}
+                    post = {cfg.loss: f"{m['loss']:.4g}", "samples/s": f"{rate:.0f}"}
                     if self.disc is not None:
                         post["d_acc"] = f"{m['dcorrect']:.2f}"
                     bar.set_postfix(post, refresh=False)
@@ -693,27 +854,34 @@ class Trainer:
             if bar is not None:
                 bar.close()
             self._finish_epoch()
-        return TrainResult(self.history_rows, last, self._best_path(), self.best_val)
+        ended = self.ended_by()
+        log.info("training ended by %s after epoch %d (%d samples, %.2f passes); best %s %.5g", ended, self.epoch,
+                 self.samples_seen, self.passes(), self.select_on, self.best_val)
+        return TrainResult(self.history_rows, last, self._best_path(), self.best_val, ended_by=ended)
 
     def _finish_epoch(self) -> None:
-        sums = torch.tensor([self.partial[k] for k in ("l1", "adv", "dloss", "dcorrect", "n")],
+        sums = torch.tensor([self.partial[k] for k in ("loss", "l1", "adv", "dloss", "dcorrect", "n")],
                             dtype=torch.float64, device=self.device)
         if self.distributed:
             dist.all_reduce(sums)
-        l1, adv, dloss, dcorrect, n = sums.tolist()
+        loss, l1, adv, dloss, dcorrect, n = sums.tolist()
         seconds = self.partial["seconds"]
-        val = self.evaluate()
+        metrics = self.validate()
+        val = metrics[self.select_on]
         if self.val_data is not None and not math.isfinite(val):
-            raise TrainingDiverged(f"training diverged at epoch {self.epoch + 1}: the validation L1 is {val} "
-                                   f"(non-finite validation data, or diverged weights); nothing was written, "
+            raise TrainingDiverged(f"training diverged at epoch {self.epoch + 1}: the validation {self.select_on} is "
+                                   f"{val} (non-finite validation data, or diverged weights); nothing was written, "
                                    f"the previous checkpoint in {self.out_dir} is kept")
         row = {
             "epoch": self.epoch + 1,
+            "samples_seen": self.samples_seen,
+            "lr": self.lr_now(),
+            "train_loss": loss / n,
             "train_l1": l1 / n,
             "train_adv": adv / n if self.disc is not None else math.nan,
             "disc_loss": dloss / n if self.disc is not None else math.nan,
             "disc_acc": dcorrect / n if self.disc is not None else math.nan,
-            "val_l1": val,
+            **metrics,
             "seconds": seconds,
             "samples_per_s": n / max(seconds, 1e-9),
         }
@@ -722,7 +890,7 @@ class Trainer:
         self.epoch += 1
         self.position = 0
         self.partial = self._zero_sums()
-        score = val if math.isfinite(val) else row["train_l1"]
+        score = self._score(row)
         improved = score < self.best_val
         if improved:
             self.best_val = score
@@ -734,24 +902,77 @@ class Trainer:
         self._write_metrics()
         self._save("last.pt")
 
+    def _score(self, row: dict[str, float]) -> float:
+        """An epoch's selection score: its validation ``select_on``, else its training L1."""
+        v = row.get(self.select_on, math.nan)
+        return v if math.isfinite(v) else row["train_l1"]
+
+    def schedule(self) -> tuple[int, int, bool]:
+        """(learning-rate decays made, epochs since the last counted improvement, plateau
+        reached), replayed from the metrics history (:func:`plateau_schedule`)."""
+        cfg = self.config
+        return plateau_schedule([self._score(r) for r in self.history_rows], cfg.patience, cfg.min_improvement,
+                                cfg.lr_decays)
+
+    def lr_now(self) -> float:
+        """The learning rate of the next epoch: the configured one after the plateau decays so far."""
+        return self.config.lr * self.config.lr_decay_factor ** self.schedule()[0]
+
+    def _set_lr(self, lr: float) -> None:
+        for opt in (self.opt_p, self.opt_d):
+            if opt is not None:
+                for group in opt.param_groups:
+                    group["lr"] = lr
+
+    def passes(self) -> float:
+        """Passes over the training split seen so far."""
+        return self.samples_seen / len(self.train_data)
+
+    def ended_by(self) -> str | None:
+        """Why training is over (:data:`ENDINGS`), or ``None`` while it goes on."""
+        if self.schedule()[2]:
+            return "plateau"
+        if self.config.max_passes is not None and self.passes() >= self.config.max_passes:
+            return "passes"
+        if self.epoch >= self.config.epochs:
+            return "epochs"
+        return None
+
     def epochs_since_best(self) -> int:
-        """Completed epochs since the one of lowest score (validation L1, else training L1)."""
-        scores = [r["val_l1"] if math.isfinite(r["val_l1"]) else r["train_l1"] for r in self.history_rows]
-        if not scores:
-            return 0
-        return len(scores) - 1 - min(range(len(scores)), key=scores.__getitem__)
+        """Completed epochs since the last counted improvement of the score."""
+        return self.schedule()[1]
 
     def stopped_early(self) -> bool:
-        """True once ``config.patience`` epochs have passed without improvement."""
-        p = self.config.patience
-        stop = p is not None and self.epochs_since_best() >= p
-        if stop and self.epoch < self.config.epochs:
-            log.info("early stop after epoch %d: no improvement for %d epochs", self.epoch, p)
-        return stop
+        """True once the plateau rule stopped training (``ended_by() == "plateau"``)."""
+        return self.schedule()[2]
 
     def _best_path(self) -> Path | None:
         p = self.out_dir / "best.pt"
         return p if p.exists() else None
+
+
+def plateau_schedule(scores: list[float], patience: int | None, min_improvement: float = 0.0,
+                     max_decays: int = 0) -> tuple[int, int, bool]:
+    """Replay of the plateau rule over per-epoch scores (lower is better).
+
+    An epoch counts as an improvement when its score is below ``(1 - min_improvement)`` times
+    the reference, the best score at the last counted improvement (or decay). After
+    ``patience`` epochs without one, the learning rate decays if fewer than ``max_decays``
+    decays were made (the count restarts, the reference stays), else the plateau is reached.
+    Returns (decays, epochs since the last counted improvement or decay, plateau reached).
+    ``patience`` None: never a plateau (and no decay).
+    """
+    decays, since, ref = 0, 0, math.inf
+    for score in scores:
+        if score < ref * (1.0 - min_improvement) or not math.isfinite(ref):
+            ref, since = score, 0
+        else:
+            since += 1
+        if patience is not None and since >= patience:
+            if decays >= max_decays:
+                return decays, since, True
+            decays, since = decays + 1, 0
+    return decays, since, False
 
 
 def _progress(total: int, desc: str, enabled: bool):
@@ -763,26 +984,49 @@ def _progress(total: int, desc: str, enabled: bool):
 
 
 def plot_metrics(rows: list[dict[str, float]], path: str | os.PathLike, title: str = "") -> None:
-    """Training and validation L1 (log scale) and the discriminator's accuracy per epoch."""
+    """Training curves against the training samples seen: the L1 (training and validation,
+    normalised slope units), the validation mirror error (nm; pooled and per magnitude bin)
+    where it was measured, and the discriminator's accuracy where there is one."""
     if not rows:
         return
     from matplotlib.figure import Figure  # no pyplot: no global state, no GUI backend
 
-    epochs = [r["epoch"] for r in rows]
-    fig = Figure(figsize=(8, 3.2))
-    ax1, ax2 = fig.subplots(1, 2)
-    ax1.plot(epochs, [r["train_l1"] for r in rows], "o-", label="train L1")
+    x = [r.get("samples_seen", math.nan) for r in rows]
+    xlabel = "training samples seen"
+    if not all(math.isfinite(v) for v in x):  # rows of checkpoints before samples were counted
+        x, xlabel = [r["epoch"] for r in rows], "epoch"
+    has_mirror = any(math.isfinite(r.get("val_mirror_nm", math.nan)) for r in rows)
+    has_disc = any(math.isfinite(r.get("disc_acc", math.nan)) for r in rows)
+    panels = 1 + has_mirror + has_disc
+    fig = Figure(figsize=(4.2 * panels, 3.4))
+    axes = list(np.atleast_1d(fig.subplots(1, panels)))
+    ax = axes.pop(0)
+    ax.plot(x, [r["train_l1"] for r in rows], "o-", ms=3, label="training")
     if any(math.isfinite(r["val_l1"]) for r in rows):
-        ax1.plot(epochs, [r["val_l1"] for r in rows], "s-", label="validation L1")
-    ax1.set_yscale("log")
-    ax1.set_xlabel("epoch")
-    ax1.set_ylabel("L1 (normalised slopes)")
-    ax1.legend()
-    ax2.plot(epochs, [r["disc_acc"] for r in rows], "o-", color="C2", label="D accuracy")
-    ax2.axhline(0.5, color="grey", ls=":", lw=1)
-    ax2.set_ylim(0, 1)
-    ax2.set_xlabel("epoch")
-    ax2.set_ylabel("discriminator accuracy")
+        ax.plot(x, [r["val_l1"] for r in rows], "s-", ms=3, label="validation")
+    ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("summed L1 (normalised slope units)")
+    ax.set_title("L1 (the paper's loss)", fontsize=9)
+    ax.legend(fontsize=8)
+    if has_mirror:
+        ax = axes.pop(0)
+        ax.plot(x, [r["val_mirror_nm"] for r in rows], "k-", lw=2, label="all")
+        for k in sorted({k for r in rows for k in r if k.startswith("val_mirror_nm_")},
+                        key=lambda k: float(k.rsplit("_", 1)[1].split("-")[0])):
+            ax.plot(x, [r.get(k, math.nan) for r in rows], "-", lw=1, label="mag " + k.rsplit("_", 1)[1])
+        ax.set_yscale("log")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("validation mirror error (nm RMS)")
+        ax.set_title("mirror error (lower is better)", fontsize=9)
+        ax.legend(fontsize=7, ncol=2)
+    if has_disc:
+        ax = axes.pop(0)
+        ax.plot(x, [r["disc_acc"] for r in rows], "o-", ms=3, color="C2")
+        ax.axhline(0.5, color="grey", ls=":", lw=1)
+        ax.set_ylim(0, 1)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("discriminator accuracy")
     if title:
         fig.suptitle(title)
     fig.tight_layout()
