@@ -103,6 +103,14 @@ def test_ship_lists_and_loads_a_network_bitwise(home, trained, capsys):
     original, ck = predictor_from_checkpoint(trained)
     assert e["parameters"] == sum(p.numel() for p in original.parameters())
     assert e["model_config"] == ck["model_config"] and e["skip"] == "last" and e["best_val_l1"] == ck["best_val"]
+    # how the run ended, from its last.pt: its one epoch was the whole budget, so not converged
+    t = e["training"]
+    assert t["ended_by"] == "epochs" and t["converged"] is False and e["stopped_by"] == "epoch cap"
+    assert t["samples_seen"] == 16 and t["select_on"] == "val_l1" and t["best_val_l1"] == ck["best_val"]
+    assert t["recipe"]["lr"] == 1e-3 and t["recipe"]["loss"] == "l1" and t["recipe"]["batch_size"] == 8
+    from aocompanion.machine import cpu_model
+
+    assert [r["cpu"] for r in t["sittings"]] == [cpu_model()]
 
     rc, out, _ = _aoc(capsys, "models", "--json")
     assert rc == 0
@@ -337,7 +345,7 @@ def test_a_closed_loop_fine_tune_ships_with_its_strehl_curve_and_starting_networ
     assert ft["best_val_strehl_k"] == pytest.approx(0.8196) and ft["init"] == str(trained) and ft["config"] == cl_cfg
     rc, out, _ = _aoc(capsys, "models", "--preset", "smoke")
     line = next(l for l in out.splitlines() if l.startswith("smoke/dense_closed_loop"))
-    assert rc == 0 and "2/3" in line and "SK 0.8196" in line and "epoch budget" in line
+    assert rc == 0 and "2/3" in line and "K Strehl 0.8196" in line and "epoch budget" in line
 
 
 # --- aoc models --verify: every way a shipped set can be damaged, each exit 2 naming it --------

@@ -24,7 +24,10 @@ A ``name`` is ``"<preset>/<model>"``: ``preset`` one of :data:`aocompanion.paths
   None when the checkpoint has no train_config), ``skip`` (the model_config skip), ``epochs``
   (completed), ``best_val_l1`` (the checkpoint's best_val; None when not finite),
   ``precision``, and with its training curve ``metrics_file`` / ``metrics_sha256``,
-  ``epochs_trained`` and ``stopped_by`` ("early stopping" or "not converged"); a closed-loop
+  ``epochs_trained`` and ``stopped_by`` ("early stopping" or "not converged"; for runs that
+  record how they ended, "plateau", "passes budget", "epoch cap" or "not converged"), and for
+  those ``training`` (:func:`_training_record`: ended_by, converged, samples seen, passes, the
+  selection score, the recipe, each sitting's CPU); a closed-loop
   fine-tune also ``fine_tune`` (its starting network, configuration and validation K Strehl
   per epoch, epoch 0 the start), ``stopped_by`` "epoch budget" and no ``best_val_l1``;
 - linear predictors: ``kind`` ('linear' | 'noise_aware' | 'spatiotemporal'), ``history``,
@@ -496,6 +499,54 @@ def _training_end(metrics: Path | None, patience: int | None) -> dict:
     return {"epochs_trained": len(val), "stopped_by": "early stopping" if done else "not converged"}
 
 
+# how an open-loop run ended (the trainer's ended_by) -> the entry's stopped_by
+ENDED_BY = {"plateau": "plateau", "passes": "passes budget", "epochs": "epoch cap"}
+# the training recipe the manifest repeats from the checkpoint's train_config
+RECIPE_KEYS = ("loss", "lr", "batch_size", "gamma", "prior", "prior_real", "l1_reduction", "seed", "precision",
+               "max_steps_per_epoch", "patience", "lr_decays", "lr_decay_factor", "min_improvement", "max_passes",
+               "val_samples")
+
+
+def _training_record(best: Path, ck: dict) -> dict | None:
+    """``training``: how an open-loop run that records it ended, from the run's last.pt beside
+    ``best`` (best.pt is written mid-run): ``ended_by`` (``plateau`` | ``passes`` | ``epochs`` |
+    None: stopped from outside, not converged), ``converged`` (a plateau, or the passes budget
+    spent), ``samples_seen``, ``passes`` over the training split, ``select_on`` and the best
+    score (``best_val_mirror_nm`` or ``best_val_l1``), the ``recipe`` and the CPU of every
+    sitting. None for checkpoints of trainers before these were recorded."""
+    from aocompanion.models.weights import load_checkpoint
+
+    last_path = best.parent / "last.pt"
+    last = load_checkpoint(last_path) if last_path.is_file() and last_path != best else ck
+    if "samples_seen" not in last or "select_on" not in last:
+        return None
+    tc = last.get("train_config") or {}
+    n_train = (last.get("data") or {}).get("n_samples")
+    ended = last.get("ended_by")
+    return {
+        "ended_by": ended,
+        "converged": ended in ("plateau", "passes"),
+        "samples_seen": int(last["samples_seen"]),
+        "passes": round(last["samples_seen"] / n_train, 3) if n_train else None,
+        "select_on": last["select_on"],
+        f"best_{last['select_on']}": _finite_or_none(last.get("best_val")),
+        "recipe": {k: tc[k] for k in RECIPE_KEYS if k in tc},
+        "sittings": [{k: r.get(k) for k in ("started_utc", "cpu", "threads", "world_size", "samples_seen")}
+                     for r in last.get("sittings") or []],
+    }
+
+
+def _best_l1(metrics: Path | None) -> float | None:
+    """The lowest validation L1 of a training curve (None without one)."""
+    if metrics is None:
+        return None
+    import csv
+
+    with open(metrics) as f:
+        val = [float(r["val_l1"]) for r in csv.DictReader(f) if r.get("val_l1") not in (None, "")]
+    return _finite_or_none(min(val)) if val else None
+
+
 def _fine_tune_fields(ck: dict, metrics: Path | None) -> dict:
     """Entry fields of a closed-loop fine-tune (``aoc train --closed-loop``): its curve is a
     validation K Strehl (higher is better), not an L1, and it runs a fixed number of epochs
@@ -646,6 +697,12 @@ def ship(name: str, source: str | os.PathLike, *, campaign_store: str | os.PathL
          "shipped_at": datetime.datetime.now(datetime.timezone.utc).date().isoformat()}
     if kind == "network":
         e.update(_training_end(metrics, (ck.get("train_config") or {}).get("patience")))
+        record = _training_record(src, ck) if ck.get("closed_loop") is None else None
+        if record is not None:
+            e["training"] = record
+            e["stopped_by"] = ENDED_BY.get(record["ended_by"], "not converged")
+            if record["select_on"] != "val_l1":  # best_val is then a mirror error, not an L1
+                e["best_val_l1"] = _best_l1(metrics)
         if ck.get("closed_loop") is not None:
             e.update(_fine_tune_fields(ck, metrics))
     if metrics is not None:

@@ -49,21 +49,31 @@ def _table(entries: list[dict]) -> str:
             return cell(e.get("epochs"))
         return f"{cell(e.get('epochs'))}/{e['epochs_trained']}"
 
-    def val(e):  # an open-loop run's validation L1; a closed-loop fine-tune's validation K Strehl
+    def val(e):  # the validation score the network was selected on, with its unit
         ft = e.get("fine_tune")
         if ft is not None:
-            return cell(ft.get("best_val_strehl_k"), "SK {:.4f}")
-        return cell(e.get("best_val_l1"), "{:.4g}")
+            return cell(ft.get("best_val_strehl_k"), "K Strehl {:.4f}")
+        t = e.get("training") or {}
+        if t.get("select_on") == "val_mirror_nm":
+            return cell(t.get("best_val_mirror_nm"), "{:.1f} nm mirror")
+        return cell(e.get("best_val_l1"), "L1 {:.4g}")
 
-    rows = [("name", "type", "kind", "parameters", "best/epochs", "val L1 | SK", "size", "ended")]
+    def seen(e):  # training samples seen and passes over the training split
+        t = e.get("training") or {}
+        if t.get("samples_seen") is None:
+            return "-"
+        return f"{t['samples_seen']:,}" + (f" ({t['passes']:.1f})" if t.get("passes") is not None else "")
+
+    rows = [("name", "type", "kind", "parameters", "best/epochs", "samples (passes)", "best validation", "size",
+             "ended")]
     def size(e):  # a malformed entry's size is the audit's to report, not the table's to crash on
         b = e.get("bytes")
         return _size(b) if isinstance(b, int) and not isinstance(b, bool) else "?"
 
     rows += [(str(e.get("name")), str(e.get("type")), cell(e.get("kind")), cell(e.get("parameters"), "{:,}"),
-              epochs(e), val(e), size(e), cell(e.get("stopped_by"))) for e in entries]
+              epochs(e), seen(e), val(e), size(e), cell(e.get("stopped_by"))) for e in entries]
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    right = {3, 4, 5, 6}  # numbers
+    right = {3, 4, 5, 6, 7}  # numbers
     return "\n".join("  ".join(c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))
                      .rstrip() for r in rows)
 
