@@ -102,6 +102,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--out", default=None, help="default: results/<preset>/headline_points.nc (and .md beside it)")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--table-only", action="store_true", help="rewrite the .md from an existing .nc (no simulation)")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --out (.nc and the .md beside it)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -121,8 +122,10 @@ def run(args: argparse.Namespace) -> int:
     # every input checked before the first simulation
     if args.n_sims < 2:
         raise ValueError(f"--n-sims {args.n_sims} must be >= 2 (a confidence interval needs two simulations)")
-    if not out.parent.is_dir():
-        raise NotADirectoryError(f"--out {out}: {out.parent} is not a directory")
+    from .outputs import check_output
+
+    check_output(out, option="--out", suffixes=(".nc",), overwrite=args.overwrite)
+    check_output(out.with_suffix(".md"), option="--out (its table)", suffixes=(".md",), overwrite=args.overwrite)
     models = ("dense", "lstm", "dense_noprior", "lstm_noprior", "dense_closed_loop", "dense_noprior_closed_loop")
     ctrls = E.preset_controllers(args.preset, models, missing="skip")
     if not [c for c in ctrls if c not in NOT_NETWORKS]:

@@ -38,6 +38,7 @@ def work(campaign, tmp_path_factory):
     shutil.copytree(campaign["dense"], d / "damaged_run")
     _flip(d / "damaged_run" / "last.pt")
     (d / "a_file").write_text("not a directory")
+    (d / "exists.nc").write_text("a result that must not be replaced by accident")
     return d
 
 
@@ -91,6 +92,18 @@ CASES = [
     ("headline-points-bad-value", ["headline-points", "--preset", "smoke", "--n-sims", "1"], "--n-sims"),
     ("headline-points-bad-preset", ["headline-points", "--preset", "huge"], "--preset"),
     ("headline-points-missing-dir", ["headline-points", "--preset", "smoke", "--out", "{w}/a_file/h.nc"], "a_file"),
+    ("headline-points-existing-out", ["headline-points", "--preset", "smoke", "--out", "{w}/exists.nc"], "--overwrite"),
+    ("headline-points-bad-extension", ["headline-points", "--preset", "smoke", "--out", "{w}/h.csv"], "extension"),
+    # train: the options of the other mode, and a closed-loop window the loop delay leaves without gradient
+    ("train-closed-loop-with-open-loop-options",
+     ["train", "--closed-loop", "--init", "{w}/run", "--out", "{w}/new", "--gamma", "9", "--batch-size", "7",
+      "--precision", "bf16", "--data", "{w}/nowhere.zarr"], "--data, --gamma, --batch-size, --precision"),
+    ("train-open-loop-with-closed-loop-options",
+     TRAIN + ["--data", "{w}/good.zarr", "--out", "{w}/new", "--skip-from", "{w}/linear.pt", "--frames", "7",
+              "--sims", "3", "--val-steps", "150"], "--frames, --sims, --val-steps"),
+    ("train-closed-loop-window-shorter-than-the-delay",
+     ["train", "--closed-loop", "--init", "{w}/run", "--out", "{w}/new", "--frames", "2", "--settle-frames", "0",
+      "--no-progress"], "--frames"),
     # bench
     ("bench-bad-value", ["bench", "warp"], "warp"),
     ("bench-bad-device", ["bench", "sim", "--quick", "--device", "tpu"], "--device"),

@@ -127,6 +127,13 @@ class ClosedLoopTrainer:
 
         self.config, self.out_dir, self.progress = config, Path(out_dir), progress
         self.system = system or AOSystem.cached(system_preset())
+        delay = int(self.system.context.loop_delay)
+        if config.frames + config.settle_frames <= delay:
+            # the network's first command (at the switch) reaches the mirror `delay` frames later:
+            # a window ending before that depends on nothing the network did, and has no gradient
+            raise ValueError(f"--frames + --settle-frames (ClosedLoopConfig) = {config.frames} + {config.settle_frames} "
+                             f"must be > the loop delay, {delay} frames: the network's first command reaches the "
+                             f"mirror {delay} frames after the switch, after a window this short ends")
         self.init_path = str(init)
         init_dir = Path(init).resolve() if Path(init).is_dir() else Path(init).resolve().parent
         if init_dir == self.out_dir.resolve():

@@ -138,6 +138,30 @@ def campaign_id(store: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+# the options of one mode only: given to the other mode, they are refused by name
+OPEN_LOOP_ONLY = ("model", "data", "preset", "gamma", "no_prior", "prior_real", "skip_from", "paper_skip", "batch_size",
+                  "max_steps_per_epoch", "loss", "patience", "lr_decays", "min_improvement", "max_passes",
+                  "val_samples", "precision", "checkpoint_every", "workers", "force")
+CLOSED_LOOP_ONLY = ("init", "frames", "settle_frames", "updates_per_epoch", "sims", "command_penalty", "val_sims",
+                    "switch_frame", "val_steps")
+
+
+def _refuse_other_mode(args: argparse.Namespace) -> None:
+    """ValueError naming the options given (set to other than their defaults) that the chosen
+    mode does not use: silently ignored, they would make a run that is not the one asked for."""
+    parser = argparse.ArgumentParser(add_help=False)
+    add_arguments(parser)
+    defaults = {a.dest: a.default for a in parser._actions}
+    foreign = OPEN_LOOP_ONLY if args.closed_loop else CLOSED_LOOP_ONLY
+    given = ["--" + n.replace("_", "-") for n in foreign if getattr(args, n, None) != defaults.get(n)]
+    if given:
+        mode = "--closed-loop fine-tuning" if args.closed_loop else "open-loop training (no --closed-loop)"
+        other = "open-loop training" if args.closed_loop else "--closed-loop"
+        raise ValueError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply to {mode}: "
+                         f"{'it is an option' if len(given) == 1 else 'they are options'} of {other}; drop "
+                         f"{'it' if len(given) == 1 else 'them'}")
+
+
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -146,10 +170,9 @@ def run(args: argparse.Namespace) -> int:
     from aocompanion.train.trainer import TrainConfig, Trainer
 
     resolve_device(args.device, default="auto")  # a clear error now, not inside the first batch
+    _refuse_other_mode(args)
     if args.closed_loop:
         return _closed_loop(args)
-    if args.init:
-        raise ValueError("--init is for --closed-loop fine-tuning; an open-loop run starts from scratch or --resume")
     for flag, value in (("--model", args.model), ("--data", args.data)):
         if value is None:
             raise ValueError(f"{flag} is required (except with --closed-loop)")
