@@ -134,11 +134,7 @@ def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bo
     process; :func:`notebook_stages`), e.g. one per core with ``OMP_NUM_THREADS=1`` — the
     experiments are many small batched simulations, which scale better over processes than
     over torch threads. Returns the summary path."""
-    import threading
-    from concurrent.futures import ThreadPoolExecutor
-
-    import papermill
-    from tqdm.auto import tqdm
+    from .data.lock import writer_lock
 
     if not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs = {jobs!r} must be an integer >= 1")
@@ -148,6 +144,19 @@ def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bo
     paths.check_preset(preset)
     if not retrain:
         check_shipped_set(preset)
+    # one run per results directory: a second would run the same notebooks into the same files
+    with writer_lock(paths.results_dir(preset) / "reproduce",
+                     why="two aoc reproduce runs would execute the same notebooks into the same results"):
+        return _reproduce(preset, only, progress, retrain, jobs)
+
+
+def _reproduce(preset: str, only: list[str] | None, progress: bool, retrain: bool, jobs: int) -> Path:
+    import threading
+    from concurrent.futures import ThreadPoolExecutor, wait
+
+    import papermill
+    from tqdm.auto import tqdm
+
     out_dir = paths.results_dir(preset) / "notebooks"
     out_dir.mkdir(parents=True, exist_ok=True)
     env_backend = os.environ.setdefault("MPLBACKEND", "Agg")
@@ -172,32 +181,65 @@ def reproduce(preset: str = "quick", only: list[str] | None = None, progress: bo
             _record_timing(preset, nb.stem, time.perf_counter() - t)
             bar.update(1)
 
+    # Every notebook runs in a worker thread, the main thread only waits: a Ctrl-C then reaches
+    # the main thread outside papermill's event loop (inside it, it left a ZMQ traceback), and
+    # the kernels, which jupyter_client starts in sessions of their own (the terminal's SIGINT
+    # does not reach them), are stopped here (_stop_kernels) instead of running to the end.
+    pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="notebook")
     try:
         for stage in notebook_stages(nbs):
             # only the figures run side by side: each set-up notebook feeds the next (the
             # campaign before the training that reads it)
             if jobs == 1 or len(stage) == 1 or is_setup(stage[0]):
                 for nb in stage:
-                    execute(nb)
+                    _wait_all([pool.submit(execute, nb)], wait)
                 continue
             # longest first (the previous run's times; unknown ones first), so that the long
             # notebooks do not start last and leave a core idle at the end
             last = _timings(preset)
             stage = sorted(stage, key=lambda nb: -last.get(nb.stem, float("inf")))
-            with ThreadPoolExecutor(max_workers=jobs) as pool:
-                futures = [pool.submit(execute, nb) for nb in stage]
-                errors = [f.exception() for f in futures]  # waits for every notebook of the stage
-            failed = [e for e in errors if e is not None]
-            if failed:
-                for e in failed[1:]:
-                    log.error("%s", e)
-                raise failed[0]
+            _wait_all([pool.submit(execute, nb) for nb in stage], wait)
+    except KeyboardInterrupt:
+        _stop_kernels()
+        pool.shutdown(wait=True, cancel_futures=True)  # their papermill calls end on the dead kernels
+        bar.leave = False  # the interrupted bar goes: the one line left is the resume command
+        raise
     finally:
+        pool.shutdown(wait=True)
         bar.close()
     if only is None:  # a whole run: its wall time, beside the per-notebook times
         _record_wall(preset, time.perf_counter() - t_all, jobs)
     log.info("MPLBACKEND=%s", env_backend)
     return write_summary(preset)
+
+
+def _wait_all(futures: list, wait) -> None:
+    """Wait for every future (a Ctrl-C interrupts the wait), then raise the first failure,
+    logging the others."""
+    wait(futures)
+    failed = [f.exception() for f in futures if f.exception() is not None]
+    for e in failed[1:]:
+        log.error("%s", e)
+    if failed:
+        raise failed[0]
+
+
+def _stop_kernels() -> None:
+    """Kill the notebook kernels this process started, with everything they started (each in its
+    own session: its process group), and silence the libraries that would log their deaths."""
+    import signal
+
+    import psutil
+
+    for name in ("papermill", "nbclient", "traitlets", "jupyter_client", "asyncio"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
+    for child in psutil.Process().children():
+        try:
+            if "ipykernel" not in " ".join(child.cmdline()):
+                continue
+            os.killpg(os.getpgid(child.pid), signal.SIGKILL)
+        except (psutil.Error, ProcessLookupError, PermissionError):
+            continue  # already gone
 
 
 def _record_wall(preset: str, seconds: float, jobs: int) -> None:

@@ -73,14 +73,16 @@ def pid_alive(pid: Any) -> bool:
     return True
 
 
-def _locked_message(store: Path, lock: Path, holder: dict[str, Any]) -> str:
+WHY = "two writers would compute the same chunks"
+
+
+def _locked_message(store: Path, lock: Path, holder: dict[str, Any], why: str = WHY) -> str:
     who = f"pid {holder.get('pid', '?')}"
     if holder.get("host") and holder.get("host") != socket.gethostname():
         who += f" on {holder['host']}"
     since = f", since {holder['started']}" if holder.get("started") else ""
-    return (f"{store} is being written by another process ({who}{since}; lock {lock}): two writers would "
-            f"compute the same chunks. Wait for it to finish (or stop it) and run again; a lock left by a "
-            f"process that no longer runs is taken over")
+    return (f"{store} is being written by another process ({who}{since}; lock {lock}): {why}. Wait for it "
+            f"to finish (or stop it) and run again; a lock left by a process that no longer runs is taken over")
 
 
 def _write(fd: int, info: dict[str, Any]) -> None:
@@ -95,7 +97,7 @@ def _take_over_warning(lock: Path, previous: dict[str, Any]) -> None:
         log.warning("took over the stale lock %s of pid %s (no longer running)", lock, previous.get("pid"))
 
 
-def _acquire_flock(store: Path, lock: Path) -> int | None:
+def _acquire_flock(store: Path, lock: Path, why: str = WHY) -> int | None:
     """The fd of the flocked lock file; None when flock is not supported here."""
     while True:
         fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
@@ -103,7 +105,7 @@ def _acquire_flock(store: Path, lock: Path) -> int | None:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
-            raise StoreLockedError(_locked_message(store, lock, read_holder(lock))) from None
+            raise StoreLockedError(_locked_message(store, lock, read_holder(lock), why)) from None
         except OSError:  # e.g. a file system without locks
             os.close(fd)
             return None
@@ -116,7 +118,7 @@ def _acquire_flock(store: Path, lock: Path) -> int | None:
         os.close(fd)  # the previous holder unlinked it after we opened it: lock the new one
 
 
-def _acquire_exclusive(store: Path, lock: Path) -> int:
+def _acquire_exclusive(store: Path, lock: Path, why: str = WHY) -> int:
     for _ in range(100):
         try:
             return os.open(lock, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
@@ -124,24 +126,25 @@ def _acquire_exclusive(store: Path, lock: Path) -> int:
             holder = read_holder(lock)
             here = holder.get("host") in (None, socket.gethostname())
             if not here or pid_alive(holder.get("pid")):
-                raise StoreLockedError(_locked_message(store, lock, holder)) from None
+                raise StoreLockedError(_locked_message(store, lock, holder, why)) from None
             _take_over_warning(lock, holder)
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(lock)
-    raise StoreLockedError(_locked_message(store, lock, read_holder(lock)))
+    raise StoreLockedError(_locked_message(store, lock, read_holder(lock), why))
 
 
 @contextlib.contextmanager
-def writer_lock(store: str | os.PathLike) -> Iterator[Path]:
-    """Hold the writer lock of ``store`` for the block; StoreLockedError if a live process has it."""
+def writer_lock(store: str | os.PathLike, why: str = WHY) -> Iterator[Path]:
+    """Hold the writer lock of ``store`` for the block; StoreLockedError if a live process has it.
+    ``why``: what two writers would do, for the message (a store's: compute the same chunks)."""
     store = Path(store)
     lock = lock_path(store)
     if lock.parent.exists() and not lock.parent.is_dir():
         raise NotADirectoryError(errno.ENOTDIR, "not a directory", str(lock.parent))
     lock.parent.mkdir(parents=True, exist_ok=True)
-    fd = _acquire_flock(store, lock) if fcntl is not None else None
+    fd = _acquire_flock(store, lock, why) if fcntl is not None else None
     if fd is None:
-        fd = _acquire_exclusive(store, lock)
+        fd = _acquire_exclusive(store, lock, why)
     else:
         _take_over_warning(lock, read_holder(lock))
     try:
