@@ -40,3 +40,25 @@ def check_output(path: str | os.PathLike, *, option: str, suffixes: tuple[str, .
     except OSError as err:
         raise PermissionError(f"{option} {p}: directory {parent} is not writable ({err.strerror})") from None
     return p
+
+
+def check_output_dir(path: str | os.PathLike, *, option: str) -> Path:
+    """``path`` as a Path once it is known that this process can make it a directory and write
+    there: it is one already, or the nearest existing directory above it is writable (a probe
+    file proves it, as in :func:`check_output`). Creates nothing, so a command refused later
+    for another reason leaves no empty directory behind."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise NotADirectoryError(f"{option} {p} exists and is not a directory")
+    base = p
+    while not base.exists():
+        base = base.parent
+    if not base.is_dir():
+        raise NotADirectoryError(f"{option} {p}: {base} exists and is not a directory")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".aoc-write-probe-", dir=base)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise PermissionError(f"{option} {p}: {base} is not writable ({err.strerror})") from None
+    return p

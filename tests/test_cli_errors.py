@@ -75,6 +75,7 @@ CASES = [
     ("train-damaged-checkpoint", [*TRAIN, "--data", "{w}/good.zarr", "--out", "{w}/damaged_run", "--skip-from",
                                   "{w}/linear.pt", "--resume", "--epochs", "2"], "last.pt"),
     ("train-bad-value", [*TRAIN, "--data", "{w}/good.zarr", "--out", "{w}/new", "--paper-skip", "--lr", "-1"], "--lr"),
+    ("train-out-under-a-file", [*TRAIN, "--data", "{w}/good.zarr", "--out", "{w}/a_file/new", "--paper-skip"], "a_file"),
     ("train-existing-out", [*TRAIN, "--data", "{w}/good.zarr", "--out", "{w}/run", "--skip-from", "{w}/linear.pt"], "--resume"),
     # export
     ("export-missing", ["export", "{w}/nowhere"], "nowhere"),

@@ -167,10 +167,12 @@ def run(args: argparse.Namespace) -> int:
 
     from aocompanion.device import resolve_device
     from aocompanion.train.mirror import MirrorMetric
+    from aocompanion.outputs import check_output_dir
     from aocompanion.train.trainer import TrainConfig, Trainer
 
     resolve_device(args.device, default="auto")  # a clear error now, not inside the first batch
     _refuse_other_mode(args)
+    check_output_dir(args.out, option="--out")  # checkpoints go there: known writable before any work
     if args.closed_loop:
         return _closed_loop(args)
     for flag, value in (("--model", args.model), ("--data", args.data)):
