@@ -72,13 +72,22 @@ import numpy as np
 import xarray as xr
 from scipy import stats
 
-from . import paths
+from . import controllers, paths
 
 log = logging.getLogger(__name__)
 
 VERDICTS = ("holds", "partly", "does not hold", "not run")
-NETWORKS = ("dense", "lstm")
-LINEAR_CONTROLLERS = ("linear", "adaptive", "linear_noise_aware", "linear_spatiotemporal")
+
+
+def paper_networks() -> tuple[str, ...]:
+    """The paper's two networks (dense CNN, ConvLSTM), whose claims are judged: the registry's."""
+    return controllers.names("network", paper=True)
+
+
+def linear_controllers() -> tuple[str, ...]:
+    """The linear predictors among which a point's best linear predictor is taken: the registry's."""
+    return controllers.names("linear")
+
 LOCK_STREHL = 0.1  # below this mean K Strehl the POL integrator has lost lock
 CONFIDENCE = 0.95
 
@@ -246,7 +255,7 @@ def _missing(preset: str, name: str) -> str:
 
 
 def _nets(ds: xr.Dataset) -> list[str]:
-    return [c for c in NETWORKS if c in _controllers(ds)]
+    return [c for c in paper_networks() if c in _controllers(ds)]
 
 
 def _photons(ds: xr.Dataset, **sel) -> float | None:
@@ -282,7 +291,7 @@ def claim_01_faint_gain(preset: str) -> Verdict:
     holds: its CI lower bound ≥ +55 %; partly: significantly > 0 but not that large;
     does not hold: the CI includes 0 or lies below (n = 1: the point estimate's sign/size).
     Also reported (not used in the verdict): the gains over ``integrator_opt`` and over the
-    best linear predictor at that point (the one of ``LINEAR_CONTROLLERS`` with the highest
+    best linear predictor at that point (the one of ``linear_controllers()`` with the highest
     mean Strehl).
     """
     ds = _load(preset, "11_strehl_vs_magnitude")
@@ -298,7 +307,7 @@ def claim_01_faint_gain(preset: str) -> Verdict:
     b = g[best]
     vs_opt = ({c: paired_gain(_strehl(ds, c, **at), _strehl(ds, "integrator_opt", **at)) for c in nets}
               if "integrator_opt" in _controllers(ds) else {})
-    lin = [c for c in LINEAR_CONTROLLERS if c in _controllers(ds)]
+    lin = [c for c in linear_controllers() if c in _controllers(ds)]
     best_lin = max(lin, key=lambda c: _strehl(ds, c, **at).mean()) if lin else None
     vs_lin = {c: paired_gain(_strehl(ds, c, **at), _strehl(ds, best_lin, **at)) for c in nets} if best_lin else {}
     threshold_ok = (b.lo if b.has_ci else b.mean) >= PAPER_FAINT_GAIN
@@ -508,7 +517,7 @@ def _sweep_claim(number: int, texts: tuple[str, str], preset: str, name: str, co
                        f"no magnitude-8 point with the integrator in lock beyond {label}{ref:g} in {name}", values)
     stress, skipped, res, met = decided
     n_true = sum(v for c in nets for v in met[c].values())
-    verdict = _verdict_of(n_true, 2 * len(NETWORKS)) if len(nets) == len(NETWORKS) else (
+    verdict = _verdict_of(n_true, 2 * len(paper_networks())) if len(nets) == len(paper_networks()) else (
         "partly" if n_true else "does not hold")
     sig = "significantly " if int(ds.sizes["sim"]) > 1 else ""
     detail = ", ".join(f"{c}: gain change {res[c]['gain_change'].text()} "
@@ -516,7 +525,7 @@ def _sweep_claim(number: int, texts: tuple[str, str], preset: str, name: str, co
                        f"{res[c]['drop_advantage'].text(100, ' pp')} ({'' if met[c]['keeps'] else 'not '}{sig}> 0)"
                        for c in nets)
     skip = f" ({', '.join(f'{label}{v:g}' for v in skipped)} left out: integrator lost lock)" if skipped else ""
-    reason = (f"At mag 8 from {label}{ref:g} to {label}{stress:g}{skip}, {n_true} of {2 * len(NETWORKS)} "
+    reason = (f"At mag 8 from {label}{ref:g} to {label}{stress:g}{skip}, {n_true} of {2 * len(paper_networks())} "
               f"conditions met — {detail}{_ci_note(int(ds.sizes['sim']))}.")
     return Verdict(number, *texts, "; ".join(texts_out), verdict, reason, values)
 
@@ -569,7 +578,7 @@ def _beats(number: int, texts: tuple[str, str], preset: str, name: str, what: st
         for c in nets:
             res[(m, c)] = paired_gain(_strehl(ds, c, magnitude=m), s_int)
     n_true = sum(st.positive for st in res.values())
-    verdict = _verdict_of(n_true, len(ds.magnitude) * len(NETWORKS)) if len(nets) == len(NETWORKS) else (
+    verdict = _verdict_of(n_true, len(ds.magnitude) * len(paper_networks())) if len(nets) == len(paper_networks()) else (
         "partly" if n_true else "does not hold")
     losers = [f"{c} at mag {m:g}" for (m, c), st in res.items() if not st.positive]
     n = int(ds.sizes["sim"])
@@ -618,7 +627,7 @@ def claim_07_more_layers(preset: str) -> Verdict:
     if d6 is None or d3 is None:
         miss = [_missing(preset, n) for n, d in (("16_more_layers", d6), ("12_single_runs", d3)) if d is None]
         return _not_run(7, *C7, "; ".join(miss))
-    if any(c not in _controllers(d) for d in (d6, d3) for c in ("integrator", *NETWORKS)):
+    if any(c not in _controllers(d) for d in (d6, d3) for c in ("integrator", *paper_networks())):
         return _not_run(7, *C7, "16_more_layers or 12_single_runs lacks the integrator, dense or lstm")
     mags = [m for m in d6.magnitude.values.tolist() if _has(d3, "magnitude", m)]
     if not mags:
@@ -627,7 +636,7 @@ def claim_07_more_layers(preset: str) -> Verdict:
     for m in mags:
         for lay, d in ((6, d6), (3, d3)):
             s_int = _strehl(d, "integrator", magnitude=m)
-            for c in NETWORKS:
+            for c in paper_networks():
                 g[(c, lay, m)] = paired_gain(_strehl(d, c, magnitude=m), s_int)
     M = LAYERS_MARGIN
     dense_ok = all(g[("dense", 6, m)].mean >= g[("dense", 3, m)].mean - M for m in mags)
@@ -641,12 +650,12 @@ def claim_07_more_layers(preset: str) -> Verdict:
     reason = (f"Dense {'keeps' if dense_ok else 'does not keep'} its 3-layer gain within 1 pp at every magnitude; "
               f"the LSTM {lstm_txt} (6 vs 3 layers, {f'{n} simulations' if n > 1 else 'single runs'}: "
               f"point estimates with a 1 pp margin).")
-    ours = "; ".join(f"m{m:g} " + ", ".join(f"{c} {g[(c, 3, m)].text()} → {g[(c, 6, m)].text()}" for c in NETWORKS)
+    ours = "; ".join(f"m{m:g} " + ", ".join(f"{c} {g[(c, 3, m)].text()} → {g[(c, 6, m)].text()}" for c in paper_networks())
                      for m in mags)
     values = {"margin": M, "n_sims": n, "dense_generalises": dense_ok, "lstm_loses": lstm_loses,
               "lstm_at_least_integrator": lstm_floor,
               "gain": {f"{m:g}": {c: {"3_layers": g[(c, 3, m)].as_dict(), "6_layers": g[(c, 6, m)].as_dict()}
-                                  for c in NETWORKS} for m in mags},
+                                  for c in paper_networks()} for m in mags},
               "integrator_strehl": {f"{m:g}": {"3_layers": float(_strehl(d3, "integrator", magnitude=m).mean()),
                                                "6_layers": float(_strehl(d6, "integrator", magnitude=m).mean())}
                                     for m in mags}}
@@ -692,7 +701,7 @@ def claim_08_outer_scale(preset: str) -> Verdict:
                                  "extreme_difference": diff.as_dict(), "ok": bool(ok), "soft": bool(soft)}
             texts.append(f"m{m:g} {c} spread {100 * spread:.1f} pp")
     total = len(per)
-    complete = len(nets) == len(NETWORKS)
+    complete = len(nets) == len(paper_networks())
     verdict = ("holds" if oks == total and complete else
                "partly" if oks + softs == total else "does not hold")
     strehl_spread = {f"{m:g}": float(np.ptp([_strehl(ds, "integrator", magnitude=m, L0_m=L).mean() for L in L0s]))
@@ -781,7 +790,7 @@ def claim_09_psd(preset: str) -> Verdict:
                                                        else f"{100 * frac:.0f} % improved"))
     if not n_all:
         return _not_run(9, *C9, f"{name} has neither magnitude 8 nor 16")
-    full = len(nets) == len(NETWORKS)
+    full = len(nets) == len(paper_networks())
     verdict = _verdict_of(n_true, n_all) if full else ("partly" if n_true else "does not hold")
     frames_txt = f" ({ds.sizes['frame']} frames)" if "frame" in ds.dims else ""
     reason = (f"{n_true} of {n_all} (magnitude, direction, network) conditions met (mag 8: mean log10 PSD ratio "

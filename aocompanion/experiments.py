@@ -31,6 +31,7 @@ from .control.integrator import POLIntegrator
 from .control.reference import DMBestFit, Oracle
 from .sim.loop import AOSystem, WindChange
 from .sim.params import SimParams
+from . import controllers as controllers_registry
 
 log = logging.getLogger(__name__)
 
@@ -42,8 +43,6 @@ ControllerFactory = Callable[[SimParams], Controller]
 ADAPTIVE_FORGETTING = 0.99
 ADAPTIVE_PRIOR_FRAMES = 50.0
 
-# Controllers that run from frame 0 (they are what the others are compared with).
-REFERENCE_CONTROLLERS = ("integrator", "oracle", "lagged-oracle", "dm-best-fit")
 
 # Paper reference values (SPEC §6), reported beside ours.
 PAPER = {
@@ -232,58 +231,20 @@ def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35
     base = standard_controllers({m: model_dir(m) for m in models}, gain=gain, oracle=False,
                                 missing=missing, preset=preset)
     ctrls = {"integrator": base.pop("integrator")}
-    if baselines:
-        scan = model_dir("gain_scan") / "gain_scan.nc"
-        if scan.exists():
-            from .control.gain_scan import OptimisedIntegrator, best_gains
-
-            table = best_gains(xr.load_dataset(scan, engine="h5netcdf"))
-            ctrls["integrator_opt"] = lambda p, t=table: OptimisedIntegrator(t, p.magnitude, p.r0_m)
-        else:
-            _missing("gain scan (optimised integrator)", scan, missing)
-        lin = model_dir("linear") / "linear.pt"
-        if lin.exists():
-            from .control.linear import LinearPredictiveController, LinearPredictor
-
-            from .control.adaptive_linear import AdaptiveLinearController
-
-            pred = LinearPredictor.load(lin)
-            ctrls["linear"] = lambda p, q=pred: LinearPredictiveController(q, name="linear")
-            # refitted on the run's own telemetry, from the batch fit (issue 13): memory 100
-            # frames, the batch fit weighted as 50 frames
-            from .control.adaptive_linear import adapt_from_photons
-
-            ctrls["adaptive"] = lambda p, q=pred: _guarded(AdaptiveLinearController(
-                q, forgetting=ADAPTIVE_FORGETTING, prior_frames=ADAPTIVE_PRIOR_FRAMES, name="adaptive",
-                adapt=adapt_from_photons(AOSystem.cached(system_preset()).photons_per_subaperture(p.magnitude))))
-        else:
-            _missing("linear predictor", lin, missing)
-        na = model_dir("linear") / "noise_aware.pt"
-        if na.exists():
-            from .control.noise_aware_linear import NoiseAwareController, NoiseAwareLinearPredictor
-
-            na_pred = NoiseAwareLinearPredictor.load(na)
-            ctrls["linear_noise_aware"] = lambda p, q=na_pred: _guarded(NoiseAwareController(q, p.magnitude))
-        else:
-            _missing("noise-aware linear predictor", na, missing)
-        st = model_dir("linear") / "spatiotemporal.pt"
-        if st.exists():
-            from .control.spatiotemporal_linear import SpatioTemporalController, SpatioTemporalPredictor
-
-            st_pred = SpatioTemporalPredictor.load(st)
-            ctrls["linear_spatiotemporal"] = lambda p, q=st_pred: _guarded(SpatioTemporalController(q))
-        else:
-            _missing("spatio-temporal linear predictor", st, missing)
+    if baselines:  # the registry's classical and linear controllers whose artefact the preset has
+        ctrls.update({k: v for k, v in controllers_registry.baseline_factories(
+            lambda rel: model_dir(rel), lambda what, path: _missing(what, path, missing), gain=gain,
+            preset=preset).items() if k != "integrator"})
     ctrls.update(base)
     if oracle:
-        ctrls["oracle"] = lambda p: Oracle()
-        # the fitting limit, so every figure's results carry the removable part of the residual
-        # (what any predictor could win: error_budget.removable_fraction)
-        ctrls["dm-best-fit"] = lambda p: DMBestFit()
+        # the oracle, and the fitting limit, so every figure's results carry the removable part
+        # of the residual (what any predictor could win: error_budget.removable_fraction)
+        ctrls.update(controllers_registry.baseline_factories(lambda rel: model_dir(rel), lambda what, path: None,
+                                                             families=("reference",)))
     return ctrls
 
 
-def _guarded(ctrl):
+def guarded(ctrl):
     """``ctrl`` under the watchdog (issue 13: the linear predictors as observatories run them).
     The watchdog hands a simulation whose output is non-finite or departs from the measurements
     to the integrator, as a real system's supervisor would; it does not catch a slow closed-loop
@@ -339,7 +300,9 @@ def run_paired(cfg: SystemConfig, params: SimParams, controllers: Mapping[str, C
         switched, refs = [], []
         for name, factory in controllers.items():
             ctrl = factory(sel)
-            is_ref = name in REFERENCE_CONTROLLERS or getattr(ctrl, "latency", None) == 0
+            # controllers that run from frame 0 (what the others are compared with): the registry's
+            # from_start ones, and any zero-latency reference
+            is_ref = name in controllers_registry.names(from_start=True) or getattr(ctrl, "latency", None) == 0
             if not shared_warmup:
                 ds = system.run(sel, ctrl, **run_kw) if is_ref else \
                     system.run(sel, ctrl, warmup=POLIntegrator(gain), switch_frame=switch_frame, **run_kw)

@@ -23,13 +23,12 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
+from . import controllers
+
 log = logging.getLogger(__name__)
 
-REFERENCES = ("integrator", "integrator_opt", "linear")
 POINTS = {"mag16": {"magnitude": 16.0, "wind_multiplier": 1.0},
           "mag8_winds5": {"magnitude": 8.0, "wind_multiplier": 5.0}}
-NOT_NETWORKS = ("integrator", "integrator_opt", "linear", "adaptive", "linear_noise_aware",
-                "linear_spatiotemporal", "oracle", "dm-best-fit")
 
 
 def run_points(controllers, preset: str = "medium", n_sims: int = 25, points=tuple(POINTS), **kw) -> xr.Dataset:
@@ -66,12 +65,10 @@ def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
     """Markdown table (one row per network and point) and the numbers as a dict."""
     from .claims import paired_gain
 
-    from .claims import LINEAR_CONTROLLERS
-
     ctrls = [str(c) for c in ds.controller.values]
-    refs = [r for r in REFERENCES if r in ctrls]
-    linear = [c for c in LINEAR_CONTROLLERS if c in ctrls]
-    nets = [c for c in ctrls if c not in NOT_NETWORKS]
+    refs = [r for r in controllers.names(gain_reference=True) if r in ctrls]  # integrator, optimised, linear
+    linear = [c for c in controllers.names("linear") if c in ctrls]
+    nets = [c for c in ctrls if controllers.is_network(c)]
     # the best linear predictor of each point (highest mean K Strehl): issue 13's question of
     # what nonlinearity buys
     heads = [f"vs {r}" for r in refs] + (["vs best linear"] if linear else [])
@@ -128,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     check_output(out.with_suffix(".md"), option="--out (its table)", suffixes=(".md",), overwrite=args.overwrite)
     models = ("dense", "lstm", "dense_noprior", "lstm_noprior", "dense_closed_loop", "dense_noprior_closed_loop")
     ctrls = E.preset_controllers(args.preset, models, missing="skip")
-    if not [c for c in ctrls if c not in NOT_NETWORKS]:
+    if not [c for c in ctrls if controllers.is_network(c)]:
         raise FileNotFoundError(f"--preset {args.preset}: no trained network in {paths.data_dir(args.preset) / 'models'} "
                                 f"(aoc reproduce --preset {args.preset} --only 02_training installs or trains them)")
     ds = run_points(ctrls, args.preset, args.n_sims, tuple(args.points), progress=not args.no_progress)

@@ -8,23 +8,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 import xarray as xr
 
-COLORS = {
-    "integrator": "#444444", "integrator_opt": "#8c6d31", "linear": "#17becf", "adaptive": "#e377c2", "linear_noise_aware": "#bcbd22", "linear_spatiotemporal": "#9edae5", "dense": "#1f77b4",
-    "lstm": "#d62728", "lstm_noprior": "#ff9896", "dense_noprior": "#aec7e8", "oracle": "#2ca02c",
-    "dm-best-fit": "#98df8a", "dense_linskip": "#9467bd", "lstm_linskip": "#ff7f0e",
-}
-LABELS = {
-    "integrator": "POL integrator (g=0.35)", "integrator_opt": "optimised-gain integrator",
-    "linear": "linear MMSE predictor", "adaptive": "adaptive linear (RLS)", "linear_noise_aware": "noise-aware linear", "linear_spatiotemporal": "spatio-temporal linear", "dense": "dense CNN", "lstm": "ConvLSTM",
-    "lstm_noprior": "ConvLSTM, no prior", "dense_noprior": "dense CNN, no prior", "oracle": "oracle (noise-free M s*, no lag)",
-    "dm-best-fit": "DM best fit F⁺Φ (fitting limit)", "dense_linskip": "dense CNN, linear skip",
-    "lstm_linskip": "ConvLSTM, linear skip",
-}
-
+from . import controllers
 
 def _style(name: str) -> dict:
-    return {"color": COLORS.get(name, None), "label": LABELS.get(name, name),
-            "ls": {"oracle": "--", "dm-best-fit": ":"}.get(name, "-")}
+    """Colour, label and line style of a controller: the registry's (aocompanion.controllers)."""
+    return controllers.style(name)
 
 
 def rms_timeseries(ds: xr.Dataset, ax=None, title: str = "", switch_frame: int | None = None,
@@ -119,7 +107,7 @@ def psd_maps(ds: xr.Dataset, magnitude: float, controllers=("integrator", "dense
         for j, c in enumerate(ctrls):
             im = axes[i, j].imshow(np.log10(p.sel(direction_deg=d, controller=c).values + 1e-30), origin="lower",
                                    extent=ext, vmin=lo, vmax=hi, cmap="magma")
-            axes[i, j].set_title(f"{LABELS.get(c, c)}\nwind {d:g}°", fontsize=7)
+            axes[i, j].set_title(f"{controllers.label(c)}\nwind {d:g}°", fontsize=7)
         fig.colorbar(im, ax=axes[i, len(ctrls) - 1], fraction=0.046, label="log10 PSD")
         for k, (a, b) in enumerate(pairs):
             r = p.sel(direction_deg=d, controller=a).values / p.sel(direction_deg=d, controller=b).values

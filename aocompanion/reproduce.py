@@ -25,7 +25,7 @@ import os
 import time
 from pathlib import Path
 
-from . import paths
+from . import controllers, paths
 
 log = logging.getLogger(__name__)
 
@@ -436,8 +436,6 @@ def update_readme_claims(table: str) -> bool:
     return True
 
 
-LINEAR_CONTROLLERS = ("linear", "adaptive", "linear_noise_aware", "linear_spatiotemporal")
-NETWORKS = ("dense", "lstm", "dense_noprior", "lstm_noprior", "dense_linskip", "lstm_linskip")
 
 
 def _versus_best_linear(ds, dims: list[str], title: str) -> list[str]:
@@ -447,8 +445,8 @@ def _versus_best_linear(ds, dims: list[str], title: str) -> list[str]:
     from scipy import stats
 
     ctrls = [str(c) for c in ds.controller.values]
-    lin = [c for c in LINEAR_CONTROLLERS if c in ctrls]
-    nets = [c for c in NETWORKS if c in ctrls]
+    lin = [c for c in controllers.names("linear") if c in ctrls]
+    nets = [c for c in ctrls if controllers.is_network(c)]
     if not lin or not nets:
         return []
     mean = ds.strehl_k.mean("sim")

@@ -65,3 +65,30 @@ def test_bad_arguments_name_the_parameter(gemini, samples):
         open_loop_error(samples, ctx, Q, {})
     with pytest.raises(ValueError, match="persistence"):
         open_loop_error(samples, ctx, Q, {"p": "last"}, n_samples=3)
+
+
+def test_the_noise_aware_predictor_scores_each_sample_with_its_magnitudes_filter(gemini, samples):
+    """Each magnitude bin's error is that of the bin's own filter run alone on the same samples."""
+    import torch
+
+    from aocompanion.control.linear import LinearPredictor, modal_basis
+    from aocompanion.control.noise_aware_linear import NoiseAwareLinearPredictor
+
+    ctx, Q = gemini.context, system_phase_metric(gemini)
+    basis = modal_basis(ctx.command_matrix, Q)
+    k, h = basis.shape[1], samples.history
+    last = torch.zeros(k, h, dtype=basis.dtype)
+    last[:, -1] = 1.0  # the newest frame, projected on the modes
+    bright = LinearPredictor(basis, last, history=h)
+    faint = LinearPredictor(basis, 0.5 * last, history=h)  # another filter: half of it
+    na = NoiseAwareLinearPredictor([8.0, 12.0, 16.0], [bright, faint])
+    mags = np.linspace(8.0, 16.0, samples.campaign.n_sims)
+    kw = dict(magnitudes=mags, magnitude_edges=(8.0, 12.0, 16.0), n_samples=80, seed=2, batch_size=30)
+    both = open_loop_error(samples, ctx, Q, {"noise_aware": na, "bright": bright, "faint": faint}, **kw)
+    wfe = both.wfe_rms_nm
+    np.testing.assert_allclose(wfe.sel(predictor="noise_aware", magnitude_bin="8-12"),
+                               wfe.sel(predictor="bright", magnitude_bin="8-12"), rtol=1e-6)
+    np.testing.assert_allclose(wfe.sel(predictor="noise_aware", magnitude_bin="12-16"),
+                               wfe.sel(predictor="faint", magnitude_bin="12-16"), rtol=1e-6)
+    assert float(wfe.sel(predictor="bright", magnitude_bin="12-16")) != float(wfe.sel(predictor="faint",
+                                                                                     magnitude_bin="12-16"))

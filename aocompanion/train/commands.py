@@ -128,6 +128,14 @@ def _closed_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _mirror(store: str, train):
+    """The mirror-error metric of the system the campaign was simulated with (validation,
+    model selection, ``--loss modal-mse``)."""
+    from aocompanion.train.mirror import MirrorMetric
+
+    return MirrorMetric.from_store(store, train.mask, train.scale_arcsec)
+
+
 def campaign_id(store: str) -> str:
     """A short identity of the campaign in ``store``: sha256 of its configuration (what was
     simulated: sizes, seed, distributions, timing), not of its path, so a campaign
@@ -166,7 +174,6 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from aocompanion.device import resolve_device
-    from aocompanion.train.mirror import MirrorMetric
     from aocompanion.outputs import check_output_dir
     from aocompanion.train.trainer import TrainConfig, Trainer
 
@@ -227,8 +234,7 @@ def run(args: argparse.Namespace) -> int:
     info = train.describe() if hasattr(train, "describe") else {"store": str(args.data)}
     info["preset"] = args.preset
     info["campaign_id"] = campaign_id(args.data)
-    # the mirror error of the system the campaign was simulated with: validation, selection, --loss modal-mse
-    mirror = MirrorMetric.from_store(args.data, train.mask, train.scale_arcsec)
+    mirror = _mirror(args.data, train)
     trainer = Trainer(cfg, train, val, args.out, device=args.device, data_info=info, force_data=args.force,
                       mirror=mirror)
     result = trainer.fit(resume=True if args.resume else ("if-present" if args.resume_if_present else False),

@@ -31,8 +31,10 @@ log = logging.getLogger(__name__)
 DEFAULT_MAGNITUDE_EDGES = (8.0, 10.0, 12.0, 14.0, 16.0)
 
 
-def _predict_slopes(predictor, maps: torch.Tensor, flat: torch.Tensor, context, scale: float) -> torch.Tensor:
-    """ŝ [N, n_slopes] in arcsec; maps [N, H, 2, n, n] normalised, flat [N, H, n_slopes] arcsec."""
+def _predict_slopes(predictor, maps: torch.Tensor, flat: torch.Tensor, context, scale: float,
+                    magnitude: np.ndarray) -> torch.Tensor:
+    """ŝ [N, n_slopes] in arcsec; maps [N, H, 2, n, n] normalised, flat [N, H, n_slopes] arcsec,
+    magnitude [N] the guide star of each sample (the noise-aware predictor's bin)."""
     if isinstance(predictor, str):
         if predictor != "persistence":
             raise ValueError(f"unknown built-in predictor {predictor!r}; the only one is 'persistence'")
@@ -42,6 +44,13 @@ def _predict_slopes(predictor, maps: torch.Tensor, flat: torch.Tensor, context, 
 
         x = maps if isinstance(predictor, ConvLSTMPredictor) else maps.flatten(1, 2)
         return context.maps_to_slopes(predictor(x)) * scale
+    if hasattr(predictor, "bin_of"):  # control.noise_aware_linear: each sample by its magnitude's filter
+        bins = predictor.bin_of(torch.as_tensor(magnitude))
+        out = flat.new_zeros(flat.shape[0], flat.shape[-1])
+        for k in bins.unique().tolist():
+            sel = bins == k
+            out[sel] = predictor.predictors[k].predict(flat[sel])
+        return out
     if hasattr(predictor, "predict"):  # control.linear.LinearPredictor
         return predictor.predict(flat)
     raise TypeError(f"cannot predict with a {type(predictor).__name__}")
@@ -58,7 +67,8 @@ def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Ma
     samples : a ``data.samples.TrainingSamples`` split (normalised maps; ``scale_arcsec``).
     context : the system's ``ControlContext`` (command matrix M, map <-> slope layout).
     phase_metric : Q [n_act, n_act], nm² of phase per nm² of command (``system_phase_metric``).
-    predictors : name -> ``"persistence"``, a ``LinearPredictor`` or a trained network.
+    predictors : name -> ``"persistence"``, a ``LinearPredictor``, a ``NoiseAwareLinearPredictor``
+        (each sample through its magnitude bin's filter) or a trained network.
     magnitudes : R magnitude of every simulation of the campaign (default: the campaign's
         drawn parameters, ``samples.campaign.draw().magnitude``).
     magnitude_edges : bin edges; a bin holds lo <= mag < hi (the last also mag == hi).
@@ -97,13 +107,14 @@ def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Ma
     sample_mag = mags[[samples.sample_index(int(i))[0] for i in idx]]
     for b in tqdm(range(0, len(idx), batch_size), desc="open-loop error", disable=not progress):
         pairs = [samples[int(i)] for i in idx[b:b + batch_size]]
+        mag = sample_mag[b:b + batch_size]
         x = torch.stack([p[0] for p in pairs]).float()
         y = torch.stack([p[1] for p in pairs]).float()
         maps = x.reshape(len(x), x.shape[1] // 2, 2, *x.shape[-2:])
         flat = context.maps_to_slopes(maps) * scale
         target = context.maps_to_slopes(y) * scale
         for name in names:
-            err = _predict_slopes(predictors[name], maps, flat, context, scale) - target
+            err = _predict_slopes(predictors[name], maps, flat, context, scale, mag) - target
             c = err @ M.T  # nm of command
             sq[name].append(((c @ Q) * c).sum(1).double())
             l1[name].append(err.abs().sum(1).double() / scale)
