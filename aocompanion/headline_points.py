@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from . import controllers
+from . import controllers as registry
 
 log = logging.getLogger(__name__)
 
@@ -66,9 +66,9 @@ def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
     from .claims import paired_gain
 
     ctrls = [str(c) for c in ds.controller.values]
-    refs = [r for r in controllers.names(gain_reference=True) if r in ctrls]  # integrator, optimised, linear
-    linear = [c for c in controllers.names("linear") if c in ctrls]
-    nets = [c for c in ctrls if controllers.is_network(c)]
+    refs = [r for r in registry.names(gain_reference=True) if r in ctrls]  # integrator, optimised, linear
+    linear = [c for c in registry.names("linear") if c in ctrls]
+    nets = [c for c in ctrls if registry.is_network(c)]
     # the best linear predictor of each point (highest mean K Strehl): issue 13's question of
     # what nonlinearity buys
     heads = [f"vs {r}" for r in refs] + (["vs best linear"] if linear else [])
@@ -125,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     check_output(out.with_suffix(".md"), option="--out (its table)", suffixes=(".md",), overwrite=args.overwrite)
     models = ("dense", "lstm", "dense_noprior", "lstm_noprior", "dense_closed_loop", "dense_noprior_closed_loop")
     ctrls = E.preset_controllers(args.preset, models, missing="skip")
-    if not [c for c in ctrls if controllers.is_network(c)]:
+    if not [c for c in ctrls if registry.is_network(c)]:
         raise FileNotFoundError(f"--preset {args.preset}: no trained network in {paths.data_dir(args.preset) / 'models'} "
                                 f"(aoc reproduce --preset {args.preset} --only 02_training installs or trains them)")
     ds = run_points(ctrls, args.preset, args.n_sims, tuple(args.points), progress=not args.no_progress)

@@ -8,11 +8,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 import xarray as xr
 
-from . import controllers
+from . import controllers as registry
 
 def _style(name: str) -> dict:
     """Colour, label and line style of a controller: the registry's (aocompanion.controllers)."""
-    return controllers.style(name)
+    return registry.style(name)
 
 
 def rms_timeseries(ds: xr.Dataset, ax=None, title: str = "", switch_frame: int | None = None,
@@ -107,7 +107,7 @@ def psd_maps(ds: xr.Dataset, magnitude: float, controllers=("integrator", "dense
         for j, c in enumerate(ctrls):
             im = axes[i, j].imshow(np.log10(p.sel(direction_deg=d, controller=c).values + 1e-30), origin="lower",
                                    extent=ext, vmin=lo, vmax=hi, cmap="magma")
-            axes[i, j].set_title(f"{controllers.label(c)}\nwind {d:g}°", fontsize=7)
+            axes[i, j].set_title(f"{registry.label(c)}\nwind {d:g}°", fontsize=7)
         fig.colorbar(im, ax=axes[i, len(ctrls) - 1], fraction=0.046, label="log10 PSD")
         for k, (a, b) in enumerate(pairs):
             r = p.sel(direction_deg=d, controller=a).values / p.sel(direction_deg=d, controller=b).values
