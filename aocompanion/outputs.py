@@ -33,13 +33,19 @@ def check_output(path: str | os.PathLike, *, option: str, suffixes: tuple[str, .
         raise NotADirectoryError(f"{option} {p}: {parent} exists and is not a directory") from None
     except OSError as err:
         raise PermissionError(f"{option} {p}: cannot create directory {parent} ({err.strerror})") from None
+    _probe(parent, f"{option} {p}")
+    return p
+
+
+def _probe(directory: Path, what: str) -> None:
+    """PermissionError naming ``what`` unless a file can be created in ``directory``
+    (``os.access`` says yes to root even on a read-only mount, so a probe file decides)."""
     try:
-        fd, probe = tempfile.mkstemp(prefix=".aoc-write-probe-", dir=parent)
+        fd, probe = tempfile.mkstemp(prefix=".aoc-write-probe-", dir=directory)
         os.close(fd)
         os.unlink(probe)
     except OSError as err:
-        raise PermissionError(f"{option} {p}: directory {parent} is not writable ({err.strerror})") from None
-    return p
+        raise PermissionError(f"{what}: directory {directory} is not writable ({err.strerror})") from None
 
 
 def check_output_dir(path: str | os.PathLike, *, option: str) -> Path:
@@ -55,10 +61,5 @@ def check_output_dir(path: str | os.PathLike, *, option: str) -> Path:
         base = base.parent
     if not base.is_dir():
         raise NotADirectoryError(f"{option} {p}: {base} exists and is not a directory")
-    try:
-        fd, probe = tempfile.mkstemp(prefix=".aoc-write-probe-", dir=base)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as err:
-        raise PermissionError(f"{option} {p}: {base} is not writable ({err.strerror})") from None
+    _probe(base, f"{option} {p}")
     return p
