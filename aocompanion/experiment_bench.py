@@ -31,9 +31,11 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from . import experiments
+from .checksum import content_digest
 from .config import preset as system_preset
 from .batching import single_threaded
 from .machine import cpu_model
@@ -151,4 +153,18 @@ def bench_experiment(quick: bool = False, device: str | None = None, magnitude: 
         "wfs_parts_s": {k.split(":", 1)[1]: round(v, 3) for k, v in sec.items() if k.startswith("wfs:")},
         "controllers_s": {k.split(":", 1)[1]: round(v, 3) for k, v in sec.items() if k.startswith("controller:")},
         "strehl_k_mean": {str(c): round(float(strehl.sel(controller=c)), 5) for c in strehl.controller.values},
+        "results_sha256": results_digest(ds),
     }
+
+
+def results_digest(ds) -> str:
+    """sha256 of every data variable and coordinate of ``ds`` (values, dtypes, shapes, names;
+    attributes left out, as they carry the run's provenance)."""
+    def tensor(a):
+        a = np.array(a)  # a writable copy: torch.from_numpy warns on read-only views
+        return torch.from_numpy(a) if a.dtype.kind in "biuf" else [str(v) for v in a.ravel()]
+    return content_digest({
+        "data": {k: tensor(ds[k].values) for k in ds.data_vars},
+        "coords": {k: tensor(ds[k].values) for k in ds.coords},
+        "dims": {k: int(v) for k, v in ds.sizes.items()},
+    })

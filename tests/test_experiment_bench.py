@@ -32,6 +32,25 @@ def test_quick_point_reports_its_stages_and_every_controller():
     # the WFS parts are inside the WFS's time
     assert 0 < sum(res["wfs_parts_s"].values()) <= stages["wfs"] + 1e-3
     assert {"photon_counts", "dft", "centroid"} <= set(res["wfs_parts_s"])
+    assert len(res["results_sha256"]) == 64
+
+
+def test_the_results_digest_sees_one_changed_bit_and_ignores_attributes():
+    import numpy as np
+    import xarray as xr
+    from aocompanion.experiment_bench import results_digest
+    ds = xr.Dataset({"strehl_k": (("controller", "sim"), np.full((2, 3), 0.5, np.float32))},
+                    coords={"controller": ["a", "b"], "sim": [0, 1, 2]})
+    same = ds.copy(deep=True)
+    same.attrs["history"] = "another run"
+    assert results_digest(same) == results_digest(ds)
+    bits = ds["strehl_k"].values.view(np.uint32).copy()
+    bits[1, 2] ^= 1  # the last bit of one value
+    other = ds.copy(deep=True)
+    other["strehl_k"].values[:] = bits.view(np.float32)
+    assert results_digest(other) != results_digest(ds)
+    renamed = ds.assign_coords(controller=["a", "c"])
+    assert results_digest(renamed) != results_digest(ds)
 
 
 def test_the_stage_clock_times_and_restores_what_it_wraps():
