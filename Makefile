@@ -14,7 +14,7 @@ export MPLBACKEND := Agg
 # (notebook kernels beside pytest); the suite's tensors are small enough for one.
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: test test-unit test-notebooks reproduce reproduce-quick lab bench clean-venv
+.PHONY: test test-layers test-unit test-notebooks reproduce reproduce-quick lab bench clean-venv
 
 $(STAMP): environment.lock pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -22,7 +22,11 @@ $(STAMP): environment.lock pyproject.toml
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps -e .
 	@touch $(STAMP)
 
-test: test-unit test-notebooks
+test: test-layers test-unit test-notebooks
+
+# the package's layering (pyproject.toml's [tool.importlinter] contracts; docs/design.md)
+test-layers: $(STAMP)
+	$(BIN)/lint-imports
 
 # CI has two cores and every test runs on one thread, so the suite runs on TEST_JOBS pytest-xdist
 # workers (in one pytest process CI took 2 610 s of its 90 minutes on a 2-core part; make TEST_JOBS=0 runs
@@ -50,7 +54,7 @@ reproduce: $(STAMP)
 reproduce-quick: $(STAMP)
 	$(BIN)/aoc reproduce --preset quick --jobs 2
 
-# the notebooks find the project through aocompanion.paths, whatever directory Lab starts in
+# the notebooks find the project through aocompanion.artefacts.paths, whatever directory Lab starts in
 lab: $(STAMP)
 	$(BIN)/jupyter lab --notebook-dir=notebooks
 

@@ -4,13 +4,13 @@ Companion to Swanson et al., *Closed Loop Predictive Control of Adaptive Optics 
 with Convolutional Neural Networks*.
 """
 
-__version__ = "0.1.0"
+from aocompanion.artefacts.provenance import VERSION as __version__
 
 
 def __getattr__(name: str):
     # lazily, so that ``import aocompanion`` does not import torch
     if name == "load_predictor":
-        from aocompanion.models.shipped import load_predictor
+        from aocompanion.zoo.shipped import load_predictor
 
         return load_predictor
     raise AttributeError(f"module 'aocompanion' has no attribute {name!r}")

@@ -14,7 +14,7 @@ torch.set_num_threads(int(os.environ.get("AOC_TEST_THREADS", "1")))
 
 @pytest.fixture(scope="session")
 def gemini():
-    from aocompanion.config import preset
+    from aocompanion.sim.config import preset
     from aocompanion.sim.loop import AOSystem
 
     return AOSystem.cached(preset("gemini"))
@@ -26,9 +26,9 @@ def campaign(tmp_path_factory):
     predictor fitted on the first and a smoke dense run on it, made through ``aoc``.
     Tests must not modify them (copy first)."""
     from aocompanion.cli import main
-    from aocompanion.config import preset
     from aocompanion.data.campaign import Campaign
     from aocompanion.data.generate import RandomWalkSimulator, generate
+    from aocompanion.sim.config import preset
 
     d = tmp_path_factory.mktemp("campaign")
     store = d / "c.zarr"

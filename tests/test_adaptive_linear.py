@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from aocompanion.config import preset
 from aocompanion.control.adaptive_linear import AdaptiveLinearController
 from aocompanion.control.linear import LinearPredictor, modal_basis, system_phase_metric
+from aocompanion.sim.config import preset
 from aocompanion.sim.params import SimParams
 
 

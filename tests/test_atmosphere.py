@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from aocompanion.sim.atmosphere import (LayeredAtmosphere, von_karman_covariance,
-                                        von_karman_structure_function)
+from aocompanion.sim.atmosphere import LayeredAtmosphere, von_karman_covariance, von_karman_structure_function
 
 DX = 0.0625  # m per pixel of the Gemini preset (8 m / 128 px)
 LAGS_PX = np.array([2, 4, 8, 16, 32, 48, 64])  # 0.125 m ... 4 m
@@ -143,7 +142,7 @@ def test_compiled_uniforms_equal_the_eager_ones_at_any_row_length(n):
 
 def test_a_small_telescope_screen_stays_finite():
     """A 2 m telescope (32 px pupil, 40 px screens): 60 frames of extrusion, finite phase."""
-    from aocompanion.config import preset
+    from aocompanion.sim.config import preset
     from aocompanion.sim.loop import AOSystem
     from aocompanion.sim.params import SimParams
 

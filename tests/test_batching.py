@@ -1,4 +1,4 @@
-"""The per-simulation products of ``aocompanion.batching``: a simulation's product alone equals
+"""The per-simulation products of ``aocompanion.sim.batching``: a simulation's product alone equals
 the same product inside a batch, bit for bit, on the CPU this runs on.
 
 The shapes are the loop's own and their neighbours, with the weight contiguous or a transposed
@@ -16,7 +16,7 @@ import itertools
 import pytest
 import torch
 
-from aocompanion.batching import ALIGN_BYTES, aligned_bmm, matmul_left, matmul_right
+from aocompanion.sim.batching import ALIGN_BYTES, aligned_bmm, matmul_left, matmul_right
 
 # around the loop's shapes; they include the three measured to fail with plain bmm on the EPYC:
 # [1, 408] @ [408, 218], [9, 20] @ [20, 16] (two threads) and [16, 218] @ [218, 1] (matmul_left)

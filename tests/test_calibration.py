@@ -53,7 +53,7 @@ def _fft_long_exposure_strehl(pupil: np.ndarray, residuals_nm: list[np.ndarray],
 def test_oracle_strehl_matches_an_independent_fft_psf(gemini, monkeypatch):
     """The loop's long-exposure K Strehl (``strehl_k``) of an oracle run against the peak of
     the time-averaged PSF that numpy's FFT makes of the very residual phases the loop imaged
-    (recorded as they enter the science camera), at 2.2 um written out here (SPEC §1), not
+    (recorded as they enter the science camera), at 2.2 um written out here (design §1), not
     read from the configuration.
 
     Same sampling (2× padding: the MFT's pixels are the central ones of that FFT): within
@@ -61,7 +61,7 @@ def test_oracle_strehl_matches_an_independent_fft_psf(gemini, monkeypatch):
     (1e-7 measured); a wrong wavelength (2.0 instead of 2.2 um moves S by ~0.02), pupil
     weighting or normalisation is far outside. 4× padding: within 2e-3 — the oracle's long-exposure PSF
     peaks on the axis, a sample of both grids, so finer sampling finds no higher peak.
-    Maréchal exp(-sigma²) stays as the SPEC §5 cross-check (0.03: it is not the same number)."""
+    Maréchal exp(-sigma²) stays as the design §5 cross-check (0.03: it is not the same number)."""
     from aocompanion.sim.science import ScienceCamera
 
     residuals = []

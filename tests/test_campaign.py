@@ -1,4 +1,4 @@
-"""Campaign parameters: SPEC §1 distributions, order-independent seeding, validation (issue 3 test 3)."""
+"""Campaign parameters: design §1 distributions, order-independent seeding, validation (issue 3 test 3)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""aocompanion.claims: each claim's rule on small synthetic results files with known gains,
+"""aocompanion.paper.claims: each claim's rule on small synthetic results files with known gains,
 the confidence-interval arithmetic against a hand computation, and "not run" for missing files."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from aocompanion import claims
+from aocompanion.paper import claims
 
 # t(0.975, 2), from a table: the hand computation the Student-t interval is checked against
 T_975_DF2 = 4.302652729911275

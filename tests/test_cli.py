@@ -71,10 +71,10 @@ def test_fit_linear_then_train_on_it_from_the_command_line(tmp_path, capsys):
     on: the checkpoint's model has the modal skip, holding that predictor's taps."""
     import torch
 
-    from aocompanion.config import preset
     from aocompanion.control.linear import LinearPredictor
     from aocompanion.data.campaign import Campaign
     from aocompanion.data.generate import RandomWalkSimulator, generate
+    from aocompanion.sim.config import preset
     from aocompanion.train.checkpoint import load_checkpoint
 
     store = tmp_path / "c.zarr"

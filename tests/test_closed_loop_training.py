@@ -8,11 +8,11 @@ import csv
 import pytest
 import torch
 
-from aocompanion.config import preset
 from aocompanion.control.learned import load_controller
 from aocompanion.models import DenseCNN
 from aocompanion.models.dense import DenseConfig
 from aocompanion.models.weights import load_checkpoint, save_checkpoint
+from aocompanion.sim.config import preset
 from aocompanion.sim.loop import AOSystem
 from aocompanion.train.closed_loop import ClosedLoopConfig, ClosedLoopTrainer
 
@@ -128,7 +128,7 @@ def test_aoc_train_closed_loop_fine_tunes_and_resumes(campaign, tmp_path, capsys
 def test_every_presets_closed_loop_settings_are_valid_cli_options(preset_name):
     """20_closed_loop_training turns experiments.CLOSED_LOOP_TRAINING into aoc train options."""
     from aocompanion.cli import build_parser
-    from aocompanion.experiments import CLOSED_LOOP_TRAINING
+    from aocompanion.paper.experiments import CLOSED_LOOP_TRAINING
 
     settings = {k: v for k, v in CLOSED_LOOP_TRAINING[preset_name].items() if k != "models"}
     argv = ["train", "--closed-loop", "--init", "x", "--out", "y"]
@@ -141,7 +141,7 @@ def test_every_presets_closed_loop_settings_are_valid_cli_options(preset_name):
 
 
 def test_bench_closed_loop_quick_reports_time_and_memory():
-    from aocompanion.train.closed_loop_bench import bench_closed_loop
+    from aocompanion.bench.closed_loop import bench_closed_loop
 
     out = bench_closed_loop(quick=True)
     (p,) = out["points"]

@@ -7,9 +7,16 @@ import math
 import pytest
 import torch
 
-from aocompanion.config import (AtmosphereConfig, DMConfig, GuideStarConfig, LoopConfig, SystemConfig,
-                                WFSConfig, preset)
 from aocompanion.control.integrator import POLIntegrator
+from aocompanion.sim.config import (
+    AtmosphereConfig,
+    DMConfig,
+    GuideStarConfig,
+    LoopConfig,
+    SystemConfig,
+    WFSConfig,
+    preset,
+)
 from aocompanion.sim.params import SimParams
 
 
@@ -56,7 +63,7 @@ def test_overrides_and_json_round_trip():
     cfg = preset("gemini", {"atmosphere.r0_m": 0.1, "atmosphere.wind_speed_mps": [1, 2, 3]})
     assert cfg.atmosphere.r0_m == 0.1 and cfg.atmosphere.wind_speed_mps == (1, 2, 3)
     assert SystemConfig.from_json(cfg.to_json()) == cfg
-    # the gemini preset is SPEC §1
+    # the gemini preset is design §1
     g = preset("gemini")
     assert (g.telescope.diameter_m, g.wfs.n_subapertures, g.dm.n_actuators, g.loop.frame_rate_hz,
             g.loop.delay_frames, g.loop.gain, g.science.wavelength_m) == (8.0, 16, 17, 800.0, 2, 0.35, 2.2e-6)

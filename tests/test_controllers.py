@@ -1,4 +1,4 @@
-"""The controller registry (aocompanion.controllers): one entry per controller, and a new
+"""The controller registry (aocompanion.paper.controllers): one entry per controller, and a new
 controller registered once reaches the figures, the plots, the claims, the summary and the
 headline points."""
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from aocompanion import claims, controllers, experiments as E, headline_points, plots, reproduce
 from aocompanion.control.integrator import POLIntegrator
+from aocompanion.paper import claims, controllers, experiments as E, headline_points, plots, reproduce
 
 
 def test_the_registry_declares_each_controller_once_with_its_family():

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from aocompanion.config import preset
+from aocompanion.control.integrator import POLIntegrator
 from aocompanion.control.trainable_linear import TappedPOLController
 from aocompanion.sim import differentiable as DL
+from aocompanion.sim.config import preset
 from aocompanion.sim.loop import AOSystem
 from aocompanion.sim.params import SimParams
 
@@ -35,7 +36,7 @@ def test_gradient_matches_central_finite_differences_in_float64(tiny):
     def loss(taps):
         with torch.no_grad():
             ctrl.taps.copy_(taps)
-        return DL.rollout(s64, params, ctrl, frames=6, switch_frame=5, noise=False, dtype=torch.float64).loss
+        return DL.rollout(s64, params, ctrl, frames=6, switch_frame=5, warmup=POLIntegrator(0.35), noise=False, dtype=torch.float64).loss
 
     ctrl.zero_grad()
     loss(base).backward()
@@ -60,7 +61,8 @@ def test_forward_pass_is_the_simulators(tiny):
                   switch_frame=switch, record_frames=[])
     var_run = (ds.rms_nm.values * float(tiny.science.rad_per_nm)) ** 2  # [B, frames] rad^2
     with torch.no_grad():
-        r = DL.rollout(tiny, params, TappedPOLController(history=3), frames=steps - switch, switch_frame=switch)
+        r = DL.rollout(tiny, params, TappedPOLController(history=3), frames=steps - switch, switch_frame=switch,
+                       warmup=POLIntegrator(0.35))
     np.testing.assert_allclose(r.phase_var_rad2.numpy(), var_run[:, switch:], rtol=1e-3)
 
 
@@ -69,7 +71,7 @@ def test_gradients_reach_the_controller_with_photon_noise(tiny):
     gradient is finite and non-zero."""
     params = SimParams.from_config(tiny.cfg, batch=2, seed=5, magnitude=14.0)
     ctrl = TappedPOLController(history=3)
-    DL.rollout(tiny, params, ctrl, frames=5, switch_frame=5, noise=True).loss.backward()
+    DL.rollout(tiny, params, ctrl, frames=5, switch_frame=5, warmup=POLIntegrator(0.35), noise=True).loss.backward()
     assert torch.isfinite(ctrl.taps.grad).all() and ctrl.taps.grad.abs().sum() > 0
 
 

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from aocompanion.experiment_bench import FIGURE_MODELS, _StageClock
+from aocompanion.bench.experiment import FIGURE_MODELS, _StageClock
 
 
 def test_quick_point_reports_its_stages_and_every_controller():
@@ -38,7 +38,8 @@ def test_quick_point_reports_its_stages_and_every_controller():
 def test_the_results_digest_sees_one_changed_bit_and_ignores_attributes():
     import numpy as np
     import xarray as xr
-    from aocompanion.experiment_bench import results_digest
+
+    from aocompanion.bench.experiment import results_digest
     ds = xr.Dataset({"strehl_k": (("controller", "sim"), np.full((2, 3), 0.5, np.float32))},
                     coords={"controller": ["a", "b"], "sim": [0, 1, 2]})
     same = ds.copy(deep=True)
@@ -73,11 +74,11 @@ def test_the_timers_change_no_result(tmp_path):
     """The same paired runs with and without the stage timers: identical records."""
     import numpy as np
 
-    from aocompanion import experiments
-    from aocompanion.config import preset
-    from aocompanion.experiment_bench import _frame_stages, _timed_factories
-    from aocompanion.models.shipped import install
+    from aocompanion.bench.experiment import _frame_stages, _timed_factories
+    from aocompanion.paper import experiments
+    from aocompanion.sim.config import preset
     from aocompanion.sim.loop import AOSystem
+    from aocompanion.zoo.shipped import install
 
     install("medium", tmp_path)
     ctrls = experiments.preset_controllers("medium", models=("dense",), models_dir=tmp_path)

@@ -16,13 +16,13 @@ from aocompanion.control.integrator import POLIntegrator
 from aocompanion.control.learned import DenseController, LSTMController
 from aocompanion.control.linear import LinearPredictor, modal_basis, system_phase_metric
 from aocompanion.control.reference import Oracle
-from aocompanion.control.switch import Switched
 from aocompanion.control.watchdog import Watchdog
 from aocompanion.models import ConvLSTMPredictor, DenseCNN
 from aocompanion.models.convlstm import LSTMConfig
 from aocompanion.models.dense import DenseConfig
 from aocompanion.sim.loop import WindChange
 from aocompanion.sim.params import SimParams
+from aocompanion.sim.switch import Switched
 
 # the loop's own timing, the only thing that may differ between the two paths
 TIMING_ATTRS = ("seconds", "frames_per_s", "controller")
@@ -109,7 +109,7 @@ def test_run_forked_equals_a_switched_run_per_controller(gemini):
 
 def test_run_paired_shared_warmup_changes_no_bit(gemini):
     """Two batches (one partial), reference controllers among the switched ones."""
-    from aocompanion import experiments as E
+    from aocompanion.paper import experiments as E
 
     p = _params(gemini, batch=5)
     kw = dict(steps=40, switch_frame=15, batch=3, progress=False)

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aocompanion import experiments as E
-from aocompanion.claims import paired_gain
 from aocompanion.control.integrator import POLIntegrator
-from aocompanion.headline_points import gains_table, run_points
+from aocompanion.paper import experiments as E
+from aocompanion.paper.claims import paired_gain
+from aocompanion.paper.headline_points import gains_table, run_points
 
 CTRLS = {"integrator": lambda p: POLIntegrator(0.35), "integrator_opt": lambda p: POLIntegrator(0.5),
          "linear": lambda p: POLIntegrator(0.2), "net": lambda p: POLIntegrator(0.45)}

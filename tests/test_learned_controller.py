@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from aocompanion.control.base import ControlContext, Controller, Observation
 from aocompanion.control.learned import DenseController, LSTMController, load_controller
 from aocompanion.models import ConvLSTMPredictor, DenseCNN
 from aocompanion.models.convlstm import LSTMConfig
 from aocompanion.models.dense import DenseConfig
+from aocompanion.sim.protocol import ControlContext, Controller, Observation
 from aocompanion.train.checkpoint import CheckpointError, save_checkpoint
 
 N_ACT = 40

@@ -8,10 +8,19 @@ import numpy as np
 import pytest
 import torch
 
-from aocompanion.control.base import ControlContext, Observation
-from aocompanion.control.linear import (LinearPredictiveController, LinearPredictor, evaluate_predictor,
-                                        fit_from_runs, fit_linear_predictor, modal_basis, pairs_from_runs,
-                                        persistence_error, phase_metric, system_phase_metric)
+from aocompanion.control.linear import (
+    LinearPredictiveController,
+    LinearPredictor,
+    evaluate_predictor,
+    fit_from_runs,
+    fit_linear_predictor,
+    modal_basis,
+    pairs_from_runs,
+    persistence_error,
+    phase_metric,
+    system_phase_metric,
+)
+from aocompanion.sim.protocol import ControlContext, Observation
 
 
 def _fake_context(n_slopes=12, n_act=6, seed=0):

@@ -8,9 +8,9 @@ import pytest
 import torch
 import xarray as xr
 
-from aocompanion.config import preset
 from aocompanion.control.integrator import POLIntegrator
 from aocompanion.control.reference import OpenLoop, Oracle
+from aocompanion.sim.config import preset
 from aocompanion.sim.loop import AOSystem, WindChange
 from aocompanion.sim.params import SimParams
 
@@ -158,7 +158,7 @@ def test_results_do_not_depend_on_the_thread_count(gemini, tmp_path):
     code = textwrap.dedent(f"""
         import torch
         torch.set_num_threads(2)
-        from aocompanion.config import preset
+        from aocompanion.sim.config import preset
         from aocompanion.control.integrator import POLIntegrator
         from aocompanion.sim.atmosphere import extrusion_operator
         from aocompanion.sim.loop import AOSystem

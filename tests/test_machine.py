@@ -1,6 +1,6 @@
-"""The CPU a result comes from is told apart by more than its name (aocompanion.machine)."""
+"""The CPU a result comes from is told apart by more than its name (aocompanion.artefacts.machine)."""
 
-from aocompanion import machine
+from aocompanion.artefacts import machine
 
 
 def test_two_parts_with_one_name_get_two_identities(monkeypatch):

@@ -9,7 +9,7 @@ from aocompanion.models import ConvLSTMPredictor, DenseCNN, Discriminator, build
 from aocompanion.models.convlstm import LSTMConfig, lstm_parameter_count
 from aocompanion.models.dense import DenseConfig, dense_parameter_count
 from aocompanion.models.discriminator import DiscriminatorConfig, discriminator_parameter_count
-from aocompanion.control.base import maps_to_slopes
+from aocompanion.sim.protocol import maps_to_slopes
 from aocompanion.train.presets import PRESETS
 
 
@@ -124,8 +124,8 @@ def test_invalid_configurations_name_the_parameter(bad, message):
 
 
 def test_bench_infer_structure():
-    from aocompanion.machine import native_bf16
-    from aocompanion.models.bench import bench_infer
+    from aocompanion.artefacts.machine import native_bf16
+    from aocompanion.bench.infer import bench_infer
 
     result = bench_infer(quick=True, device="cpu")
     print("\n", {m: {w: {r: v.get("p50_ms") for r, v in rt.items()} for w, rt in ws.items()}
@@ -175,7 +175,7 @@ def test_modal_skip_untrained_model_is_the_linear_predictor(kind, widths):
     """With the modal skip and the zero-initialised head, an untrained network predicts what
     the linear MMSE predictor it was loaded from predicts (same slopes to float32 rounding),
     and it stays a residual model: a non-zero head adds to that prediction."""
-    from aocompanion.control.base import slopes_to_maps
+    from aocompanion.sim.protocol import slopes_to_maps
 
     mask = _disc_mask()
     lp = _random_linear_predictor(mask)
@@ -250,7 +250,8 @@ def test_bench_infer_carries_the_closed_loop_parity_of_its_winner(tmp_path, monk
     winning entry. The winner is forced to eager fp32 (the timing table is stubbed: this test
     checks the plumbing, the bench's timing has its own test), whose controller is the module
     bit for bit, so the paired Strehl must agree exactly; a quick-width checkpoint is refused."""
-    from aocompanion.models import bench, build_predictor
+    from aocompanion.bench import infer as bench
+    from aocompanion.models import build_predictor
     from aocompanion.train.checkpoint import save_checkpoint
 
     def ckpt(name, cfg):

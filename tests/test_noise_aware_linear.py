@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from aocompanion.config import preset
 from aocompanion.control.linear import LinearPredictiveController, LinearPredictor, modal_basis, system_phase_metric
 from aocompanion.control.noise_aware_linear import NoiseAwareController, NoiseAwareLinearPredictor, fit_noise_aware
+from aocompanion.sim.config import preset
 from aocompanion.sim.params import SimParams
 
 
@@ -35,7 +35,7 @@ def test_each_simulation_gets_its_bins_filters_and_equals_the_pooled_controller_
     ctrl2 = NoiseAwareController(na, params.magnitude)
     ctrl2.reset(gemini.context, 3)
     ref.reset(gemini.context, 3)
-    from aocompanion.control.base import Observation
+    from aocompanion.sim.protocol import Observation
 
     s = torch.randn(3, gemini.n_slopes) * 0.05
     obs = Observation(0, s, s, torch.zeros(3, gemini.dm.n_act))

@@ -1,5 +1,5 @@
 """A notebook run with other parameters writes a variant beside the preset's results, never over
-them, and a parameter of the wrong type is refused by name (aocompanion.notebook_run)."""
+them, and a parameter of the wrong type is refused by name (aocompanion.paper.notebook_run)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from aocompanion import notebook_run, paths
+from aocompanion.artefacts import paths
+from aocompanion.paper import notebook_run
 
 DEFAULTS = {"models": ("dense", "lstm"), "models_required": True, "n_sims": 5}
 

@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aocompanion.config import preset
 from aocompanion.control.linear import system_phase_metric
 from aocompanion.data.campaign import Campaign
 from aocompanion.data.generate import RandomWalkSimulator, generate
 from aocompanion.data.samples import TrainingSamples
 from aocompanion.models import build_predictor
+from aocompanion.sim.config import preset
 from aocompanion.train.open_loop import open_loop_error
 
 

@@ -1,10 +1,10 @@
-"""The notebooks' physics invariants (aocompanion.physics_checks) catch what they claim to."""
+"""The notebooks' physics invariants (aocompanion.paper.physics_checks) catch what they claim to."""
 
 import numpy as np
 import pytest
 import xarray as xr
 
-from aocompanion import physics_checks as P
+from aocompanion.paper import physics_checks as P
 
 
 def _runs(strehl):

@@ -6,9 +6,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from aocompanion.config import preset
 from aocompanion.control.integrator import POLIntegrator
 from aocompanion.control.reference import DMBestFit, LaggedOracle, Oracle
+from aocompanion.sim.config import preset
 from aocompanion.sim.params import SimParams
 
 
@@ -101,7 +101,7 @@ def test_the_error_budget_terms_telescope_to_the_integrator(gemini):
     Strehls fall in order."""
     import numpy as np
 
-    from aocompanion.error_budget import RUNS, budget_runs, decompose, removable_fraction
+    from aocompanion.paper.error_budget import RUNS, budget_runs, decompose, removable_fraction
 
     params = SimParams.from_config(preset("gemini"), batch=2, seed=3, magnitude=15.0)
     runs = budget_runs(gemini, params, steps=60, burn_in=20)

@@ -94,7 +94,7 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp
 
 
 def test_aoc_train_exits_non_zero_on_divergence(tmp_path, monkeypatch, capsys):
-    from aocompanion.train import commands
+    from aocompanion.cli import train as commands
 
     monkeypatch.setattr(commands, "_datasets", lambda store, history: (Toy(nan_at=3, history=history, n_sub=16), None))
     monkeypatch.setattr(commands, "campaign_id", lambda store: "toy")
@@ -308,7 +308,7 @@ def test_resume_without_a_checkpoint_is_an_error(campaign, tmp_path, capsys):
 
 def test_experiments_refuse_missing_controllers_unless_asked(tmp_path, monkeypatch):
     """Before: a missing network, gain scan or linear predictor was skipped with a warning."""
-    from aocompanion import experiments
+    from aocompanion.paper import experiments
 
     monkeypatch.setenv("AOC_HOME", str(tmp_path))
     with pytest.raises(FileNotFoundError, match="gain scan"):
@@ -339,7 +339,7 @@ def test_a_paper_summary_does_not_replace_the_quick_one(tmp_path, monkeypatch, c
     assert main(["reproduce", "--preset", "paper", "--summary-only"]) == 2
     assert "no results" in _one_line(capsys.readouterr().err, "reproduce")
     assert (top / "summary.md").read_text() == "quick summary\n"
-    from aocompanion import paths
+    from aocompanion.artefacts import paths
 
     assert paths.results_dir("paper", create=False) == top / "paper"
     assert paths.figures_dir("paper") == tmp_path / "figures" / "paper"

@@ -27,7 +27,8 @@ print("done {name}")'''
 DRIVER = textwrap.dedent('''
     import sys
     from pathlib import Path
-    from aocompanion import cli, reproduce
+    from aocompanion import cli
+    from aocompanion.paper import reproduce
     def summary(preset, timings=None):  # no results to summarise here
         Path(sys.argv[1]).write_text("summary")
         return Path(sys.argv[1])

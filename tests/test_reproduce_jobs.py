@@ -12,8 +12,8 @@ from pathlib import Path
 import papermill
 import pytest
 
-from aocompanion import paths
-from aocompanion import reproduce as R
+from aocompanion.artefacts import paths
+from aocompanion.paper import reproduce as R
 
 NAMES = ("00_system", "01_campaign", "02_training", "10_a", "11_b", "12_c", "13_d", "90_claims")
 

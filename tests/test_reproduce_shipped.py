@@ -18,9 +18,9 @@ REPO = Path(__file__).resolve().parent.parent
 def test_notebooks_install_the_shipped_weights_instead_of_training(tmp_path, monkeypatch):
     import papermill
 
-    from aocompanion import paths
+    from aocompanion.artefacts import paths
     from aocompanion.cli import main
-    from aocompanion.models import shipped
+    from aocompanion.zoo import shipped
 
     monkeypatch.setenv("AOC_HOME", str(tmp_path))
     monkeypatch.setenv("MPLBACKEND", "Agg")

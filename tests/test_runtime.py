@@ -8,12 +8,12 @@ import importlib.util
 import pytest
 import torch
 
-from aocompanion.control.base import ControlContext, Observation
 from aocompanion.control.learned import DenseController, LSTMController
 from aocompanion.models import ConvLSTMPredictor, DenseCNN
 from aocompanion.models.convlstm import LSTMConfig
 from aocompanion.models.dense import DenseConfig
 from aocompanion.models.runtime import SUPPORTED, RuntimeSpec, compile_predictor, export_module
+from aocompanion.sim.protocol import ControlContext, Observation
 
 N_ACT = 40
 SCALE = 0.2
@@ -167,7 +167,7 @@ def test_specs_and_controllers_reject_what_they_cannot_run():
 def _int8_units() -> bool:
     """VNNI or AMX-INT8: where onnxruntime's int8 kernels keep their precision (without them,
     its u8s8 path saturates: 0.109 relative error measured on a Skylake-class Xeon, 6/85)."""
-    from aocompanion.machine import _cpuinfo
+    from aocompanion.artefacts.machine import _cpuinfo
 
     flags = set(_cpuinfo().get("flags", "").split())
     return bool(flags & {"avx512_vnni", "avx_vnni", "amx_int8"})
@@ -190,8 +190,8 @@ def test_experiment_presets_run_dense_networks_in_their_engine(tmp_path):
     """``ExperimentPreset.dense_runtime`` reaches the dense controllers of the experiments (the
     ConvLSTM stays the eager module), the engine is named in the results' identity, and a bad
     engine is refused naming the parameter."""
-    from aocompanion import experiments as E
     from aocompanion.models.weights import save_checkpoint
+    from aocompanion.paper import experiments as E
 
     ctx = _context()
     models = _models(ctx.valid_subapertures)

@@ -9,12 +9,12 @@ import pytest
 import torch
 import zarr
 
-from aocompanion.config import preset
 from aocompanion.data.campaign import Campaign
 from aocompanion.data.generate import RandomWalkSimulator, generate
 from aocompanion.data.samples import NORM_ATTR, TrainingSamples, split_simulations
+from aocompanion.sim.config import preset
 
-CAMPAIGN = Campaign(n_sims=12, seed=5, sims_per_chunk=4)  # SPEC §3 timing: 5 windows of 50 frames
+CAMPAIGN = Campaign(n_sims=12, seed=5, sims_per_chunk=4)  # design §3 timing: 5 windows of 50 frames
 CFG = preset("gemini")
 
 

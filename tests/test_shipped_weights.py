@@ -15,10 +15,10 @@ import pytest
 import torch
 import xarray as xr
 
-from aocompanion import paths
+from aocompanion.artefacts import paths
 from aocompanion.cli import main
-from aocompanion.models import shipped
 from aocompanion.models.weights import CheckpointError, load_checkpoint, predictor_from_checkpoint
+from aocompanion.zoo import shipped
 
 
 class _Waves(torch.utils.data.Dataset):
@@ -108,7 +108,7 @@ def test_ship_lists_and_loads_a_network_bitwise(home, trained, capsys):
     assert t["ended_by"] == "epochs" and t["converged"] is False and e["stopped_by"] == "epoch cap"
     assert t["samples_seen"] == 16 and t["select_on"] == "val_l1" and t["best_val_l1"] == ck["best_val"]
     assert t["recipe"]["lr"] == 1e-3 and t["recipe"]["loss"] == "l1" and t["recipe"]["batch_size"] == 8
-    from aocompanion.machine import cpu_model
+    from aocompanion.artefacts.machine import cpu_model
 
     assert [r["cpu"] for r in t["sittings"]] == [cpu_model()]
 
@@ -222,10 +222,9 @@ def test_reshipping_replaces_the_entry_and_drops_its_stale_files(home, trained, 
 
 
 def test_campaign_is_read_from_the_store(home, tmp_path, trained):
-    from aocompanion.config import preset
     from aocompanion.data.presets import PRESETS
-    from aocompanion.data.store import create_or_resume
-    from aocompanion.train.commands import campaign_id
+    from aocompanion.data.store import campaign_id, create_or_resume
+    from aocompanion.sim.config import preset
 
     store = tmp_path / "c.zarr"
     create_or_resume(store, PRESETS["smoke"].campaign.with_overrides(seed=7), preset("gemini").to_json(),
@@ -287,7 +286,7 @@ def test_a_partial_or_damaged_medium_set_is_refused_not_replaced(home, capsys):
     medium`` went on to regenerate the campaign. Now: nothing shipped -> quick; the complete set
     -> medium; a part of it, or a damaged one, refused naming what is wrong (before any notebook
     runs), unless --retrain."""
-    from aocompanion.reproduce import headline_preset, reproduce
+    from aocompanion.paper.reproduce import headline_preset, reproduce
 
     assert headline_preset() == "quick"  # a home without shipped weights
     with pytest.raises(ValueError, match="no weights manifest"):
@@ -309,7 +308,7 @@ def test_a_partial_or_damaged_medium_set_is_refused_not_replaced(home, capsys):
 
 
 def test_how_training_ended_is_read_from_the_curve(tmp_path):
-    from aocompanion.models.shipped import _training_end
+    from aocompanion.zoo.shipped import _training_end
 
     def curve(vals):
         p = tmp_path / "metrics.csv"

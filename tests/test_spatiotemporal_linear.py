@@ -6,12 +6,12 @@ import pytest
 import torch
 from torch.utils.data import Dataset
 
-from aocompanion.config import preset
 from aocompanion.control.spatiotemporal_linear import (
     SpatioTemporalController,
     SpatioTemporalPredictor,
     fit_spatiotemporal,
 )
+from aocompanion.sim.config import preset
 from aocompanion.sim.params import SimParams
 
 

@@ -24,11 +24,10 @@ import pytest
 import xarray as xr
 import zarr
 
-from aocompanion.config import preset
 from aocompanion.data.campaign import Campaign
 from aocompanion.data.generate import CampaignIncomplete, RandomWalkSimulator, generate
-from aocompanion.data.store import (CHUNK_ARRAYS, FLAG, StoreError, StoreMismatchError, create_or_resume,
-                                    open_store)
+from aocompanion.data.store import CHUNK_ARRAYS, FLAG, StoreError, StoreMismatchError, create_or_resume, open_store
+from aocompanion.sim.config import preset
 
 # The failing simulator below is defined here; Dask workers must unpickle it by value.
 cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -183,7 +182,7 @@ SIGINT_SCRIPT = textwrap.dedent("""
     # A background job (nohup, `cmd &` without job control) starts with SIGINT ignored and
     # Python keeps that; restore the default so the interrupt really reaches generate().
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    from aocompanion.config import preset
+    from aocompanion.sim.config import preset
     from aocompanion.data.campaign import Campaign
     from aocompanion.data.generate import RandomWalkSimulator, generate
     c = Campaign.from_json(sys.argv[2])
@@ -277,7 +276,7 @@ def test_dataset_info_json(reference, tmp_path, capsys):
 
 
 def test_bench_dataset_reports_rates():
-    from aocompanion.data.bench import bench_dataset
+    from aocompanion.bench.dataset import bench_dataset
 
     out = bench_dataset(quick=True, device="cpu", simulator=SIM)
     assert out["sims_per_minute"] > 0 and out["projected_paper_hours_cpu"] > 0

@@ -26,11 +26,11 @@ import zarr
 
 import aocompanion.data.generate as gen
 from aocompanion.cli import main
-from aocompanion.config import preset
 from aocompanion.data.campaign import Campaign
 from aocompanion.data.generate import RandomWalkSimulator, generate
 from aocompanion.data.samples import SPLITS, TrainingSamples
 from aocompanion.data.store import CHUNK_ARRAYS, FLAG, StoreError, open_store, write_chunk
+from aocompanion.sim.config import preset
 
 ROOT = Path(__file__).resolve().parents[1]
 # chunk k holds simulations 3k .. 3k+2 (chunk 3: simulation 9 alone)

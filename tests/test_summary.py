@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import xarray as xr
 
-from aocompanion.reproduce import write_summary
+from aocompanion.paper.reproduce import write_summary
 
 
 def test_summary_gains_are_paired_and_lost_lock_is_named(tmp_path, monkeypatch):

@@ -10,8 +10,8 @@ import sys
 
 import pytest
 
-from aocompanion.train.bench import cpu_model
-from aocompanion.machine import native_bf16
+from aocompanion.artefacts.machine import native_bf16
+from aocompanion.bench.train import cpu_model
 
 
 def _one_cpu() -> None:

@@ -15,9 +15,9 @@ import pytest
 import torch
 from torch.utils.data import Dataset
 
-from aocompanion.control.base import maps_to_slopes
+from aocompanion.artefacts import machine as machine_module
+from aocompanion.sim.protocol import maps_to_slopes
 from aocompanion.train.checkpoint import CheckpointError, load_checkpoint
-from aocompanion import machine as machine_module
 from aocompanion.train.trainer import METRIC_COLUMNS, EpochSampler, TrainConfig, Trainer, native_bf16
 
 

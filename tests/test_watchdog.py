@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from aocompanion.control.base import ControlContext, Observation
 from aocompanion.control.integrator import POLIntegrator
 from aocompanion.control.watchdog import DEPARTURE, ERROR, NON_FINITE, REARMED, Watchdog
+from aocompanion.sim.protocol import ControlContext, Observation
 
 
 class Broken:

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from aocompanion.config import preset
 from aocompanion.sim import kernels, rng
+from aocompanion.sim.config import preset
 from aocompanion.sim.pupil import subaperture_illumination
 from aocompanion.sim.wfs import ARCSEC_PER_RAD, photons_per_subaperture
 
@@ -29,7 +29,7 @@ def _full(system) -> torch.Tensor:
 
 
 def test_photometry_matches_spec():
-    # SPEC §1: OOMAO R band, 4.0e12/368 photons/s/m² at mag 0; 0.5 m subaperture, 1.25 ms
+    # design §1: OOMAO R band, 4.0e12/368 photons/s/m² at mag 0; 0.5 m subaperture, 1.25 ms
     cfg = preset()
     expected = lambda m: 4.0e12 / 368 * 10 ** (-0.4 * m) * 0.25 * 1.25e-3
     for m, spec in ((8, 2150), (16, 1.4)):
@@ -40,7 +40,7 @@ def test_photometry_matches_spec():
 
 
 def test_valid_subapertures_and_actuators(gemini):
-    # SPEC §1: ~204 valid subapertures with the obstruction, ~240 controlled actuators
+    # design §1: ~204 valid subapertures with the obstruction, ~240 controlled actuators
     assert gemini.wfs.n_valid == 204
     assert 230 <= gemini.dm.n_act <= 250
 
@@ -99,7 +99,7 @@ def test_pure_tilt_on_partial_subapertures_reads_the_analytic_tilt(gemini):
       the Nyquist period of the spots (2 × 16 pixels) and the law ends there.
     """
     cfg, wfs = gemini.cfg, gemini.wfs
-    lam_nm = 640.0  # SPEC §1, R band, written out: the reference does not read the configuration
+    lam_nm = 640.0  # design §1, R band, written out: the reference does not read the configuration
     p, det, sub, thr = cfg.pixels_per_subaperture, cfg.wfs.detector_pixels, cfg.wfs.pixel_subsampling, cfg.wfs.cog_threshold
     lod = lam_nm * 1e-9 / cfg.subaperture_m
     theta = 0.1 * lod

@@ -28,11 +28,10 @@ from __future__ import annotations
 
 import torch
 
-from ..batching import matmul_right
-from ..models.history import push_history
-from .base import ControlContext, Observation
-from .linear import LinearPredictiveController, LinearPredictor
-
+from aocompanion.control.linear import LinearPredictiveController, LinearPredictor
+from aocompanion.models.history import push_history
+from aocompanion.sim.batching import matmul_right
+from aocompanion.sim.protocol import ControlContext, Observation
 
 # photons per subaperture and frame below which the closed-loop refit is not trusted (class doc)
 MIN_PHOTONS_TO_ADAPT = 1.0

@@ -30,9 +30,10 @@ import numpy as np
 import torch
 import xarray as xr
 
-from ..batching import matmul_right
-from .base import ControlContext, Observation
-from .integrator import POLIntegrator
+from aocompanion.control.integrator import POLIntegrator
+from aocompanion.sim.batching import matmul_right
+from aocompanion.sim.params import SimParams
+from aocompanion.sim.protocol import ControlContext, Observation
 
 log = logging.getLogger(__name__)
 
@@ -123,7 +124,6 @@ def scan_gains(system, gains: Sequence[float], magnitudes: Sequence[float], r0_b
         raise ValueError(f"max_batch = {max_batch!r} must be an integer >= 1")
     burn_in = cfg.loop.burn_in_frames if burn_in is None else int(burn_in)
     if params_factory is None:
-        from ..sim.params import SimParams  # lazily: control does not depend on sim at import
 
         params_factory = SimParams.from_config
     first = int(seed_offset) + int(seed)

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import torch
 
-from ..batching import matmul_right
-from .base import ControlContext, Observation
+from aocompanion.sim.batching import matmul_right
+from aocompanion.sim.protocol import ControlContext, Observation
 
 
 class POLIntegrator:
-    """Leaky-in-form POL integrator (SPEC §2), gain g in (0, 2)."""
+    """Leaky-in-form POL integrator (design §2), gain g in (0, 2)."""
 
     latency = None
 

@@ -1,4 +1,4 @@
-"""Closed-loop controllers wrapping trained predictors (SPEC §2).
+"""Closed-loop controllers wrapping trained predictors (design §2).
 
 u(t) = M ŝ(t+2), with ŝ(t+2) = P(POL slopes up to t), no extra gain. The predictors work
 on normalised 2-channel maps: ``map = slopes_to_maps(pol_slopes) / scale_arcsec``, and
@@ -24,11 +24,17 @@ import os
 import torch
 from torch import nn
 
-from aocompanion.control.base import ControlContext, Observation
+from aocompanion.control.integrator import POLIntegrator
+from aocompanion.control.linear import LinearPredictiveController, LinearPredictor
 from aocompanion.models.convlstm import ConvLSTMPredictor
 from aocompanion.models.dense import DenseCNN
 from aocompanion.models.history import push_history
 from aocompanion.models.runtime import CompiledPredictor, RuntimeSpec, compile_predictor, full_history_state
+from aocompanion.models.weights import CheckpointError, load_checkpoint, predictor_from_checkpoint, resolve_checkpoint
+from aocompanion.sim.config import preset as system_preset
+from aocompanion.sim.loop import AOSystem
+from aocompanion.sim.params import SimParams
+from aocompanion.sim.protocol import ControlContext, Observation
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +50,6 @@ def controller_runtime(runtime: str = "eager", precision: str = "fp32", threads:
 
 class _LearnedController:
     """Shared part: normalisation, slopes <-> maps, the command matrix."""
-
     latency: int | None = None
 
     def __init__(self, model: nn.Module, scale_arcsec: float, name: str, runtime: str = "eager",
@@ -113,7 +118,7 @@ class DenseController(_LearnedController):
 
     Before T frames exist (the first T-1 calls after ``reset``), the history is padded by
     repeating the oldest frame available — the choice that keeps the input looking like a
-    (frozen) stretch of real data rather than zeros, which the network never saw. SPEC §2
+    (frozen) stretch of real data rather than zeros, which the network never saw. design §2
     runs the integrator for the first 100 frames, so in the paper's protocol the padding
     only matters if a dense controller is used from frame 0.
     """
@@ -187,14 +192,11 @@ def load_controller(checkpoint_dir_or_file: str | os.PathLike, kind: str | None 
         without the adversarial prior).
     runtime : ``runtime=``, ``precision=``, ``threads=`` (module docstring).
     """
-    from aocompanion.models.weights import CheckpointError, predictor_from_checkpoint, resolve_checkpoint
 
-    from aocompanion.models.weights import load_checkpoint
 
     path = resolve_checkpoint(checkpoint_dir_or_file)
     head = load_checkpoint(path)
     if head["kind"] == "linear":  # a linear predictor fine-tuned in closed loop (train.closed_loop)
-        from aocompanion.control.linear import LinearPredictiveController, LinearPredictor
 
         if kind is not None and kind != "linear":
             raise CheckpointError(f"checkpoint {path} holds a 'linear' predictor, not {kind!r}")
@@ -224,10 +226,6 @@ def closed_loop_parity(checkpoint_dir_or_file: str | os.PathLike, runtime: str =
     amplifies last-bit differences), so judge the paired mean per magnitude against 0.002 beside
     the same function run with an fp32 ``runtime`` (the divergence floor).
     """
-    from aocompanion.config import preset as system_preset
-    from aocompanion.control.integrator import POLIntegrator
-    from aocompanion.sim.loop import AOSystem
-    from aocompanion.sim.params import SimParams
 
     if sims < 1:
         raise ValueError(f"sims must be >= 1, got {sims!r}")

@@ -2,7 +2,7 @@
 
 The data-driven linear predictor of the AO literature (empirical-orthogonal-function or
 "modal optimal" prediction): a regularised least-squares map from the last ``history`` POL
-slope frames s(t-H+1 … t) to the best-fit slopes s*(t+lead) (SPEC §2–3: H = 20, lead = 2),
+slope frames s(t-H+1 … t) to the best-fit slopes s*(t+lead) (design §2–3: H = 20, lead = 2),
 fitted on simulator records or on the networks' training campaign, and run in closed loop as
 u(t) = M ŝ(t+2) with no extra gain.
 
@@ -57,9 +57,10 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 import torch
 
-from ..batching import matmul_right
-from ..models.history import push_history
-from .base import ControlContext, Observation, slopes_to_maps
+from aocompanion.artefacts.checksum import load_checked, save_checked
+from aocompanion.models.history import push_history
+from aocompanion.sim.batching import matmul_right
+from aocompanion.sim.protocol import ControlContext, Observation, slopes_to_maps
 
 log = logging.getLogger(__name__)
 
@@ -208,7 +209,6 @@ class LinearPredictor:
     def save(self, path: str | os.PathLike) -> None:
         """Write the predictor to a ``.pt`` file (tensors and plain Python values only, with a
         content checksum), atomically: a kill during the write leaves any previous file."""
-        from aocompanion.checksum import save_checked
 
         save_checked(path, self.state_dict())
 
@@ -222,7 +222,6 @@ class LinearPredictor:
     def load(cls, path: str | os.PathLike) -> "LinearPredictor":
         """Read a file written by :meth:`save`; FileNotFoundError or ValueError naming the file
         when it is missing, unreadable, not a linear predictor, or fails its checksum."""
-        from aocompanion.checksum import load_checked
 
         d = load_checked(path, "aocompanion.linear_predictor/1", "linear predictor")
         if not (torch.isfinite(d["weights"]).all() and torch.isfinite(d["basis"]).all()):

@@ -12,14 +12,16 @@ simulation, the bin of its guide star; magnitudes outside the edges take the nea
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Sequence
 
 import torch
 from torch.utils.data import Dataset
 
-from ..batching import matmul_right
-from .base import ControlContext
-from .linear import DEFAULT_LAMBDAS, LinearPredictiveController, LinearPredictor, fit_from_samples
+from aocompanion.artefacts.checksum import load_checked, save_checked
+from aocompanion.control.linear import DEFAULT_LAMBDAS, LinearPredictiveController, LinearPredictor, fit_from_samples
+from aocompanion.sim.batching import matmul_right
+from aocompanion.sim.protocol import ControlContext
 
 DEFAULT_EDGES = (8.0, 10.0, 12.0, 14.0, 15.0, 16.0)
 FORMAT = "aocompanion.noise_aware_linear_predictor/1"
@@ -27,7 +29,6 @@ FORMAT = "aocompanion.noise_aware_linear_predictor/1"
 
 class _Bin(Dataset):
     """The samples of a TrainingSamples-like dataset whose simulation's magnitude lies in [lo, hi)."""
-
     def __init__(self, samples, magnitude_of_sim, lo: float, hi: float, last: bool) -> None:
         self.samples = samples
         self.scale_arcsec, self.lead = samples.scale_arcsec, getattr(samples, "lead", 2)
@@ -46,8 +47,6 @@ class _Bin(Dataset):
 
 
 def _store_magnitudes(samples) -> torch.Tensor:
-    import warnings
-
     import zarr
 
     with warnings.catch_warnings():
@@ -57,7 +56,6 @@ def _store_magnitudes(samples) -> torch.Tensor:
 
 class NoiseAwareLinearPredictor:
     """Per-bin :class:`LinearPredictor` s on one basis; bins [edges[i], edges[i+1])."""
-
     def __init__(self, edges: Sequence[float], predictors: Sequence[LinearPredictor]) -> None:
         edges = [float(e) for e in edges]
         if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
@@ -88,15 +86,11 @@ class NoiseAwareLinearPredictor:
 
     # ---------------------------------------------------------------- persistence
     def save(self, path: str | os.PathLike) -> None:
-        from ..checksum import save_checked
-
         save_checked(path, {"format": FORMAT, "edges": list(self.edges),
                             "predictors": [p.state_dict() for p in self.predictors]})
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "NoiseAwareLinearPredictor":
-        from ..checksum import load_checked
-
         d = load_checked(path, FORMAT, "noise-aware linear predictor")
         return cls(d["edges"], [LinearPredictor.from_state(q) for q in d["predictors"]])
 

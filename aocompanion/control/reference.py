@@ -14,8 +14,8 @@ import collections
 
 import torch
 
-from ..batching import matmul_right
-from .base import ControlContext, Observation
+from aocompanion.sim.batching import matmul_right
+from aocompanion.sim.protocol import ControlContext, Observation
 
 
 class Oracle:

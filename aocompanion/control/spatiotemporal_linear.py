@@ -23,9 +23,10 @@ from collections.abc import Sequence
 
 import torch
 
-from ..batching import matmul_right
-from .base import ControlContext, slopes_to_maps
-from .linear import DEFAULT_LAMBDAS, LinearPredictiveController, _sample_batches
+from aocompanion.artefacts.checksum import load_checked, save_checked
+from aocompanion.control.linear import DEFAULT_LAMBDAS, LinearPredictiveController, _sample_batches
+from aocompanion.sim.batching import matmul_right
+from aocompanion.sim.protocol import ControlContext, slopes_to_maps
 
 FORMAT = "aocompanion.spatiotemporal_linear_predictor/1"
 
@@ -83,16 +84,12 @@ class SpatioTemporalPredictor:
         return torch.cat([out[..., 0], out[..., 1]], dim=-1)
 
     def save(self, path: str | os.PathLike) -> None:
-        from ..checksum import save_checked
-
         save_checked(path, {"format": FORMAT, "weights": self.weights, "mask": self.mask, "history": self.history,
                             "lead": self.lead, "radius": self.radius, "ridge": self.ridge,
                             "fit_report": self.fit_report})
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "SpatioTemporalPredictor":
-        from ..checksum import load_checked
-
         d = load_checked(path, FORMAT, "spatio-temporal linear predictor")
         return cls(d["weights"], d["mask"], int(d["history"]), int(d["lead"]), int(d["radius"]), float(d["ridge"]),
                    d["fit_report"])

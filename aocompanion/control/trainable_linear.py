@@ -13,8 +13,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..batching import matmul_right
-from .base import ControlContext, Observation
+from aocompanion.control.linear import LinearPredictor, modal_prediction
+from aocompanion.sim.batching import matmul_right
+from aocompanion.sim.protocol import ControlContext, Observation
 
 
 class TappedPOLController(nn.Module):
@@ -75,8 +76,6 @@ class TrainableLinearPredictor(nn.Module):
 
     def predict_modes(self, history: torch.Tensor) -> torch.Tensor:
         """[B, H, n_slopes] POL history (arcsec, oldest first) -> [B, K] modal coefficients."""
-        from .linear import modal_prediction
-
         return modal_prediction(self, history)
 
     def predict(self, history: torch.Tensor) -> torch.Tensor:
@@ -85,8 +84,6 @@ class TrainableLinearPredictor(nn.Module):
 
     def to_predictor(self):
         """The plain (untrainable) ``LinearPredictor`` with the current taps."""
-        from .linear import LinearPredictor
-
         return LinearPredictor(self.basis.cpu(), self.weights.detach().cpu(), history=self.history, lead=self.lead,
                                structure=self.structure, ridge=self.ridge,
                                fit_report={**self.fit_report, "closed_loop_fine_tuned": True})

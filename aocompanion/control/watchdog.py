@@ -38,15 +38,16 @@ run's dataset.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 
 import numpy as np
 import torch
 
-from ..batching import matmul_right
-from .base import ControlContext, Controller, Observation
-from .integrator import POLIntegrator
+from aocompanion.control.integrator import POLIntegrator
+from aocompanion.sim.batching import matmul_right
+from aocompanion.sim.protocol import ControlContext, Controller, Observation
 
 log = logging.getLogger(__name__)
 
@@ -222,7 +223,6 @@ class Watchdog:
     def annotate(self, ds):
         """Add ``watchdog_tripped`` (sim, frame) and the events (attribute ``watchdog_events``,
         JSON list of [sim, frame, reason]) to a run's dataset from ``AOSystem.run``."""
-        import json
 
         import xarray as xr
 
@@ -242,3 +242,14 @@ class Watchdog:
                                             "hold_while_suspect": self.hold_while_suspect,
                                             "rearm_frames": self.rearm_frames})
         return out
+
+
+def guarded(ctrl):
+    """``ctrl`` under the watchdog, as observatories run the linear predictors.
+    The watchdog hands a simulation whose output is non-finite or departs from the measurements
+    to the integrator, as a real system's supervisor would; it does not catch a slow closed-loop
+    instability (hence ``adapt_from_photons`` for the adaptive one). Named as the wrapped
+    controller."""
+    wd = Watchdog(ctrl)
+    wd.name = ctrl.name
+    return wd

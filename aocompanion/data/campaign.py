@@ -1,4 +1,4 @@
-"""Training campaigns: what is simulated (SPEC §1 distributions, §3 windows) and how it is drawn.
+"""Training campaigns: what is simulated (design §1 distributions, §3 windows) and how it is drawn.
 
 A campaign is ``n_sims`` independent closed-loop simulations under the POL integrator. Each
 simulation's parameters (r0, per-layer wind speeds and directions, guide-star magnitude, the
@@ -21,13 +21,14 @@ from typing import Any
 
 import numpy as np
 
-from aocompanion.config import _check_int
+from aocompanion.sim.config import _check_int
+from aocompanion.sim.params import SimParams
 
 # Version of the way parameters are drawn; stored with every campaign so that a change of the
 # drawing order or method can never silently resume an old store with new parameters.
 DRAW_VERSION = 1
 
-# Redrawing negative normal draws is a rejection loop; with the SPEC's means and stds the
+# Redrawing negative normal draws is a rejection loop; with the design's means and stds the
 # rejection probability is at most Phi(-2) ≈ 2.3 %, so this bound is never hit in practice —
 # it only guards against a pathological distribution (mean far below zero) looping forever.
 _MAX_REDRAWS = 10_000
@@ -46,7 +47,7 @@ def _check_finite(name: str, value: float) -> None:
 
 @dataclass(frozen=True)
 class ParameterDistributions:
-    """Distributions of the per-simulation parameters (SPEC §1, Table 1).
+    """Distributions of the per-simulation parameters (design §1, Table 1).
 
     r0 ~ N(r0_mean_m, r0_std_m) in metres at 500 nm, negative (and zero) draws redrawn;
     wind speed of layer k ~ N(wind_speed_mean_mps[k], wind_speed_std_mps[k]) in m/s, negative
@@ -120,7 +121,6 @@ class DrawnParameters:
         """The simulator's batched ``SimParams`` (float64 tensors as drawn, int64 seeds)."""
         import torch
 
-        from aocompanion.sim.params import SimParams
 
         f = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
         return SimParams(r0_m=f(self.r0_m), L0_m=f(self.L0_m), wind_speed_mps=f(self.wind_speed_mps),
@@ -129,7 +129,7 @@ class DrawnParameters:
 
 
 def _positive_normal(rng: np.random.Generator, mean: float, std: float, name: str) -> float:
-    """One draw of N(mean, std) conditioned on > 0 (negative or zero draws redrawn, SPEC §1)."""
+    """One draw of N(mean, std) conditioned on > 0 (negative or zero draws redrawn, design §1)."""
     for _ in range(_MAX_REDRAWS):
         x = rng.normal(mean, std)
         if x > 0:
@@ -178,7 +178,7 @@ def draw_parameters(dist: ParameterDistributions, campaign_seed: int,
 
 @dataclass(frozen=True)
 class Campaign:
-    """One training campaign: how many simulations, how they run, what is kept (SPEC §3).
+    """One training campaign: how many simulations, how they run, what is kept (design §3).
 
     Each simulation runs ``steps`` frames under the POL integrator with ``gain``; after
     ``burn_in`` frames the remaining ``steps - burn_in`` frames are cut into ``n_windows`` equal

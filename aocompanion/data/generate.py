@@ -15,7 +15,7 @@ this process, one after the other.
 Reproducibility: every chunk runs with one torch thread (``torch_threads=1``), in a Dask worker
 and in this process alike, and the thread-sensitive factorisations (the calibration's SVD and
 inverse, the atmosphere's extrusion matrices: ``torch.linalg`` solve / eigh) run under
-:func:`aocompanion.batching.single_threaded` whatever the caller's thread count; the valid mask
+:func:`aocompanion.sim.batching.single_threaded` whatever the caller's thread count; the valid mask
 of a new store is computed single-threaded too. So a chunk's bytes do not depend on the number
 of workers, on the order of the chunks or on an interruption (``tests/test_store.py``, bitwise),
 and ``workers=0`` gives the same bytes as the Dask workers (measured on the real simulator:
@@ -34,7 +34,7 @@ bytes an undamaged run wrote. Ctrl-C stops the run with a single ``KeyboardInter
 process: the worker processes are started with SIGINT blocked (so the terminal's Ctrl-C does not
 make each of them print a traceback) and the cluster is closed with distributed's logging off.
 
-In lock (SPEC §1 faint end). A window is flagged in lock when its mean residual RMS is below
+In lock (design §1 faint end). A window is flagged in lock when its mean residual RMS is below
 ``campaign.lock_ratio`` (default 0.5) times its mean open-loop RMS, both finite. Why this bound,
 measured on the Gemini preset (500 frames, gain 0.35): a working loop leaves a window ratio of
 0.07-0.13 at magnitudes 8-12 and 0.10-0.36 at magnitudes 13-16 (12 simulations; with the weak
@@ -56,13 +56,19 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass, field
+from multiprocessing import resource_tracker
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
 import numpy as np
 
+from aocompanion.control.integrator import POLIntegrator
 from aocompanion.data.campaign import Campaign, DrawnParameters
+from aocompanion.data.integrity import StoreIntegrity, verify_store
+from aocompanion.data.lock import writer_lock
 from aocompanion.data.store import CampaignStore, StoreError, create_or_resume, invalidate_chunk, write_chunk
+from aocompanion.sim.batching import single_threaded
+from aocompanion.sim.loop import AOSystem
 
 log = logging.getLogger(__name__)
 
@@ -91,7 +97,6 @@ class Simulator(Protocol):
 def _ao_system(cfg: Any, device: str):
     """The process's AOSystem for this configuration and device (calibration is the costly
     part: each worker builds it once, on its first chunk)."""
-    from aocompanion.sim.loop import AOSystem
 
     return AOSystem.cached(cfg, device)
 
@@ -99,14 +104,12 @@ def _ao_system(cfg: Any, device: str):
 @dataclass(frozen=True)
 class AOSimulator:
     """The batched AO simulator (:class:`aocompanion.sim.loop.AOSystem`) under the POL integrator."""
-
     def valid_mask(self, cfg: Any) -> np.ndarray:
         return _ao_system(cfg, "cpu").context.valid_subapertures.cpu().numpy().astype(bool)
 
     def __call__(self, cfg: Any, campaign: Campaign, params: DrawnParameters, device: str) -> dict[str, np.ndarray]:
         import torch
 
-        from aocompanion.control.integrator import POLIntegrator
 
         system = _ao_system(cfg, device)
         ds = system.run(params.to_sim_params(), POLIntegrator(gain=campaign.gain), steps=campaign.steps,
@@ -225,7 +228,6 @@ def run_chunk(path: str, campaign: Campaign, cfg: Any, k: int, simulator: Simula
 
 class CampaignIncomplete(RuntimeError):
     """Some chunks failed; the others are written. Run again to resume."""
-
     def __init__(self, message: str, failed: dict[int, BaseException]):
         super().__init__(message)
         self.failed = failed
@@ -234,7 +236,6 @@ class CampaignIncomplete(RuntimeError):
 @dataclass
 class GenerateReport:
     """What one call of :func:`generate` did."""
-
     path: str
     n_sims: int
     chunks_run: int
@@ -281,8 +282,6 @@ def prepare(path: str | os.PathLike, campaign: Campaign, cfg: Any,
     # The mask needs a calibrated system: only build one when the store is new, and on one
     # thread, as the workers build theirs (see the module docstring).
     def mask():
-        from aocompanion.batching import single_threaded
-
         with single_threaded():
             return simulator.valid_mask(cfg)
 
@@ -296,7 +295,6 @@ def check_and_repair(store: CampaignStore) -> tuple[list[int], list[int]]:
 
     A damaged static array (mask, coordinates) cannot be rewritten chunk by chunk: StoreError.
     """
-    from aocompanion.data.integrity import StoreIntegrity, verify_store
 
     report = verify_store(store)
     if report.static:
@@ -332,7 +330,6 @@ def generate(path: str | os.PathLike, campaign: Campaign, cfg: Any, *, simulator
     ``KeyboardInterrupt`` stops the run, cancels pending chunks and leaves the store resumable;
     :class:`aocompanion.data.lock.StoreLockedError` if another process is writing the store.
     """
-    from aocompanion.data.lock import writer_lock
 
     simulator = simulator or AOSimulator()
     # Absolute: the workers of an existing cluster do not share this process's working directory.
@@ -428,7 +425,6 @@ def _sigint_blocked():
         yield
         return
     with contextlib.suppress(Exception):
-        from multiprocessing import resource_tracker
 
         resource_tracker.ensure_running()
     old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})

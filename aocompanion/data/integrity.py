@@ -41,12 +41,15 @@ import os
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import TYPE_CHECKING, Any, Iterable
 
 import numpy as np
 
 from aocompanion.data.campaign import Campaign
-from aocompanion.data.store import CHUNK_ARRAYS, FLAG, CampaignStore, StoreError, _quiet_zarr
+from aocompanion.data.layout import CHUNK_ARRAYS, FLAG, StoreError, _quiet_zarr
+
+if TYPE_CHECKING:  # the store writes this record, so the record names the store only in annotations
+    from aocompanion.data.store import CampaignStore
 
 GROUP = "aoc_integrity"
 SCHEME = "aocompanion.chunk-sha256"

@@ -1,6 +1,6 @@
 """Training samples from a campaign store: a torch ``Dataset`` of (20 POL frames, s* two ahead).
 
-A sample (SPEC §3) is taken inside one window of one simulation: inputs are the POL slopes of
+A sample (design §3) is taken inside one window of one simulation: inputs are the POL slopes of
 ``history`` consecutive frames t0 … t0+history-1, the target is the best-fit slopes s* of frame
 t0 + history - 1 + ``lead`` (two frames after the last input by default, the loop's delay). With
 50-frame windows, 20 inputs and lead 2 a window gives 50 - 20 - 2 + 1 = 29 samples.
@@ -97,7 +97,7 @@ class TrainingSamples(Dataset):
     split : "train", "val" or "test".
     history : input frames per sample (20 in the paper).
     lead : frames from the last input to the target (2: the loop's delay).
-    in_lock_only : use only windows where the classical loop was in lock (SPEC §1 faint end).
+    in_lock_only : use only windows where the classical loop was in lock (design §1 faint end).
     split_fractions, split_seed : the split by simulation.
     max_cache_bytes : decoded zarr chunks kept in memory per process (LRU); the default holds
         a quick campaign entirely.

@@ -38,52 +38,35 @@ the lock file ``<store>.lock`` beside it (:mod:`aocompanion.data.lock`).
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import logging
 import os
 import shutil
 import uuid
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from aocompanion.artefacts.provenance import VERSION
 from aocompanion.data.campaign import Campaign
+from aocompanion.data.integrity import StoreIntegrity
+from aocompanion.data.layout import (  # noqa: F401 - the store's names, read from here too
+    CHUNK_ARRAYS,
+    FLAG,
+    FORMAT,
+    FORMAT_VERSION,
+    StoreError,
+    StoreMismatchError,
+    _quiet_zarr,
+)
 
 log = logging.getLogger(__name__)
 
-FORMAT = "aocompanion.campaign"
-FORMAT_VERSION = 1
-
-# Per-simulation arrays written by a chunk worker (their first dimension is ``sim``).
-CHUNK_ARRAYS = ("pol_slopes", "best_fit_slopes", "rms_nm", "open_loop_rms_nm", "in_lock",
-                "photons_per_subap")
-FLAG = "written"
-
-
-class StoreError(RuntimeError):
-    """A path that is not a readable, consistent campaign store."""
-
-
-class StoreMismatchError(StoreError):
-    """A store made with another campaign or system configuration."""
-
-
 def package_version() -> str:
-    from aocompanion import __version__
-
-    return __version__
-
-
-@contextlib.contextmanager
-def _quiet_zarr():
-    # zarr warns that consolidated metadata is not (yet) in the v3 spec; xarray reads it and
-    # it saves a listing on every open, so keep it and keep the warning out of users' logs.
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*[Cc]onsolidated metadata.*")
-        yield
+    return VERSION
 
 
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -194,7 +177,6 @@ def _template(campaign: Campaign, system_config_json: str, valid_mask: np.ndarra
 @dataclass
 class CampaignStore:
     """An opened, checked campaign store. ``written`` is [n_sims] bool at the time of opening."""
-
     path: Path
     campaign: Campaign
     system_config_json: str
@@ -340,7 +322,6 @@ def create_or_resume(path: str | os.PathLike, campaign: Campaign, system_config_
     try:
         with _quiet_zarr():
             ds.to_zarr(tmp, mode="w-", compute=False, zarr_format=3, consolidated=True, encoding=encoding)
-        from aocompanion.data.integrity import StoreIntegrity
 
         # The digests of the arrays written now (mask, coordinates) and the marker saying that
         # this store records chunk hashes.
@@ -381,7 +362,6 @@ def write_chunk(path: str | os.PathLike, campaign: Campaign, k: int, arrays: dic
             if value.shape != (n,) + tuple(arr.shape[1:]):
                 raise ValueError(f"chunk {k}: {name} has shape {value.shape}, expected {(n,) + tuple(arr.shape[1:])}")
             arr[sl] = value
-        from aocompanion.data.integrity import StoreIntegrity
 
         # The hashes of the bytes just stored, recorded before the flag: a flagged chunk always
         # has its record, so any later change to its files is seen.
@@ -394,7 +374,6 @@ def invalidate_chunk(path: str | os.PathLike, campaign: Campaign, k: int) -> Non
     """Mark chunk ``k`` not written (flag first, then its record): it is redone on resume."""
     import zarr
 
-    from aocompanion.data.integrity import StoreIntegrity
 
     sl = campaign.chunk_slice(k)
     with _quiet_zarr():
@@ -435,3 +414,11 @@ def update_attr_json(path: str | os.PathLike, key: str, entries: dict[str, Any])
         current = json.loads(g.attrs.get(key) or "{}")
         current.update(entries)
         g.attrs.update({key: json.dumps(current, sort_keys=True)})
+
+
+def campaign_id(store: str) -> str:
+    """A short identity of the campaign in ``store``: sha256 of its configuration (what was
+    simulated: sizes, seed, distributions, timing), not of its path, so a campaign
+    regenerated on another machine is the same campaign."""
+    text = json.dumps(open_store(store).campaign.to_dict(), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]

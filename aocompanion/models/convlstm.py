@@ -1,4 +1,4 @@
-"""Convolutional LSTM predictor (paper Fig. "LSTM network", SPEC §4).
+"""Convolutional LSTM predictor (paper Fig. "LSTM network", design §4).
 
 Frames are fed one at a time with carried state, so the prediction at frame t depends only
 on frames <= t (causal). Two interfaces give the same numbers, because the sequence one is

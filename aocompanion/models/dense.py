@@ -1,4 +1,4 @@
-"""Densely connected predictive CNN (paper Fig. "dense network", SPEC §4).
+"""Densely connected predictive CNN (paper Fig. "dense network", design §4).
 
 The network sees the last ``T`` POL slope frames stacked as channels and predicts the
 best-fit slopes two frames after the newest one. It knows nothing about AO: inputs and
@@ -86,7 +86,7 @@ class DenseCNN(nn.Module):
     Input channel layout: frame-major, oldest first, each frame as (x, y), i.e. channels
     ``2k`` and ``2k + 1`` hold frame ``k`` and the last two channels hold the newest frame.
 
-    Architecture (paper §2, SPEC §4): ``blocks`` densely connected blocks of ``layers`` 3x3
+    Architecture (paper §2, design §4): ``blocks`` densely connected blocks of ``layers`` 3x3
     convolutions with ``width`` filters and a PReLU each; every layer's output is
     concatenated to the inputs of all later layers of its block. Between blocks a 1x1
     convolution + PReLU (a DenseNet "transition", not in the paper's figure) compresses the

@@ -1,4 +1,4 @@
-"""DCGAN-like discriminator for the adversarial prior (paper Fig. "GAN network", SPEC §4)."""
+"""DCGAN-like discriminator for the adversarial prior (paper Fig. "GAN network", design §4)."""
 
 from __future__ import annotations
 

@@ -40,7 +40,8 @@ from typing import Any
 
 import torch
 
-from aocompanion.checksum import content_digest
+from aocompanion.artefacts.checksum import content_digest
+from aocompanion.models import build_predictor
 
 log = logging.getLogger(__name__)
 
@@ -121,7 +122,6 @@ def resolve_checkpoint(path: str | os.PathLike, prefer: tuple[str, ...] = ("best
 def predictor_from_checkpoint(path: str | os.PathLike) -> tuple[torch.nn.Module, dict[str, Any]]:
     """(eval-mode predictor on CPU, checkpoint dict) from a checkpoint file or a training
     directory (best.pt, else last.pt)."""
-    from aocompanion.models import build_predictor  # lazily: models/__init__ is above this module
 
     path = resolve_checkpoint(path)
     ck = load_checkpoint(path)

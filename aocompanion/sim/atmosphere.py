@@ -27,8 +27,8 @@ import numpy as np
 import scipy.special
 import torch
 
-from . import kernels, rng
-from ..batching import matmul_right, single_threaded
+from aocompanion.sim import kernels, rng
+from aocompanion.sim.batching import matmul_right, single_threaded
 
 # stream tags for the counter-based RNG
 _TAG_INIT = 11

@@ -1,6 +1,6 @@
 """Interaction matrix, command matrix (weakly seen actuators and waffle handled), best fit.
 
-Weakly seen actuators (SPEC §1 decision): actuators whose interaction-matrix column is
+Weakly seen actuators (design §1 decision): actuators whose interaction-matrix column is
 weak (just outside the pupil edge, behind the central obstruction or beside a spider) are
 *slaved*: each follows the mean of its well-seen neighbours, c = S c_master. Left free,
 they form command directions the WFS hardly measures; a pseudo-inverse then gives them
@@ -19,10 +19,10 @@ from dataclasses import dataclass
 
 import torch
 
-from ..config import SystemConfig
-from ..batching import matmul_right, single_threaded
-from .dm import DeformableMirror
-from .wfs import ShackHartmann
+from aocompanion.sim.batching import matmul_right, single_threaded
+from aocompanion.sim.config import SystemConfig
+from aocompanion.sim.dm import DeformableMirror
+from aocompanion.sim.wfs import ShackHartmann
 
 
 @dataclass(frozen=True)

@@ -42,12 +42,11 @@ from dataclasses import dataclass
 
 import torch
 
-from ..batching import matmul_right
-from ..control.base import Controller, Observation
-from ..control.integrator import POLIntegrator
-from ..control.switch import Switched
-from .loop import AOSystem
-from .params import SimParams
+from aocompanion.sim.batching import matmul_right
+from aocompanion.sim.loop import AOSystem
+from aocompanion.sim.params import SimParams
+from aocompanion.sim.protocol import Controller, Observation
+from aocompanion.sim.switch import Switched
 
 
 @dataclass
@@ -97,8 +96,9 @@ def rollout(system: AOSystem, params: SimParams, controller: Controller, frames:
     parameters: through the commands it issued from ``delay`` frames before the window on,
     which are those on the mirror during it.
 
-    The first frames run without gradient: ``warmup`` (default: the POL integrator at gain
-    0.35, as every experiment) until ``switch_frame`` (default: the configuration's burn-in),
+    The first frames run without gradient: ``warmup`` (every experiment's is the POL integrator
+    at the configuration's gain; required when ``switch_frame`` > 0) until ``switch_frame``
+    (default: the configuration's burn-in),
     then ``controller`` for ``settle_frames``, so the window starts from a closed-loop state of
     the controller's own (truncated back-propagation: the state entering the window is a
     constant). ``dtype``: the arithmetic of the optics (default: the system's, float32).
@@ -116,7 +116,10 @@ def rollout(system: AOSystem, params: SimParams, controller: Controller, frames:
     delay = controller.latency if controller.latency is not None else cfg.loop.delay_frames
     if delay < 1:
         raise ValueError("the differentiable loop runs controllers with a loop delay >= 1 frame")
-    ctrl = Switched(warmup or POLIntegrator(0.35), controller, switch_frame) if switch_frame > 0 else controller
+    if switch_frame > 0 and warmup is None:
+        raise ValueError(f"switch_frame = {switch_frame}: the frames before it need a warmup controller "
+                         f"(e.g. POLIntegrator(cfg.loop.gain)), or switch_frame = 0")
+    ctrl = Switched(warmup, controller, switch_frame) if switch_frame > 0 else controller
     B, dev = params.batch, system.device
     ctrl.reset(system.context, B)
     atm = system.atmosphere(params)

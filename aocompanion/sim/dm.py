@@ -6,8 +6,8 @@ import math
 
 import torch
 
-from ..config import SystemConfig
-from ..batching import matmul_left, matmul_right
+from aocompanion.sim.batching import matmul_left, matmul_right
+from aocompanion.sim.config import SystemConfig
 
 
 class DeformableMirror:

@@ -5,7 +5,7 @@ few MB (the spots' fields, |E|² and binning, the hash, the Poisson search, cent
 Catmull–Rom interpolation, piston removal). Run op by op, every link of the chain streams
 the whole array through memory and pays the dispatcher; inductor's C++/OpenMP backend (gcc
 is on every machine of this project) turns each chain into one vectorised loop. The matrix
-products stay outside (``torch.bmm`` per simulation, see ``aocompanion.batching``).
+products stay outside (``torch.bmm`` per simulation, see ``aocompanion.sim.batching``).
 
 Batch invariance: every kernel is a map over simulations (and subapertures or pixels); its
 reductions run over axes inside one simulation, whose length does not depend on the batch,
@@ -29,7 +29,7 @@ from typing import Callable
 import torch
 import torch.fx.experimental._config
 
-from . import rng
+from aocompanion.sim import rng
 
 log = logging.getLogger(__name__)
 

@@ -1,4 +1,4 @@
-"""The AO loop timeline (SPEC §2), batched over simulations, with a recorder to xarray.
+"""The AO loop timeline (design §2), batched over simulations, with a recorder to xarray.
 
 At frame t, with Phi(t) the atmosphere and c(t) the command on the mirror:
 1. residual phi(t) = Phi(t) - DM(c(t)), piston removed over the pupil
@@ -21,19 +21,19 @@ import torch
 import xarray as xr
 from tqdm.auto import tqdm
 
-from .. import __version__
-from ..config import SystemConfig
-from ..control.base import ControlContext, Controller, Observation
-from ..control.switch import Switched, check_same_latency, switched_name, watch
-from .atmosphere import LayeredAtmosphere
-from ..batching import matmul_right
-from .calibration import Calibration, best_fit_command, calibrate
-from .dm import DeformableMirror
-from . import kernels
-from .params import SimParams
-from .pupil import pupil_transmission
-from .science import PSDAccumulator, ScienceCamera
-from .wfs import ShackHartmann, photons_per_subaperture
+from aocompanion.artefacts.provenance import VERSION as __version__
+from aocompanion.sim import kernels
+from aocompanion.sim.atmosphere import LayeredAtmosphere
+from aocompanion.sim.batching import matmul_right
+from aocompanion.sim.calibration import Calibration, best_fit_command, calibrate
+from aocompanion.sim.config import SystemConfig
+from aocompanion.sim.dm import DeformableMirror
+from aocompanion.sim.params import SimParams
+from aocompanion.sim.protocol import ControlContext, Controller, Observation
+from aocompanion.sim.pupil import pupil_transmission
+from aocompanion.sim.science import PSDAccumulator, ScienceCamera
+from aocompanion.sim.switch import Switched, check_same_latency, switched_name, watch
+from aocompanion.sim.wfs import ShackHartmann, photons_per_subaperture
 
 log = logging.getLogger(__name__)
 
@@ -155,7 +155,7 @@ class AOSystem:
         Parameters
         ----------
         params : per-simulation parameters (B simulations).
-        controller : the controller (see ``aocompanion.control.base``).
+        controller : the controller (see ``aocompanion.sim.protocol``).
         steps, burn_in : frames to run and frames excluded from long-exposure metrics
             (defaults from ``cfg.loop``).
         record_frames : frame indices at which POL, residual and best-fit slopes are kept

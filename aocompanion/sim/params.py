@@ -7,7 +7,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from ..config import SystemConfig
+from aocompanion.sim.config import SystemConfig
 
 # Physical ranges (accepted, both ends included). r0 at its reference wavelength (500 nm):
 # below a centimetre or above a metre no site has it, and the pupil sampling (cm-scale pixels)

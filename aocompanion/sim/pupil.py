@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from ..config import SystemConfig
+from aocompanion.sim.config import SystemConfig
 
 
 def pupil_transmission(cfg: SystemConfig, dtype: torch.dtype = torch.float32) -> torch.Tensor:

@@ -6,9 +6,9 @@ import math
 
 import torch
 
-from ..config import SystemConfig
-from ..batching import complex_dft_block, separable_dft_power
-from . import kernels
+from aocompanion.sim import kernels
+from aocompanion.sim.batching import complex_dft_block, separable_dft_power
+from aocompanion.sim.config import SystemConfig
 
 
 class ScienceCamera:

@@ -10,10 +10,10 @@ import math
 
 import torch
 
-from ..config import SystemConfig
-from . import kernels, rng
-from ..batching import complex_dft_block, separable_dft
-from .pupil import subaperture_illumination
+from aocompanion.sim import kernels, rng
+from aocompanion.sim.batching import complex_dft_block, separable_dft
+from aocompanion.sim.config import SystemConfig
+from aocompanion.sim.pupil import subaperture_illumination
 
 ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
 _TAG_PHOTON = 21
@@ -100,7 +100,7 @@ class ShackHartmann:
     # Simulations per block of the spot computation: the intermediate arrays of 8
     # simulations (~3 MB) stay in cache; a whole batch of 64 streams through memory and
     # runs ~1.5x slower per simulation (measured). Blocking cannot change any result: every
-    # product is computed per simulation (see aocompanion.batching).
+    # product is computed per simulation (see aocompanion.sim.batching).
     SPOT_BLOCK = 8
 
     def spots(self, opd_nm: torch.Tensor) -> torch.Tensor:

@@ -6,6 +6,7 @@ re-exported here; this module adds the random-generator state a bit-identical re
 from __future__ import annotations
 
 import random
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -36,7 +37,6 @@ def clear_run(out_dir, names=RUN_FILES) -> list[str]:
     left in place, the old ``last.pt`` would be resumed by a later ``--resume`` if the new run
     were killed before its first checkpoint. Only ``names`` are removed (a file the trainer does
     not write, e.g. a linear predictor beside it, is left alone). Returns the names removed."""
-    from pathlib import Path
 
     removed = []
     for name in names:

@@ -38,7 +38,15 @@ from pathlib import Path
 
 import torch
 
+from aocompanion.control.integrator import POLIntegrator
+from aocompanion.control.learned import controller_from_model
+from aocompanion.control.linear import LinearPredictiveController, LinearPredictor
+from aocompanion.control.trainable_linear import TrainableLinearPredictor
+from aocompanion.data.campaign import ParameterDistributions, draw_parameters
 from aocompanion.models.weights import CheckpointError, load_checkpoint, predictor_from_checkpoint, save_checkpoint
+from aocompanion.sim.config import preset as system_preset
+from aocompanion.sim.differentiable import rollout
+from aocompanion.sim.loop import AOSystem
 from aocompanion.train.checkpoint import RUN_FILES, clear_run
 
 CLOSED_LOOP_FILES = RUN_FILES + ("linear.pt",)  # a fine-tuned linear predictor's taps
@@ -104,14 +112,11 @@ def _linear_predictor_file(path: str | Path):
         return None
     if not (isinstance(data, dict) and data.get("format") == "aocompanion.linear_predictor/1"):
         return None
-    from aocompanion.control.linear import LinearPredictor
 
     return LinearPredictor.load(path)  # checksum and finiteness checked
 
 
 def _draw(seed: int, n: int):
-    from aocompanion.data.campaign import ParameterDistributions, draw_parameters
-
     return draw_parameters(ParameterDistributions(), seed, range(n)).to_sim_params()
 
 
@@ -121,9 +126,6 @@ class ClosedLoopTrainer:
 
     def __init__(self, config: ClosedLoopConfig, init: str | Path, out_dir: str | Path, system=None,
                  progress: bool = True) -> None:
-        from aocompanion.config import preset as system_preset
-        from aocompanion.control.learned import controller_from_model
-        from aocompanion.sim.loop import AOSystem
 
         self.config, self.out_dir, self.progress = config, Path(out_dir), progress
         self.system = system or AOSystem.cached(system_preset())
@@ -141,8 +143,6 @@ class ClosedLoopTrainer:
                              f"last.pt there; give it a directory of its own")
         linear = _linear_predictor_file(init)
         if linear is not None:
-            from aocompanion.control.linear import LinearPredictiveController
-            from aocompanion.control.trainable_linear import TrainableLinearPredictor
 
             self.model = TrainableLinearPredictor(linear)
             self.init_ck = {"kind": "linear", "model_config": {"history": linear.history, "lead": linear.lead,
@@ -195,14 +195,13 @@ class ClosedLoopTrainer:
     # -- work ----------------------------------------------------------------------------
     def train_step(self) -> tuple[float, float]:
         """One update; returns (loss, mean Maréchal Strehl of the window)."""
-        from aocompanion.sim.differentiable import rollout
-
         c = self.config
         params = _draw(c.seed * 2**20 + self.epoch * 2**12 + self.update, c.batch)
         self.model.train()
         self.controller.trainable = True
         r = rollout(self.system, params, self.controller, c.frames, settle_frames=c.settle_frames,
-                    switch_frame=c.switch_frame, noise=c.noise, command_penalty=c.command_penalty)
+                    switch_frame=c.switch_frame, warmup=POLIntegrator(self.system.cfg.loop.gain), noise=c.noise,
+                    command_penalty=c.command_penalty)
         self.opt.zero_grad(set_to_none=True)
         r.loss.backward()
         loss = float(r.loss.detach())
@@ -216,8 +215,6 @@ class ClosedLoopTrainer:
 
     def validate(self) -> float:
         """Mean K Strehl of the network's closed loop on the held-out simulations."""
-        from aocompanion.control.integrator import POLIntegrator
-
         c = self.config
         params = _draw(c.val_seed, c.val_sims)
         self.model.eval()

@@ -31,8 +31,11 @@ from dataclasses import dataclass
 
 import torch
 
-from aocompanion.control.base import slopes_to_maps
 from aocompanion.control.linear import modal_basis, system_phase_metric
+from aocompanion.data.store import open_store
+from aocompanion.sim.config import SystemConfig
+from aocompanion.sim.loop import AOSystem
+from aocompanion.sim.protocol import slopes_to_maps
 
 
 @dataclass(frozen=True)
@@ -72,10 +75,6 @@ class MirrorMetric:
     @classmethod
     def from_store(cls, store: str | os.PathLike, mask: torch.Tensor, scale_arcsec: float) -> "MirrorMetric":
         """From the system a campaign store was simulated with (its recorded configuration)."""
-        from aocompanion.config import SystemConfig
-        from aocompanion.data.store import open_store
-        from aocompanion.sim.loop import AOSystem
-
         cfg = SystemConfig.from_json(open_store(store).system_config_json)
         return cls.from_system(AOSystem.cached(cfg), mask, scale_arcsec)
 

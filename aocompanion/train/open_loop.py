@@ -23,7 +23,8 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from aocompanion import paths
+from aocompanion.artefacts import paths
+from aocompanion.models import ConvLSTMPredictor
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +41,6 @@ def _predict_slopes(predictor, maps: torch.Tensor, flat: torch.Tensor, context, 
             raise ValueError(f"unknown built-in predictor {predictor!r}; the only one is 'persistence'")
         return flat[:, -1]
     if isinstance(predictor, nn.Module):
-        from aocompanion.models import ConvLSTMPredictor
 
         x = maps if isinstance(predictor, ConvLSTMPredictor) else maps.flatten(1, 2)
         return context.maps_to_slopes(predictor(x)) * scale

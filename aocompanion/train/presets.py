@@ -1,6 +1,6 @@
-"""Model and training sizes per preset (SPEC §7): ``smoke``, ``quick``, ``paper``.
+"""Model and training sizes per preset (design §7): ``smoke``, ``quick``, ``paper``.
 
-- ``paper``: the paper's widths (SPEC §4): dense 3 blocks x 5 layers x 32 filters, ConvLSTM
+- ``paper``: the paper's widths (design §4): dense 3 blocks x 5 layers x 32 filters, ConvLSTM
   encoder 128 filters with a 2-channel predictor layer, discriminator 64-128-256-512 filters
   (the paper's "[512 x 1]" output). The paper gives no epoch count; 30 epochs over the 100 000
   windows' samples is this project's choice, meant for a GPU.
@@ -42,7 +42,6 @@ from dataclasses import dataclass
 from aocompanion.models.convlstm import LSTMConfig
 from aocompanion.models.dense import DenseConfig
 from aocompanion.models.discriminator import DiscriminatorConfig
-
 
 # ConvLSTM encoder filters of the medium preset (module docstring)
 MEDIUM_LSTM_ENCODER = 32

@@ -1,4 +1,4 @@
-"""Adversarial training of a slope predictor (paper §3, SPEC §4).
+"""Adversarial training of a slope predictor (paper §3, design §4).
 
 Per optimiser step, on a batch of (inputs s [B, 2T, n, n], targets s* [B, 2, n, n]):
 
@@ -59,11 +59,12 @@ from torch import nn
 from torch.nn import functional as F
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from aocompanion.machine import cpu_model, native_bf16
-from aocompanion.provenance import git_head
+from aocompanion.artefacts.checksum import content_digest
+from aocompanion.artefacts.machine import cpu_model, native_bf16
+from aocompanion.artefacts.provenance import git_head
+from aocompanion.control.linear import LinearPredictor
 from aocompanion.models import MODEL_KINDS, build_predictor
 from aocompanion.models.discriminator import Discriminator, DiscriminatorConfig
-from aocompanion.train.mirror import MirrorMetric
 from aocompanion.train.checkpoint import (
     CheckpointError,
     clear_run,
@@ -73,6 +74,7 @@ from aocompanion.train.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
+from aocompanion.train.mirror import MirrorMetric
 
 log = logging.getLogger(__name__)
 
@@ -109,7 +111,7 @@ class TrainConfig:
     betas : Adam betas, each in [0, 1).
     gamma : weight of the adversarial loss (>= 0; paper 5).
     prior : train with the discriminator; False is ``--no-prior`` (gamma ignored).
-    prior_real : what the discriminator learns to call real: ``"input"`` (SPEC §4, the paper:
+    prior_real : what the discriminator learns to call real: ``"input"`` (design §4, the paper:
         the newest input POL frame) or ``"target"`` (the best-fit slopes s* the predictor is
         fitted to). With ``"input"`` the real class carries the WFS noise, so at faint
         magnitudes a prediction that removes the noise is what the discriminator flags as
@@ -231,7 +233,6 @@ class TrainConfig:
 @dataclass
 class TrainResult:
     """Outcome of :meth:`Trainer.fit`: per-epoch metric rows and the checkpoint paths."""
-
     history: list[dict[str, float]]
     last: Path | None
     best: Path | None
@@ -465,12 +466,9 @@ class Trainer:
 
     def _skip_filter(self, path: str, history: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(modes, taps) of the linear predictor at ``path``, checked against the data."""
-        from aocompanion.control.linear import LinearPredictor
-
         if not Path(path).exists():
             raise FileNotFoundError(f"TrainConfig.skip_from: no linear predictor at {path}")
         lp = LinearPredictor.load(path)
-        from aocompanion.checksum import content_digest
 
         self.skip_info = {"kind": "linear-mmse", "linear_predictor": str(path),
                           "linear_sha256": content_digest(lp.state_dict())}

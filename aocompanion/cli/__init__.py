@@ -1,0 +1,168 @@
+"""``aoc``: the command-line entry point. Thin: parse, call, print.
+
+Each subcommand lives in the module that owns its work and exposes
+``add_arguments(parser)`` and ``run(args) -> int``; benchmarks expose a function returning a
+JSON-serialisable dict. Modules are imported lazily so ``aoc --help`` stays fast.
+
+Every failure ends in one line on stderr, ``aoc <command>: <message>``, never a traceback
+(``-v`` shows it): exit 2 for bad input (a value out of range, a missing, damaged or
+protected file; argparse's own errors included), 1 for a failure of the work itself, 130 on
+Ctrl-C with the command that resumes. A subcommand module may set ``RESUME``: ``"again"``
+(the same command resumes) or ``"--resume"`` (the same command with that flag).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import shlex
+import sys
+
+# subcommand -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "simulate": ("aocompanion.cli.simulate", "run closed-loop simulations of the AO system"),
+    "dataset": ("aocompanion.cli.dataset", "generate a training campaign (zarr store)"),
+    "dataset-info": ("aocompanion.cli.dataset_info", "describe a campaign store"),
+    "fit-linear": ("aocompanion.cli.fit_linear", "fit the linear MMSE predictor on a campaign"),
+    "train": ("aocompanion.cli.train", "train a predictor with the adversarial prior"),
+    "export": ("aocompanion.cli.export", "export a trained predictor"),
+    "models": ("aocompanion.cli.models", "list and verify the shipped trained weights (weights/)"),
+    "ship": ("aocompanion.cli.models", "add trained weights to the shipped weights (weights/)"),
+    "reproduce": ("aocompanion.paper.reproduce", "run the figure notebooks with papermill"),
+    "headline-points": ("aocompanion.paper.headline_points",
+                        "paired gains of each network at magnitude 16 and at magnitude 8 with the winds x 5"),
+}
+
+# benchmark name -> "module:function"; the function takes keyword arguments parsed from
+# ``--key value`` pairs and returns a dict printed as JSON.
+BENCHES: dict[str, str] = {
+    "sim": "aocompanion.bench.sim:bench_sim",
+    "infer": "aocompanion.bench.infer:bench_infer",
+    "dataset": "aocompanion.bench.dataset:bench_dataset",
+    "train": "aocompanion.bench.train:bench_train",
+    "linear": "aocompanion.bench.linear:bench_linear",
+    "closed-loop": "aocompanion.bench.closed_loop:bench_closed_loop",
+    "experiment": "aocompanion.bench.experiment:bench_experiment",
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a bad argument in one line, ``aoc <command>: <message>``
+    (exit 2), instead of the usage block followed by the error."""
+
+    def error(self, message: str):  # noqa: D401 - argparse's hook
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _bad_input_types() -> tuple[type, ...]:
+    """Exceptions that mean the user's input is wrong (exit 2); imported here, lazily,
+    because their modules pull in zarr and torch."""
+    types: list[type] = [ValueError, argparse.ArgumentTypeError, FileNotFoundError, FileExistsError,
+                         NotADirectoryError, IsADirectoryError, PermissionError]
+    for module, name in (("aocompanion.data.store", "StoreError"),
+                         ("aocompanion.models.weights", "CheckpointError")):
+        try:
+            types.append(getattr(importlib.import_module(module), name))
+        except (ImportError, AttributeError):  # pragma: no cover - a partial install
+            pass
+    return tuple(types)
+
+
+def one_line(err: BaseException) -> str:
+    """An exception's message on one line (its lines joined), or its type when it has none."""
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    if any(line.startswith("Original Traceback") for line in lines):
+        # re-raised by a torch DataLoader worker: the worker's traceback, then "module.Type: message"
+        lines = [lines[-1].split(": ", 1)[-1]]
+    text = "; ".join(lines)
+    if isinstance(err, OSError) and err.filename is not None and err.strerror:
+        text = f"{err.strerror}: {err.filename}"
+    if isinstance(err, KeyError) and err.args:
+        text = f"missing key {err.args[0]!r}"
+    return text or type(err).__name__
+
+
+def _resume_command(argv: list[str], how: str | None) -> str | None:
+    if how == "again":
+        return "aoc " + shlex.join(argv)
+    if how == "--resume":
+        return "aoc " + shlex.join(argv if "--resume" in argv else [*argv, "--resume"])
+    return None
+
+
+def _bench(args: argparse.Namespace) -> int:
+    module, func = BENCHES[args.name].split(":")
+    fn = getattr(importlib.import_module(module), func)
+    if args.device is not None:
+        from aocompanion.sim.device import resolve_device
+
+        resolve_device(args.device)
+    extra = {}
+    if args.checkpoint is not None:
+        if args.name != "infer":
+            raise ValueError(f"--checkpoint is an option of aoc bench infer, not of aoc bench {args.name}")
+        extra["checkpoint"] = args.checkpoint
+    result = fn(quick=args.quick, device=args.device, **extra)
+    print(json.dumps(result, indent=None if args.json else 2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="aoc", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name, (module, help_) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_)
+        p.set_defaults(_module=module)
+        try:
+            importlib.import_module(module).add_arguments(p)
+        except ModuleNotFoundError as err:  # a subcommand whose module is not built yet
+            if err.name is None or not module.startswith(err.name):
+                raise
+            p.set_defaults(_missing=str(err))
+    b = sub.add_parser("bench", help="benchmarks (JSON out)")
+    b.add_argument("name", choices=sorted(BENCHES))
+    b.add_argument("--json", action="store_true", help="one-line JSON")
+    b.add_argument("--quick", action="store_true", help="fewer repetitions (for tests)")
+    b.add_argument("--device", default=None, help="cpu or cuda (default: all available)")
+    b.add_argument("--checkpoint", default=None,
+                   help="infer: a trained paper-width dense CNN; adds the closed-loop parity of the winning runtime")
+    b.set_defaults(_run=_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args, extra = build_parser().parse_known_args(argv)
+    except SystemExit as stop:  # argparse: --help (0) or a bad argument (2, already printed)
+        return int(stop.code or 0)
+    if extra:  # reported by the subcommand, whose name the top-level parser would leave out
+        print(f"aoc {args.command}: unrecognized arguments: {' '.join(extra)} (see aoc {args.command} --help)",
+              file=sys.stderr)
+        return 2
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    name = f"aoc {args.command}" + (f" {args.name}" if args.command == "bench" else "")
+    if getattr(args, "_missing", None):
+        print(f"{name}: not available ({args._missing})", file=sys.stderr)
+        return 2
+    module = None
+    try:
+        if hasattr(args, "_run"):
+            return int(args._run(args) or 0)
+        module = importlib.import_module(args._module)
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        resume = _resume_command(argv, getattr(module, "RESUME", None))
+        print(f"{name}: interrupted" + (f"; to resume, run: {resume}" if resume else ""), file=sys.stderr)
+        return 130
+    except Exception as err:
+        if args.verbose:
+            raise
+        bad = isinstance(err, _bad_input_types())
+        kind = "" if bad or isinstance(err, (OSError, RuntimeError)) else f"{type(err).__name__}: "
+        print(f"{name}: {kind}{one_line(err)}", file=sys.stderr)
+        return 2 if bad else 1

@@ -1,0 +1,36 @@
+"""``aoc export DIR --format torchscript|onnx``: a trained predictor as a standalone model file."""
+
+from __future__ import annotations
+
+import argparse
+
+from aocompanion.train.export import FORMATS
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("path", help="training directory (best.pt, else last.pt) or checkpoint file")
+    parser.add_argument("--format", choices=FORMATS, default="torchscript", help="output format")
+    parser.add_argument("--out", default=None, help="output file (default: DIR/export/<kind>.ts|.onnx, "
+                                                     "which replaces the previous export of that checkpoint)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --out file and the .json beside it")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from aocompanion.artefacts.outputs import check_output
+    from aocompanion.train.export import export
+
+    if not Path(args.path).exists():
+        raise FileNotFoundError(f"{args.path}: no training directory or checkpoint there")
+    if args.out is not None:  # the default location replaces the previous export of its checkpoint by design
+        out = check_output(args.out, option="--out", suffixes=(".ts" if args.format == "torchscript" else ".onnx",),
+                           overwrite=args.overwrite)
+        meta = out.with_suffix(".json")
+        if meta.exists() and not args.overwrite:
+            raise FileExistsError(f"--out {out}: {meta} exists (the export writes its metadata there); pass "
+                                  f"--overwrite to replace it, or choose another path")
+    out = export(args.path, args.format, args.out)
+    print(f"wrote {out} and {out.with_suffix('.json')}")
+    return 0

@@ -1,0 +1,566 @@
+"""One function per paper figure (design §6), each returning a labelled ``xarray.Dataset``.
+
+Every experiment is a *paired* comparison: all controllers run on the same simulations —
+same seeds, hence the same atmosphere and the same photon-noise draws (the simulator's
+noise is a function of seed and frame only). Learned and predictive controllers run the
+POL integrator until ``switch_frame`` and take over from there (design §2); Strehl is the
+long-exposure value over the frames after the switch.
+
+Controllers are passed as ``{name: factory}``, a factory taking the ``SimParams`` of the
+simulations it will drive (the optimised integrator picks a gain per simulation from them);
+``preset_controllers`` builds the usual set: paper-gain integrator, optimised-gain integrator,
+linear MMSE predictor, the trained networks it finds, and the oracle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Mapping
+
+import numpy as np
+import torch
+import xarray as xr
+from tqdm.auto import tqdm
+
+from aocompanion.artefacts import paths
+from aocompanion.artefacts.provenance import VERSION as __version__
+from aocompanion.control.integrator import POLIntegrator
+from aocompanion.control.learned import controller_runtime, load_controller
+from aocompanion.control.reference import Oracle
+from aocompanion.data.campaign import ParameterDistributions, draw_parameters
+from aocompanion.models.weights import load_checkpoint, resolve_checkpoint
+from aocompanion.paper import controllers as controllers_registry, error_budget as EB
+from aocompanion.sim.config import SystemConfig, preset as system_preset
+from aocompanion.sim.loop import AOSystem, WindChange
+from aocompanion.sim.params import SimParams
+from aocompanion.sim.protocol import Controller
+
+log = logging.getLogger(__name__)
+
+ControllerFactory = Callable[[SimParams], Controller]
+
+# Paper reference values (design §6), reported beside ours.
+PAPER = {
+    "single_runs": {"mag8": {"integrator": 0.857, "dense": 0.858, "lstm": 0.861},
+                    "faint": {"integrator": 0.424, "dense": 0.655, "lstm": 0.630}},
+    "headline_relative_gain_mag16": 0.55,
+    "dense_rate_hz": 200.0,
+}
+
+
+@dataclass(frozen=True)
+class ExperimentPreset:
+    """Sizes of the figure experiments. ``n_sims``: paired simulations per point."""
+    name: str
+    n_sims: int  # Strehl vs magnitude and prior effect
+    steps: int
+    sweep_sims: int = 10  # per point of the wind-speed and r0 sweeps
+    switch_frame: int = 100
+    magnitudes: tuple[float, ...] = (6.0, 8.0, 10.0, 12.0, 14.0, 15.0, 16.0, 17.0, 18.0)
+    sweep_magnitudes: tuple[float, ...] = (8.0, 16.0)
+    wind_multipliers: tuple[float, ...] = (1.0, 2.5, 5.0, 10.0)
+    r0_values_m: tuple[float, ...] = (0.05, 0.075, 0.10, 0.125, 0.15, 0.175, 0.20)
+    L0_values_m: tuple[float, ...] = (10.0, 20.0, 30.0, 50.0, 100.0)
+    L0_sims: int = 5
+    psd_length_factor: int = 20
+    wind_change_every: int = 50
+    batch: int = 64
+    seed: int = 10_000  # test simulations; training campaigns use other seeds
+    budget_magnitudes: tuple[float, ...] = (6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0)
+    budget_sims: int = 8  # per (magnitude, wind multiplier) point of the error budget
+    closed_loop_sims: int = 25  # per point of the closed-loop training comparison (issue 14)
+    # the engine that runs the dense networks in the loop (aocompanion.models.runtime, one
+    # thread: the figure notebooks run one per core); eager fp32 is the module itself
+    dense_runtime: str = "eager"
+    dense_precision: str = "fp32"
+
+    def __post_init__(self) -> None:
+        if self.n_sims < 1:
+            raise ValueError(f"n_sims = {self.n_sims} must be >= 1")
+        if not 0 <= self.switch_frame < self.steps:
+            raise ValueError(f"switch_frame = {self.switch_frame} must be in [0, steps = {self.steps})")
+        if self.psd_length_factor < 1:
+            raise ValueError(f"psd_length_factor = {self.psd_length_factor} must be >= 1")
+        self.dense_runtime_spec()  # validates the pair, naming both
+
+    def dense_runtime_spec(self):
+        """The dense networks' engine (``control.learned.controller_runtime``), one thread."""
+        try:
+            return controller_runtime(self.dense_runtime, self.dense_precision, 1)
+        except ValueError as err:
+            raise ValueError(f"dense_runtime = {self.dense_runtime!r}, dense_precision = {self.dense_precision!r}: "
+                             f"{err}") from None
+
+    @property
+    def dense_runtime_kw(self) -> dict:
+        """``load_controller`` keywords for the dense networks ({} for eager fp32, the module itself)."""
+        spec = self.dense_runtime_spec()
+        return {} if spec.is_reference else dict(runtime=spec.runtime, precision=spec.precision, threads=spec.threads)
+
+
+EXPERIMENT_PRESETS = {
+    # seconds per notebook: for tests and nbval only
+    "smoke": ExperimentPreset("smoke", n_sims=1, steps=130, sweep_sims=1, magnitudes=(8.0, 16.0),
+                              wind_multipliers=(1.0, 5.0), r0_values_m=(0.1, 0.15), L0_values_m=(20.0, 30.0),
+                              L0_sims=1, psd_length_factor=1, budget_magnitudes=(8.0, 16.0), budget_sims=1,
+                              closed_loop_sims=1),
+    # the default of `make reproduce`: ~an hour for everything on 2 CPU cores
+    # (sweeps thinned to keep the whole chain near an hour on a shared 2-core machine)
+    "quick": ExperimentPreset("quick", n_sims=10, steps=500, sweep_sims=3,
+                              magnitudes=(6.0, 8.0, 10.0, 12.0, 14.0, 15.0, 16.0, 18.0),
+                              r0_values_m=(0.05, 0.10, 0.15, 0.20), L0_values_m=(10.0, 30.0, 100.0),
+                              L0_sims=3, psd_length_factor=2, budget_sims=4, closed_loop_sims=5),
+    # the paper's sample sizes (25 paired simulations per magnitude, 5 per outer scale, 20x
+    # longer PSD runs) behind the shipped paper-width networks; the wind and r0 sweeps and the
+    # error budget, whose sizes the paper does not give, at 5 and 2 simulations per point: the
+    # figures from the shipped weights must fit an hour on 2 cores, and at ~2 000 simulated
+    # frames/s with 14 controllers the paper-size figures alone take ~3.9 M frames (~35 min).
+    # The paper-width dense networks run in OpenVINO fp32: at batch 25 a forward pass takes
+    # 67 ms in eager fp32 and 41 ms there (AMX machine, one thread; eager forwards were ~16 %
+    # of a magnitude point of figure 11), the same arithmetic to 3e-6. Not bf16 (8.7 ms): in
+    # closed loop the shipped dense network gains 0.003 K Strehl at magnitude 8 in bf16 (9 of
+    # 10 paired runs), beyond the 0.002 a runtime may move it (control.learned). Both
+    # parities: results/bench/medium_dense_parity.json
+    "medium": ExperimentPreset("medium", n_sims=25, steps=500, sweep_sims=5,
+                               r0_values_m=(0.05, 0.10, 0.15, 0.20), L0_sims=5, psd_length_factor=20,
+                               budget_sims=2, dense_runtime="openvino", dense_precision="fp32"),
+    # the paper's sizes (25 simulations per magnitude, 20x longer PSD runs)
+    "paper": ExperimentPreset("paper", n_sims=25, steps=500, L0_sims=5, psd_length_factor=20, budget_sims=25),
+}
+
+
+def experiment_preset(name: str, **overrides) -> ExperimentPreset:
+    if name not in EXPERIMENT_PRESETS:
+        raise ValueError(f"unknown experiment preset {name!r}; known: {', '.join(EXPERIMENT_PRESETS)}")
+    p = EXPERIMENT_PRESETS[name]
+    return ExperimentPreset(**{**asdict(p), **overrides}) if overrides else p
+
+
+# ---------------------------------------------------------------------------- controllers
+def _missing(what: str, path, missing: str) -> None:
+    """A controller's file is absent: an error, or (``missing="skip"``, asked for) a warning."""
+    if missing == "skip":
+        log.warning("no %s at %s: skipped (missing='skip')", what, path)
+        return
+    raise FileNotFoundError(f"no {what} at {path}: run 02_training first (aoc reproduce --only 02_training), "
+                            f"or pass missing='skip' to make the figure without it")
+
+
+def learned_factory(checkpoint, name: str, preset: str | ExperimentPreset | None = None) -> ControllerFactory:
+    """A factory of the controller of a trained network (a training directory or checkpoint
+    file), named ``name``; a dense network runs in ``preset``'s engine
+    (``ExperimentPreset.dense_runtime`` / ``dense_precision``; None: eager fp32)."""
+
+    path = resolve_checkpoint(checkpoint)
+    runtime = {}
+    if preset is not None:
+        runtime = (experiment_preset(preset) if isinstance(preset, str) else preset).dense_runtime_kw
+        if runtime and load_checkpoint(path)["kind"] != "dense":
+            runtime = {}  # the ConvLSTM (and a linear fine-tune) run as they are
+    return lambda p: _named(load_controller(path, name=name, **runtime), name)
+
+
+def standard_controllers(model_dirs: Mapping[str, str] | None = None, gain: float = 0.35,
+                         oracle: bool = True, missing: str = "error",
+                         preset: str | ExperimentPreset | None = None) -> dict[str, ControllerFactory]:
+    """The paper-gain integrator, the oracle and one learned controller per model directory
+    (``{"dense": path, "lstm": path, ...}``); the dense networks in ``preset``'s engine
+    (:func:`learned_factory`).
+
+    missing : ``"error"`` (default): a directory without ``best.pt`` is a FileNotFoundError;
+        ``"skip"``: it is left out with a warning (a figure made before every model is
+        trained, when that is what the user asked for).
+    """
+    if missing not in ("error", "skip"):
+        raise ValueError(f"missing = {missing!r} must be 'error' or 'skip'")
+    ctrls: dict[str, ControllerFactory] = {"integrator": lambda p: POLIntegrator(gain)}
+    for name, path in (model_dirs or {}).items():
+
+        p = Path(path)
+        ckpt = p / "best.pt" if p.is_dir() else p
+        if not ckpt.exists():
+            _missing(f"trained model {name!r}", ckpt, missing)
+            continue
+        ctrls[name] = learned_factory(ckpt, name, preset)
+    if oracle:
+        ctrls["oracle"] = lambda p: Oracle()
+    return ctrls
+
+
+# networks a preset trains beyond the paper's pair: on medium, the quick design (the linear
+# predictor as the skip connection) at the paper's widths, so the skip's effect is measured at
+# scale (issue 12); every figure that shows "dense" / "lstm" shows these beside them
+SECOND_PAIR = {"medium": {"dense": "dense_linskip", "lstm": "lstm_linskip"}}
+
+
+def preset_models(preset: str, models=("dense", "lstm")) -> tuple[str, ...]:
+    """``models`` plus the preset's second pair (:data:`SECOND_PAIR`) for those it pairs."""
+    extra = SECOND_PAIR.get(preset, {})
+    return tuple(models) + tuple(extra[m] for m in models if m in extra and extra[m] not in models)
+
+
+def preset_controllers(preset: str, models=("dense", "lstm"), gain: float = 0.35, oracle: bool = True,
+                       baselines: bool = True, missing: str = "error",
+                       models_dir=None) -> dict[str, ControllerFactory]:
+    """``standard_controllers`` with the models trained for ``preset`` (``paths.model_dir``;
+    ``models`` plus the preset's second pair, :func:`preset_models`)
+    and, with ``baselines``, the optimised-gain integrator, the linear predictor fitted by
+    ``02_training``, its adaptive (RLS) version, the noise-aware (per flux bin) one and the
+    spatio-temporal (neighbourhood filter) one; ``missing`` as in :func:`standard_controllers` for each of them.
+    ``models_dir``: where the models are instead of ``paths.data_dir(preset) / "models"`` (as
+    ``models.shipped.install(preset, models_dir)`` lays them out)."""
+
+
+    def model_dir(name: str) -> Path:
+        return Path(models_dir) / name if models_dir is not None else paths.model_dir(preset, name)
+
+    models = preset_models(preset, models)
+    base = standard_controllers({m: model_dir(m) for m in models}, gain=gain, oracle=False,
+                                missing=missing, preset=preset)
+    ctrls = {"integrator": base.pop("integrator")}
+    if baselines:  # the registry's classical and linear controllers whose artefact the preset has
+        ctrls.update({k: v for k, v in controllers_registry.baseline_factories(
+            lambda rel: model_dir(rel), lambda what, path: _missing(what, path, missing), gain=gain,
+            preset=preset).items() if k != "integrator"})
+    ctrls.update(base)
+    if oracle:
+        # the oracle, and the fitting limit, so every figure's results carry the removable part
+        # of the residual (what any predictor could win: error_budget.removable_fraction)
+        ctrls.update(controllers_registry.baseline_factories(lambda rel: model_dir(rel), lambda what, path: None,
+                                                             families=("reference",)))
+    return ctrls
+
+
+def _named(ctrl, name):
+    ctrl.name = name
+    return ctrl
+
+
+# ---------------------------------------------------------------------------- core
+def run_paired(cfg: SystemConfig, params: SimParams, controllers: Mapping[str, ControllerFactory], *,
+               steps: int, switch_frame: int = 100, gain: float = 0.35, psd: bool = False,
+               wind_changes: list[WindChange] | None = None, batch: int = 64, device: str = "cpu",
+               progress: bool = True, desc: str = "", shared_warmup: bool = True) -> xr.Dataset:
+    """Run every controller on the same simulations; dims (controller, sim, frame).
+
+    Non-reference controllers run a POL integrator of ``gain`` until ``switch_frame``.
+    shared_warmup : simulate the atmosphere once per batch for every controller and the
+        warm-up frames once, forking the loop at the switch (``AOSystem.run_forked``; the same
+        bits as one full run per controller, which ``shared_warmup=False`` runs:
+        tests/test_forked_runs.py).
+    """
+    system = AOSystem.cached(cfg, device)
+    B = params.batch
+    parts: dict[str, list[xr.Dataset]] = {name: [] for name in controllers}
+    bar = tqdm(total=len(controllers) * B, desc=desc or "paired runs", unit="sim", disable=not progress)
+    keep = ["strehl_k", "strehl_marechal", "rms_nm", "open_loop_rms_nm", "command_max_nm"] + (["psd"] if psd else [])
+
+    def kept(ds, ctrl, start, n):
+        part = ds[keep]
+        # the integrator gains actually used (per simulation for the optimised one)
+        g = getattr(ctrl, "gains", getattr(ctrl, "gain", np.nan))
+        g = np.broadcast_to(np.asarray(torch.as_tensor(g, dtype=torch.float64).reshape(-1).cpu()), (n,))
+        part["integrator_gain"] = ("sim", g.copy(), {"units": "1", "long_name": "POL integrator gain (NaN: not an integrator)"})
+        bar.update(n)
+        return part.assign_coords(sim=np.arange(start, start + n))
+
+    for start in range(0, B, batch):
+        sel = params.select(list(range(start, min(B, start + batch))))
+        changes = None
+        if wind_changes:
+            changes = [WindChange(w.frame, w.wind_speed_mps[start:start + sel.batch],
+                                  w.wind_dir_deg[start:start + sel.batch]) for w in wind_changes]
+        run_kw = dict(steps=steps, burn_in=switch_frame, record_frames=[], psd=psd, wind_changes=changes)
+        switched, refs = [], []
+        for name, factory in controllers.items():
+            ctrl = factory(sel)
+            # controllers that run from frame 0 (what the others are compared with): the registry's
+            # from_start ones, and any zero-latency reference
+            is_ref = name in controllers_registry.names(from_start=True) or getattr(ctrl, "latency", None) == 0
+            if not shared_warmup:
+                ds = system.run(sel, ctrl, **run_kw) if is_ref else \
+                    system.run(sel, ctrl, warmup=POLIntegrator(gain), switch_frame=switch_frame, **run_kw)
+                parts[name].append(kept(ds, ctrl, start, sel.batch))
+            else:
+                (refs if is_ref else switched).append((name, ctrl))
+        if switched or refs:
+            runs = system.run_forked(sel, POLIntegrator(gain), [c for _, c in switched], switch_frame=switch_frame,
+                                     references=[c for _, c in refs], **run_kw)
+            for (name, ctrl), ds in zip(switched + refs, runs):
+                parts[name].append(kept(ds, ctrl, start, sel.batch))
+    bar.close()
+    out = []
+    for name in controllers:
+        merged = xr.concat(parts[name], dim="sim")
+        merged.attrs = {}
+        out.append(merged.expand_dims(controller=[name]))
+    res = xr.concat(out, dim="controller", coords="minimal", compat="override")
+    res.attrs.update({
+        "config_json": cfg.to_json(),
+        "aocompanion_version": __version__,
+        "switch_frame": int(switch_frame),
+        "strehl_frames": f"{switch_frame}..{steps - 1}",
+        "integrator_gain": float(gain),
+        "controllers_json": json.dumps({k: _identity(f, params) for k, f in controllers.items()}),
+    })
+    return res
+
+
+def _identity(factory, params) -> str:
+    ctrl = factory(params.select([0]))
+    ident = getattr(ctrl, "identity", None)
+    return str(ident() if callable(ident) else ident or ctrl.name)
+
+
+def _draw_test_params(cfg: SystemConfig, n: int, seed: int, **fixed) -> SimParams:
+    """``n`` test simulations drawn from the training distributions (design §1), with some
+    fields held fixed (e.g. magnitude)."""
+
+    return draw_parameters(ParameterDistributions(), seed, range(n)).to_sim_params().replace(**fixed)
+
+
+def _grid(base: SimParams, values, field_name: str) -> SimParams:
+    """``base`` repeated once per value of ``field_name`` (value-major along ``sim``)."""
+    return SimParams.concat([base.replace(**{field_name: v}) for v in values])
+
+
+def _points_to_dims(ds: xr.Dataset, keys: list[tuple], names: list[str], per_point: int) -> xr.Dataset:
+    """(controller, sim = point × per_point) -> (controller, *names, sim) for grid points
+    ``keys`` (one tuple of coordinate values per point, in run order)."""
+    ds = _unstack(ds, "point", range(len(keys)), per_point)
+    ds = ds.assign_coords({n: ("point", [k[i] for k in keys]) for i, n in enumerate(names)})
+    return ds.set_index(point=list(names)).unstack("point")
+
+
+def _unstack(ds: xr.Dataset, dim: str, values, per_point: int) -> xr.Dataset:
+    """(controller, sim=point*per_point) -> (controller, dim, sim)."""
+    n = len(values)
+    # per-simulation coordinates that the new dimension replaces would clash with it
+    clash = [c for c in ("magnitude", "r0_m", "L0_m", "wind_speed_mps") if c in ds.coords and
+             (c == dim or dim == "point")]
+    ds = ds.drop_vars(clash).assign_coords(sim=np.arange(ds.sizes["sim"]))
+    pieces = [ds.isel(sim=slice(i * per_point, (i + 1) * per_point)).assign_coords(sim=np.arange(per_point))
+              for i in range(n)]
+    return xr.concat(pieces, dim=xr.DataArray(list(values), dims=dim, name=dim), coords="minimal", compat="override")
+
+
+# ---------------------------------------------------------------------------- figures
+def strehl_vs_magnitude(controllers, preset: str | ExperimentPreset = "quick", cfg: SystemConfig | None = None,
+                        magnitudes=None, **kw) -> xr.Dataset:
+    """K Strehl per controller and magnitude over ``n_sims`` random Table-1 simulations (the same
+    atmospheres at every magnitude). Magnitudes outside 8–16 lie outside the training range."""
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    mags = tuple(magnitudes or p.magnitudes)
+    base = _draw_test_params(cfg, p.n_sims, p.seed)
+    params = _grid(base, mags, "magnitude")
+    ds = run_paired(cfg, params, controllers, steps=p.steps, switch_frame=p.switch_frame, batch=p.batch,
+                    desc="Strehl vs magnitude", **kw)
+    ds = _unstack(ds, "magnitude", mags, p.n_sims)
+    ds["photons_per_subap"] = ("magnitude", AOSystem.cached(cfg).photons_per_subaperture(
+        torch.tensor(mags)).numpy(), {"units": "photons/subaperture/frame"})
+    ds["magnitude"].attrs.update({"units": "mag", "long_name": "NGS R magnitude", "training_range": "8-16"})
+    return ds.drop_vars([v for v in ("rms_nm", "open_loop_rms_nm", "command_max_nm") if v in ds])
+
+
+def single_runs(controllers, preset="quick", cfg=None, magnitudes=(8.0, 16.0), seed: int | None = None, **kw):
+    """RMS WFE vs frame at Table-1 means for one simulation per magnitude (design §6)."""
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    s = p.seed + 1 if seed is None else seed
+    params = SimParams.concat([SimParams.from_config(cfg, batch=1, seed=s, magnitude=m) for m in magnitudes])
+    ds = run_paired(cfg, params, controllers, steps=p.steps, switch_frame=p.switch_frame, desc="single runs", **kw)
+    return _unstack(ds, "magnitude", magnitudes, 1).isel(sim=0)
+
+
+def prior_effect(controllers, preset="quick", cfg=None, magnitudes=(12.0, 16.0), **kw):
+    """Predictors with and without the adversarial prior vs the integrator: RMS WFE vs frame over
+    ``n_sims`` random simulations (the same atmospheres at every magnitude). The paper's figure
+    is at magnitude 12; 16 shows the faint end. Dims (controller, magnitude, sim, frame)."""
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    mags = tuple(magnitudes)
+    params = _grid(_draw_test_params(cfg, p.n_sims, p.seed + 2), mags, "magnitude")
+    # one batch per magnitude: the networks' convolutions round differently in their last
+    # bits with the batch size (the simulator does not), so this keeps the figure's numbers
+    # those of one run per magnitude
+    ds = run_paired(cfg, params, controllers, steps=p.steps, switch_frame=p.switch_frame, desc="prior effect",
+                    **{"batch": p.n_sims, **kw})
+    ds = _unstack(ds, "magnitude", mags, p.n_sims)
+    ds["magnitude"].attrs.update({"units": "mag", "long_name": "NGS R magnitude"})
+    return ds
+
+
+# closed-loop fine-tuning per preset (issue 14; ``aoc train --closed-loop`` options): which
+# networks, and the update budget (~6 s an update at batch 4, K 20 on one core, results/bench)
+CLOSED_LOOP_TRAINING = {
+    "smoke": {"models": ("dense",), "frames": 3, "settle_frames": 2, "updates_per_epoch": 1, "sims": 1, "epochs": 1,
+              "val_sims": 1, "val_steps": 130, "lr": 1e-4},
+    "quick": {"models": ("dense",), "frames": 20, "settle_frames": 10, "updates_per_epoch": 20, "sims": 4,
+              "epochs": 5, "val_sims": 8, "val_steps": 300, "lr": 3e-5},
+    # quick's 100 updates: ~5 s each at paper width on one core (results/bench/closed_loop.json)
+    "medium": {"models": ("dense", "dense_noprior"), "frames": 20, "settle_frames": 10, "updates_per_epoch": 20,
+               "sims": 4, "epochs": 5, "val_sims": 8, "val_steps": 300, "lr": 3e-5},
+    "paper": {"models": ("dense", "dense_noprior", "lstm", "lstm_noprior"), "frames": 20, "settle_frames": 10,
+              "updates_per_epoch": 50, "sims": 8, "epochs": 10, "val_sims": 16, "val_steps": 500, "lr": 3e-5},
+}
+
+
+def closed_loop_comparison(controllers, preset="quick", cfg=None, **kw):
+    """Closed-loop training against open-loop training (issue 14): magnitudes 8, 14 and 16 with
+    the base winds [5, 10, 25] m/s × 1 and × 5, r0 and directions at Table-1 values,
+    ``closed_loop_sims`` paired simulations per point (seeds of their own)."""
+
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    q = dataclasses.replace(p, sweep_magnitudes=(8.0, 14.0, 16.0), wind_multipliers=(1.0, 5.0),
+                            sweep_sims=p.closed_loop_sims, seed=p.seed + 3)
+    return wind_speed(controllers, q, cfg, **kw)
+
+
+def wind_speed(controllers, preset="quick", cfg=None, **kw):
+    """Base winds [5, 10, 25] m/s × multipliers, r0 and directions at Table-1 values, mags 8/16."""
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    base_w = torch.tensor(cfg.atmosphere.wind_speed_mps, dtype=torch.float64)
+    parts = []
+    for m in p.sweep_magnitudes:
+        for f in p.wind_multipliers:
+            parts.append(SimParams.from_config(cfg, batch=p.sweep_sims, seed=p.seed + 3, magnitude=m,
+                                               wind_speed_mps=(base_w * f).expand(p.sweep_sims, -1)))
+    ds = run_paired(cfg, SimParams.concat(parts), controllers, steps=p.steps, switch_frame=p.switch_frame,
+                    batch=p.batch, desc="wind speed", **kw)
+    keys = [(m, f) for m in p.sweep_magnitudes for f in p.wind_multipliers]
+    ds = _points_to_dims(ds, keys, ["magnitude", "wind_multiplier"], p.sweep_sims)
+    ds["wind_multiplier"].attrs.update({"long_name": "factor on the base winds [5, 10, 25] m/s"})
+    return ds.drop_vars(["rms_nm", "open_loop_rms_nm", "command_max_nm"])
+
+
+def error_budget(controllers=None, preset="quick", cfg=None, progress: bool = True, **kw):
+    """The error budget (:mod:`aocompanion.paper.error_budget`) on a grid of magnitudes
+    (``budget_magnitudes``) and wind multipliers (``wind_multipliers`` on the base winds),
+    ``budget_sims`` Table-1-mean simulations per point (the same seeds at every point).
+
+    Returns (runs, terms, predictors): the budget's runs (run, magnitude, wind_multiplier, sim),
+    their decomposition (term, ...), and, when ``controllers`` are given, those controllers'
+    paired runs on the same simulations (controller, magnitude, wind_multiplier, sim) with
+    ``removable_fraction`` per controller and point.
+    """
+
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    base_w = torch.tensor(cfg.atmosphere.wind_speed_mps, dtype=torch.float64)
+    n = p.budget_sims
+    keys = [(m, f) for m in p.budget_magnitudes for f in p.wind_multipliers]
+    params = SimParams.concat([SimParams.from_config(cfg, batch=n, seed=p.seed + 7, magnitude=m,
+                                                     wind_speed_mps=(base_w * f).expand(n, -1)) for m, f in keys])
+    system = AOSystem.cached(cfg)
+    runs = EB.budget_runs(system, params, steps=p.steps, burn_in=p.switch_frame, batch=p.batch, progress=progress)
+
+    def to_grid(ds, dim):
+        ds = _points_to_dims(ds.drop_vars("seed"), keys, ["magnitude", "wind_multiplier"], n)
+        return ds.transpose(dim, "magnitude", "wind_multiplier", "sim")
+
+    terms = to_grid(EB.decompose(runs), "term")
+    runs_g = to_grid(runs, "run")
+    for ds in (runs_g, terms):
+        ds["magnitude"].attrs.update({"units": "mag", "long_name": "NGS R magnitude"})
+        ds["wind_multiplier"].attrs.update({"long_name": "factor on the base winds [5, 10, 25] m/s"})
+    preds = None
+    if controllers:
+        ds = run_paired(cfg, params, controllers, steps=p.steps, switch_frame=p.switch_frame, batch=p.batch,
+                        desc="error budget: predictors", progress=progress, **kw)
+        ds = _points_to_dims(ds, keys, ["magnitude", "wind_multiplier"], n)
+        preds = ds[["strehl_k"]]
+        preds["removable_fraction"] = EB.removable_fraction(preds.strehl_k.mean("sim"), runs_g)
+        preds.removable_fraction.attrs.update(long_name="fraction of the integrator's residual above the fitting "
+                                                        "term that the controller removes (on mean K Strehl)")
+    return runs_g, terms, preds
+
+
+def r0_sweep(controllers, preset="quick", cfg=None, **kw):
+    """Strehl vs r0 (0.05–0.20 m), other parameters at Table-1 values, mags 8 and 16. Training
+    r0 range: N(0.15, 0.02) m, i.e. ~0.11–0.19 m (±2 sigma)."""
+    return _sweep(controllers, preset, cfg, "r0_m", "r0_values_m", "r0", seed_offset=4, n_attr="sweep_sims", **kw)
+
+
+def outer_scale(controllers, preset="quick", cfg=None, **kw):
+    """Strehl vs L0 (models trained at 30 m), ``L0_sims`` simulations per value, mags 8 and 16."""
+    return _sweep(controllers, preset, cfg, "L0_m", "L0_values_m", "L0", seed_offset=5, n_attr="L0_sims", **kw)
+
+
+def _sweep(controllers, preset, cfg, field_name, values_attr, desc, seed_offset, n_attr, **kw):
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    n = getattr(p, n_attr)
+    values = getattr(p, values_attr)
+    parts, keys = [], []
+    for m in p.sweep_magnitudes:
+        base = SimParams.from_config(cfg, batch=n, seed=p.seed + seed_offset, magnitude=m)
+        parts.append(_grid(base, values, field_name))
+        keys += [(m, v) for v in values]
+    ds = run_paired(cfg, SimParams.concat(parts), controllers, steps=p.steps, switch_frame=p.switch_frame,
+                    batch=p.batch, desc=desc, **kw)
+    ds = _points_to_dims(ds, keys, ["magnitude", field_name], n)
+    ds[field_name].attrs.update({"units": "m"})
+    return ds.drop_vars(["rms_nm", "open_loop_rms_nm", "command_max_nm"])
+
+
+def changing_wind(controllers, preset="quick", cfg=None, magnitudes=(8.0, 16.0), **kw):
+    """Wind speeds and directions redrawn from the training distributions every
+    ``wind_change_every`` frames (one simulation per magnitude, Table-1 start)."""
+
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    params = SimParams.concat([SimParams.from_config(cfg, batch=1, seed=p.seed + 6, magnitude=m) for m in magnitudes])
+    changes = []
+    dist = ParameterDistributions()
+    for i, frame in enumerate(range(p.wind_change_every, p.steps, p.wind_change_every)):
+        d = draw_parameters(dist, p.seed + 600 + i, range(len(magnitudes)))
+        changes.append(WindChange(frame, torch.as_tensor(d.wind_speed_mps), torch.as_tensor(d.wind_dir_deg)))
+    ds = run_paired(cfg, params, controllers, steps=p.steps, switch_frame=p.switch_frame, wind_changes=changes,
+                    desc="changing wind", **kw)
+    ds = _unstack(ds, "magnitude", magnitudes, 1).isel(sim=0)
+    ds.attrs["wind_change_frames"] = json.dumps([c.frame for c in changes])
+    return ds
+
+
+SIX_LAYERS = {
+    "atmosphere.altitudes_m": (0.0, 1000.0, 3000.0, 6000.0, 10000.0, 15000.0),
+    "atmosphere.cn2_fractions": (0.45, 0.15, 0.15, 0.1, 0.1, 0.05),
+    "atmosphere.wind_speed_mps": (5.0, 7.5, 10.0, 15.0, 25.0, 30.0),
+    "atmosphere.wind_dir_deg": (0.0, 45.0, 90.0, 150.0, 200.0, 300.0),
+}
+
+
+def more_layers(controllers, preset="quick", magnitudes=(8.0, 16.0), **kw):
+    """A 6-layer atmosphere (models trained on 3): RMS WFE vs frame, one simulation per magnitude."""
+    cfg = system_preset("gemini", SIX_LAYERS)
+    return single_runs(controllers, preset, cfg, magnitudes, **kw).assign_attrs(layers=6)
+
+
+def psd(controllers, preset="quick", cfg=None, magnitudes=(8.0, 16.0), directions_deg=(0.0, 45.0), **kw):
+    """Residual-phase PSD with every layer's wind along one direction; runs
+    ``psd_length_factor`` × ``steps`` frames. Dims (controller, direction, magnitude, fy, fx)."""
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    cfg = cfg or system_preset()
+    L = cfg.atmosphere.n_layers
+    parts, keys = [], []
+    for d in directions_deg:
+        for m in magnitudes:
+            parts.append(SimParams.from_config(cfg, batch=1, seed=p.seed + 7, magnitude=m,
+                                               wind_dir_deg=torch.full((1, L), d, dtype=torch.float64)))
+            keys.append((d, m))
+    steps = p.steps * p.psd_length_factor
+    ds = run_paired(cfg, SimParams.concat(parts), controllers, steps=steps, switch_frame=p.switch_frame,
+                    psd=True, desc="PSD", **kw)
+    ds = ds.drop_vars(["rms_nm", "open_loop_rms_nm", "command_max_nm"])
+    return _points_to_dims(ds, keys, ["direction_deg", "magnitude"], 1).isel(sim=0)
+
+
+def save(ds: xr.Dataset, path) -> None:
+    """Write results as netCDF4 (h5netcdf; the scipy engine would mangle ints and bools)."""
+    ds.to_netcdf(path, engine="h5netcdf")

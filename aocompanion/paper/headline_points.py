@@ -1,0 +1,140 @@
+"""The two operating points issue 12 asks a verdict at: magnitude 16 (Table-1 winds) and
+magnitude 8 with the winds × 5, each network's paired K-Strehl gain over the POL integrator,
+the optimised-gain integrator and the linear predictor, mean and 95 % CI over simulations.
+
+The points are those of the figures, on the same simulations: magnitude 16 is
+``11_strehl_vs_magnitude``'s (``experiments.strehl_vs_magnitude`` restricted to one magnitude:
+the same atmospheres at every magnitude), magnitude 8 × 5 is ``13_wind_speed``'s
+(``experiments.wind_speed``: one seed for every point), there with ``n_sims`` simulations (the
+paper gives no size for its wind figure; 25 as at a magnitude point). Run on their own, they
+cost what two magnitude points cost, not the whole figures: on a 2-core machine the medium
+figures take hours (see the README), these two points minutes.
+
+``aoc headline-points --preset medium`` writes
+``results/<preset>/headline_points.nc`` and ``headline_points.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from aocompanion.artefacts import paths
+from aocompanion.artefacts.machine import cpu_model
+from aocompanion.artefacts.outputs import check_output
+from aocompanion.paper import controllers as registry, experiments as E
+from aocompanion.paper.claims import paired_gain
+
+log = logging.getLogger(__name__)
+
+POINTS = {"mag16": {"magnitude": 16.0, "wind_multiplier": 1.0},
+          "mag8_winds5": {"magnitude": 8.0, "wind_multiplier": 5.0}}
+
+
+def run_points(controllers, preset: str = "medium", n_sims: int = 25, points=tuple(POINTS), **kw) -> xr.Dataset:
+    """K Strehl of ``controllers`` at ``points`` (keys of :data:`POINTS`); dims (point,
+    controller, sim)."""
+
+    unknown = [p for p in points if p not in POINTS]
+    if unknown:
+        raise ValueError(f"points = {unknown} unknown; accepted: {', '.join(POINTS)}")
+    if n_sims < 2:
+        raise ValueError(f"n_sims = {n_sims} must be >= 2 for a confidence interval")
+    parts = []
+    for name in points:
+        pt = POINTS[name]
+        if pt["wind_multiplier"] == 1.0:
+            p = E.experiment_preset(preset, n_sims=n_sims)
+            ds = E.strehl_vs_magnitude(controllers, p, magnitudes=(pt["magnitude"],), **kw).squeeze("magnitude")
+        else:
+            p = E.experiment_preset(preset, sweep_sims=n_sims, sweep_magnitudes=(pt["magnitude"],),
+                                    wind_multipliers=(pt["wind_multiplier"],))
+            ds = E.wind_speed(controllers, p, **kw).squeeze(["magnitude", "wind_multiplier"])
+        ds = ds[["strehl_k"]].drop_vars([c for c in ("magnitude", "wind_multiplier") if c in ds.coords])
+        parts.append(ds.expand_dims(point=[name]))
+    out = xr.concat(parts, dim="point", coords="minimal", compat="override")
+    out["magnitude"] = ("point", [POINTS[p]["magnitude"] for p in points], {"units": "mag"})
+    out["wind_multiplier"] = ("point", [POINTS[p]["wind_multiplier"] for p in points],
+                              {"long_name": "factor on the base winds [5, 10, 25] m/s"})
+    out.attrs.update({"preset": preset, "n_sims": int(n_sims), "what": __doc__.split("\n\n")[0]})
+    return out
+
+
+def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
+    """Markdown table (one row per network and point) and the numbers as a dict."""
+    ctrls = [str(c) for c in ds.controller.values]
+    refs = [r for r in registry.names(gain_reference=True) if r in ctrls]  # integrator, optimised, linear
+    linear = [c for c in registry.names("linear") if c in ctrls]
+    nets = [c for c in ctrls if registry.is_network(c)]
+    # the best linear predictor of each point (highest mean K Strehl): issue 13's question of
+    # what nonlinearity buys
+    heads = [f"vs {r}" for r in refs] + (["vs best linear"] if linear else [])
+    lines = ["| point | network | mean K Strehl | " + " | ".join(heads) + " |", "|---|---|---|" + "---|" * len(heads)]
+    values: dict = {}
+    for p in ds.point.values:
+        sub = ds.strehl_k.sel(point=p)
+        best = max(linear, key=lambda c: float(sub.sel(controller=c).mean())) if linear else None
+        cols = refs + ([best] if best else [])
+        ref_means = ", ".join(f"{r} {100 * float(sub.sel(controller=r).mean()):.1f} %" for r in refs)
+        if best:
+            ref_means += f"; best linear: {best} {100 * float(sub.sel(controller=best).mean()):.1f} %"
+        lines.append(f"| {p} | *references* | {ref_means} |" + " |" * len(heads))
+        for c in nets:
+            s = sub.sel(controller=c).values
+            g = {r: paired_gain(s, sub.sel(controller=r).values) for r in cols}
+            values.setdefault(str(p), {})[c] = {"mean_strehl_k": float(np.mean(s)),
+                                                **{f"gain_vs_{r}": v.as_dict() for r, v in g.items()},
+                                                **({"best_linear": best} if best else {})}
+            lines.append(f"| {p} | {c} | {100 * float(np.mean(s)):.1f} % | " + " | ".join(g[r].text() for r in cols) + " |")
+    return "\n".join(lines), values
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--preset", default="medium", help="whose trained networks and experiment sizes (default medium)")
+    ap.add_argument("--n-sims", type=int, default=25, help="paired simulations per point (default 25)")
+    ap.add_argument("--points", nargs="+", default=list(POINTS), choices=list(POINTS))
+    ap.add_argument("--out", default=None, help="default: results/<preset>/headline_points.nc (and .md beside it)")
+    ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--table-only", action="store_true", help="rewrite the .md from an existing .nc (no simulation)")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --out (.nc and the .md beside it)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.preset not in E.EXPERIMENT_PRESETS:
+        raise ValueError(f"--preset {args.preset!r} is not one of {', '.join(E.EXPERIMENT_PRESETS)}")
+    out = Path(args.out) if args.out else paths.results_dir(args.preset) / "headline_points.nc"
+    if args.table_only:
+        if not out.is_file():
+            raise FileNotFoundError(f"--table-only: {out} does not exist; run aoc headline-points --preset {args.preset}")
+        ds = xr.load_dataset(out, engine="h5netcdf")
+        _write_table(ds, out, args.preset)
+        return 0
+    # every input checked before the first simulation
+    if args.n_sims < 2:
+        raise ValueError(f"--n-sims {args.n_sims} must be >= 2 (a confidence interval needs two simulations)")
+
+    check_output(out, option="--out", suffixes=(".nc",), overwrite=args.overwrite)
+    check_output(out.with_suffix(".md"), option="--out (its table)", suffixes=(".md",), overwrite=args.overwrite)
+    models = ("dense", "lstm", "dense_noprior", "lstm_noprior", "dense_closed_loop", "dense_noprior_closed_loop")
+    ctrls = E.preset_controllers(args.preset, models, missing="skip")
+    if not [c for c in ctrls if registry.is_network(c)]:
+        raise FileNotFoundError(f"--preset {args.preset}: no trained network in {paths.data_dir(args.preset) / 'models'} "
+                                f"(aoc reproduce --preset {args.preset} --only 02_training installs or trains them)")
+    ds = run_points(ctrls, args.preset, args.n_sims, tuple(args.points), progress=not args.no_progress)
+    ds.attrs["cpu"] = cpu_model()
+    E.save(ds, out)
+    _write_table(ds, out, args.preset)
+    return 0
+
+
+def _write_table(ds: xr.Dataset, out: Path, preset: str) -> None:
+    table, _ = gains_table(ds)
+    out.with_suffix(".md").write_text(
+        f"# Paired K-Strehl gains at the headline points, preset `{preset}`\n\n"
+        f"{ds.attrs['what']}\n\nMean and 95 % Student-t CI over {ds.attrs['n_sims']} paired simulations "
+        f"(per simulation S_network / S_reference - 1). CPU: {ds.attrs['cpu']}.\n\n{table}\n")
+    print(table)

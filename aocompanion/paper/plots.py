@@ -1,0 +1,174 @@
+"""Figure functions taking the experiments' xarray data. No physics here."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+import xarray as xr
+
+from aocompanion.paper import controllers as registry
+
+
+def _style(name: str) -> dict:
+    """Colour, label and line style of a controller: the registry's (aocompanion.paper.controllers)."""
+    return registry.style(name)
+
+
+def rms_timeseries(ds: xr.Dataset, ax=None, title: str = "", switch_frame: int | None = None,
+                   vlines=None, log: bool = False):
+    """Residual RMS (nm) vs frame per controller, K Strehl in the legend; mean over ``sim``
+    if present."""
+    ax = ax or plt.subplots(figsize=(7, 3.6))[1]
+    rms = ds["rms_nm"]
+    if "sim" in rms.dims:
+        rms = rms.mean("sim")
+    for name in ds.controller.values:
+        s = ds["strehl_k"].sel(controller=name)
+        s = float(s.mean())
+        st = _style(str(name))
+        st["label"] = f"{st['label']}  (K Strehl {100 * s:.1f} %)"
+        ax.plot(ds["frame"].values, rms.sel(controller=name).values, lw=1.1, **st)
+    sf = switch_frame if switch_frame is not None else ds.attrs.get("switch_frame")
+    if sf is not None:
+        ax.axvline(int(sf), color="k", ls=":", lw=1)
+    for v in vlines or []:
+        ax.axvline(v, color="0.6", ls="--", lw=0.8)
+    ax.set_xlabel("frame (1.25 ms)")
+    ax.set_ylabel("residual RMS wavefront error [nm]")
+    if log:
+        ax.set_yscale("log")
+    else:
+        top = float(rms.isel(frame=slice(int(sf or 0), None)).max()) if sf is not None else float(rms.max())
+        ax.set_ylim(0, 1.3 * top)
+    ax.set_title(title)
+    ax.legend(fontsize=7, loc="upper right")
+    ax.grid(alpha=0.3)
+    return ax
+
+
+def rms_by_magnitude(ds: xr.Dataset, title: str = "magnitude {magnitude:g}", vlines=None,
+                     side_by_side: bool = False):
+    """One ``rms_timeseries`` panel per value of ``ds.magnitude``, stacked (sharing the frame
+    axis) or side by side; ``title`` is formatted with ``magnitude``. Returns the figure."""
+    n = ds.sizes["magnitude"]
+    if side_by_side:
+        fig, axes = plt.subplots(1, n, figsize=(6.5 * n, 3.9), squeeze=False)
+    else:
+        fig, axes = plt.subplots(n, 1, figsize=(7, 3.25 * n), sharex=True, squeeze=False)
+    for ax, mag in zip(axes.ravel(), ds.magnitude.values):
+        rms_timeseries(ds.sel(magnitude=mag), ax=ax, title=title.format(magnitude=float(mag)), vlines=vlines)
+    fig.tight_layout()
+    return fig
+
+
+def strehl_vs(ds: xr.Dataset, x: str, ax=None, title: str = "", shade=None, xlabel: str | None = None,
+              vline=None, percent: bool = True):
+    """Mean K Strehl ± standard deviation over ``sim`` vs coordinate ``x`` per controller.
+    ``shade`` = (lo, hi) marks a range (the training range) in grey."""
+    ax = ax or plt.subplots(figsize=(6, 3.8))[1]
+    s = ds["strehl_k"] * (100 if percent else 1)
+    xs = ds[x].values
+    for name in ds.controller.values:
+        v = s.sel(controller=name)
+        m = v.mean("sim").values if "sim" in v.dims else v.values
+        e = v.std("sim").values if "sim" in v.dims and v.sizes["sim"] > 1 else None
+        st = _style(str(name))
+        ax.plot(xs, m, marker="o", ms=3, **st)
+        if e is not None:
+            ax.fill_between(xs, m - e, m + e, color=st["color"], alpha=0.12, lw=0)
+    if shade is not None:
+        ax.axvspan(*shade, color="0.85", zorder=0, label="training range")
+    if vline is not None:
+        ax.axvline(vline, color="0.5", ls="--", lw=1, label="training value")
+    ax.set_xlabel(xlabel or x)
+    ax.set_ylabel("K-band Strehl [%]" if percent else "K-band Strehl")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return ax
+
+
+def psd_maps(ds: xr.Dataset, magnitude: float, controllers=("integrator", "dense", "lstm")):
+    """Per wind direction: log10 PSD maps of each controller, then the ratio maps
+    classical/dense, classical/LSTM, dense/LSTM, cropped to the control radius 1/(2d)."""
+    ctrls = [c for c in controllers if c in ds.controller.values]
+    pairs = [(a, b) for a, b in (("integrator", "dense"), ("integrator", "lstm"), ("dense", "lstm"))
+             if a in ctrls and b in ctrls]
+    dirs = ds.direction_deg.values
+    ncol = len(ctrls) + len(pairs)
+    fig, axes = plt.subplots(len(dirs), ncol, figsize=(2.6 * ncol, 2.5 * len(dirs)), squeeze=False)
+    p = ds["psd"].sel(magnitude=magnitude)
+    fx, fy = ds.fx.values, ds.fy.values
+    ext = [fx[0], fx[-1], fy[0], fy[-1]]
+    lo = float(np.log10(p.where(p > 0).quantile(0.01)))
+    hi = float(np.log10(p.max()))
+    for i, d in enumerate(dirs):
+        for j, c in enumerate(ctrls):
+            im = axes[i, j].imshow(np.log10(p.sel(direction_deg=d, controller=c).values + 1e-30), origin="lower",
+                                   extent=ext, vmin=lo, vmax=hi, cmap="magma")
+            axes[i, j].set_title(f"{registry.label(c)}\nwind {d:g}°", fontsize=7)
+        fig.colorbar(im, ax=axes[i, len(ctrls) - 1], fraction=0.046, label="log10 PSD")
+        for k, (a, b) in enumerate(pairs):
+            r = p.sel(direction_deg=d, controller=a).values / p.sel(direction_deg=d, controller=b).values
+            im2 = axes[i, len(ctrls) + k].imshow(np.log10(r), origin="lower", extent=ext, cmap="RdBu_r", vmin=-1, vmax=1)
+            axes[i, len(ctrls) + k].set_title(f"{a} / {b}\nwind {d:g}°", fontsize=7)
+        if pairs:
+            fig.colorbar(im2, ax=axes[i, -1], fraction=0.046, label="log10 ratio")
+    for ax in axes.flat:
+        ax.set_xlabel("fx [1/m]", fontsize=7)
+        ax.set_ylabel("fy [1/m]", fontsize=7)
+        ax.tick_params(labelsize=6)
+    fig.suptitle(f"Residual phase PSD at K, NGS magnitude {magnitude:g}", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def save(fig, path) -> Path:
+    """PNG without a timestamp so reruns are byte-comparable."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130, bbox_inches="tight", metadata={"Software": None})
+    return path
+
+
+TERM_COLORS = {"fitting": "#7f7f7f", "reconstruction": "#c7c7c7", "temporal": "#ff7f0e",
+               "measurement": "#9467bd", "noise": "#d62728"}
+
+
+def error_budget_bars(terms: xr.Dataset, magnitude_at: float = 8.0, wind_at: float = 1.0, fractions=None):
+    """Stacked bars of the budget terms (mean over ``sim``, nm²): per magnitude at wind
+    multiplier ``wind_at``, and per wind multiplier at magnitude ``magnitude_at``; with
+    ``fractions`` (controller, magnitude, wind_multiplier) a third panel of the removable
+    fraction each controller removes, per magnitude at ``wind_at``."""
+    mean = terms.var_nm2.mean("sim")
+    n_panels = 3 if fractions is not None else 2
+    fig, axes = plt.subplots(1, n_panels, figsize=(4.2 * n_panels, 3.6))
+    for ax, (dim, sel, label) in zip(axes, (("magnitude", {"wind_multiplier": wind_at}, "NGS R magnitude"),
+                                            ("wind_multiplier", {"magnitude": magnitude_at}, "wind multiplier"))):
+        part = mean.sel(sel)
+        x = np.arange(part.sizes[dim])
+        bottom = np.zeros(len(x))
+        for term in part.term.values:
+            h = part.sel(term=term).values
+            ax.bar(x, h, bottom=bottom, color=TERM_COLORS.get(str(term)), label=str(term), width=0.7)
+            bottom += h
+        ax.set_xticks(x, [f"{v:g}" for v in part[dim].values])
+        ax.set_xlabel(label)
+        ax.set_ylabel("residual variance (nm²)")
+        other = ", ".join(f"{k.replace('_', ' ')} {v:g}" for k, v in sel.items())
+        ax.set_title(f"error budget, {other}", fontsize=9)
+    axes[0].legend(fontsize=7, loc="upper left")
+    if fractions is not None:
+        ax = axes[2]
+        f = fractions.sel(wind_multiplier=wind_at)
+        for c in f.controller.values:
+            ax.plot(f.magnitude, f.sel(controller=c), "o-", **{**_style(str(c)), "ls": "-"})
+        ax.axhline(0, color="grey", lw=0.8, ls=":")
+        ax.set_xlabel("NGS R magnitude")
+        ax.set_ylabel("fraction of the removable part removed")
+        ax.set_title(f"above the fitting term, wind multiplier {wind_at:g}", fontsize=9)
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    return fig
