@@ -97,7 +97,7 @@ def test_aoc_train_exits_non_zero_on_divergence(tmp_path, monkeypatch, capsys):
     from aocompanion.cli import train as commands
 
     monkeypatch.setattr(commands, "_datasets", lambda store, history: (Toy(nan_at=3, history=history, n_sub=16), None))
-    monkeypatch.setattr(commands, "campaign_id", lambda store: "toy")
+    monkeypatch.setattr("aocompanion.data.store.campaign_id", lambda store: "toy")
     monkeypatch.setattr(commands, "_mirror", lambda store, train: None)  # no system behind the toy: select on L1
     (tmp_path / "store").mkdir()
     rc = main(["train", "--model", "dense", "--data", str(tmp_path / "store"), "--out", str(tmp_path / "run"),
