@@ -7,7 +7,8 @@ figure notebooks wrote under :func:`aocompanion.artefacts.paths.results_dir` (an
 Statistics
 ----------
 All comparisons are *paired*: every controller ran on the same simulations (same seeds, so the
-same atmosphere and the same noise draws where the controller makes the same measurement).
+same atmosphere and the same noise draws where the controller makes the same measurement). The
+arithmetic is :mod:`aocompanion.paper.statistics`'s.
 
 * paired gain of A over B: per simulation ``S_A / S_B − 1`` (K-band Strehl), then the mean and
   a 95 % Student-t confidence interval over simulations, ``mean ± t(0.975, n−1) · sd / √n``
@@ -70,10 +71,19 @@ from typing import Callable
 
 import numpy as np
 import xarray as xr
-from scipy import stats
 
 from aocompanion.artefacts import paths
 from aocompanion.paper import controllers
+from aocompanion.paper.statistics import (
+    CONFIDENCE,
+    NO_CI,
+    Stat,
+    best_linear,
+    highest,
+    paired_difference,
+    paired_gain,
+    relative_gain,
+)
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +100,6 @@ def linear_controllers() -> tuple[str, ...]:
     return controllers.names("linear")
 
 LOCK_STREHL = 0.1  # below this mean K Strehl the POL integrator has lost lock
-CONFIDENCE = 0.95
 
 FAINT_MAGNITUDE = 16.0
 BRIGHT_MAGNITUDE = 8.0
@@ -100,67 +109,8 @@ L0_TOLERANCE = 0.02  # 2 percentage points of gain spread across L0: claim 8
 PSD_WEDGE_DEG = 20.0  # half-width of the along/across wedges: claim 9
 PSD_FAINT_FRACTION = 0.8  # share of control-radius pixels improved at mag 16: claim 9
 RATE_HZ = 200.0  # claim 11
-NO_CI = " (n=1, no CI)"
 
 INFER_JSON = ("results", "bench", "infer.json")
-
-
-# --------------------------------------------------------------------------------------------
-# statistics
-
-@dataclass(frozen=True)
-class Stat:
-    """Mean and 95 % Student-t CI of per-simulation samples (``lo``/``hi`` NaN when n = 1)."""
-
-    mean: float
-    lo: float
-    hi: float
-    n: int
-
-    @classmethod
-    def of(cls, samples) -> "Stat":
-        x = np.asarray(samples, dtype=float).ravel()
-        if x.size == 0:
-            raise ValueError("no samples")
-        if not np.isfinite(x).all():
-            raise ValueError(f"non-finite samples {x}")
-        m = float(x.mean())
-        if x.size == 1:
-            return cls(m, math.nan, math.nan, 1)
-        half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, x.size - 1)) * float(x.std(ddof=1)) / math.sqrt(x.size)
-        return cls(m, m - half, m + half, int(x.size))
-
-    @property
-    def has_ci(self) -> bool:
-        return self.n > 1
-
-    @property
-    def positive(self) -> bool:
-        """Significantly > 0 (n = 1: the sign of the estimate)."""
-        return self.lo > 0 if self.has_ci else self.mean > 0
-
-    @property
-    def negative(self) -> bool:
-        return self.hi < 0 if self.has_ci else self.mean < 0
-
-    def text(self, scale: float = 100.0, unit: str = " %", digits: int = 1) -> str:
-        """``+3.1 % [+1.2, +5.0]`` (gains as fractions, shown in % by default)."""
-        f = f"{{:+.{digits}f}}"
-        s = f.format(scale * self.mean) + unit
-        if not self.has_ci:
-            return s + NO_CI
-        return s + f" [{f.format(scale * self.lo)}, {f.format(scale * self.hi)}]"
-
-    def as_dict(self) -> dict:
-        return {"mean": self.mean, "ci_low": self.lo, "ci_high": self.hi, "n": self.n}
-
-
-def paired_gain(s_net, s_ref) -> Stat:
-    """Per-simulation ``s_net / s_ref − 1`` (fractions), mean and 95 % CI over simulations."""
-    a, b = np.asarray(s_net, dtype=float), np.asarray(s_ref, dtype=float)
-    if a.shape != b.shape:
-        raise ValueError(f"unpaired Strehls: shapes {a.shape} and {b.shape}")
-    return Stat.of(a / b - 1.0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -304,12 +254,12 @@ def claim_01_faint_gain(preset: str) -> Verdict:
     at = {"magnitude": FAINT_MAGNITUDE}
     s_int = _strehl(ds, "integrator", **at)
     g = {c: paired_gain(_strehl(ds, c, **at), s_int) for c in nets}
-    best = max(nets, key=lambda c: g[c].mean)
+    best = highest(nets, lambda c: g[c].mean)
     b = g[best]
     vs_opt = ({c: paired_gain(_strehl(ds, c, **at), _strehl(ds, "integrator_opt", **at)) for c in nets}
               if "integrator_opt" in _controllers(ds) else {})
     lin = [c for c in linear_controllers() if c in _controllers(ds)]
-    best_lin = max(lin, key=lambda c: _strehl(ds, c, **at).mean()) if lin else None
+    best_lin = best_linear(lin, lambda c: _strehl(ds, c, **at).mean())
     vs_lin = {c: paired_gain(_strehl(ds, c, **at), _strehl(ds, best_lin, **at)) for c in nets} if best_lin else {}
     threshold_ok = (b.lo if b.has_ci else b.mean) >= PAPER_FAINT_GAIN
     verdict = "holds" if threshold_ok else ("partly" if b.positive else "does not hold")
@@ -358,7 +308,7 @@ def claim_02_every_magnitude(preset: str) -> Verdict:
             lost.append(m)
             continue
         g = {c: paired_gain(_strehl(ds, c, magnitude=m), s_int) for c in nets}
-        best = max(nets, key=lambda c: g[c].mean)
+        best = highest(nets, lambda c: g[c].mean)
         per[m] = (best, g[best])
         if not g[best].positive:
             fails.append(m)
@@ -422,9 +372,9 @@ def claim_03_prior(preset: str) -> Verdict:
         trends = worse = 0
         pv = {}
         for i, m in enumerate(mags):
-            drop_n, drop_p = Stat.of(e_n[i] - l_n[i]), Stat.of(e_p[i] - l_p[i])
-            rel = Stat.of((e_n[i] - l_n[i]) - (e_p[i] - l_p[i]))
-            overall = Stat.of(w_p[i] - w_n[i])
+            drop_n, drop_p = paired_difference(e_n[i], l_n[i]), paired_difference(e_p[i], l_p[i])
+            rel = paired_difference(e_n[i] - l_n[i], e_p[i] - l_p[i])
+            overall = paired_difference(w_p[i], w_n[i])
             trend = drop_n.positive and (not drop_p.positive or rel.positive)
             trends += trend
             worse += overall.positive
@@ -458,9 +408,9 @@ def _sweep(ds: xr.Dataset, coord: str, ref: float, stress: float, mag: float, ne
     for c in nets:
         sn_r = _strehl(ds, c, magnitude=mag, **{coord: ref})
         sn_s = _strehl(ds, c, magnitude=mag, **{coord: stress})
-        g_r, g_s = sn_r / si_r - 1, sn_s / si_s - 1
-        out[c] = {"gain_ref": Stat.of(g_r), "gain_stress": Stat.of(g_s), "gain_change": Stat.of(g_s - g_r),
-                  "drop_advantage": Stat.of((si_r - si_s) - (sn_r - sn_s)),
+        g_r, g_s = relative_gain(sn_r, si_r), relative_gain(sn_s, si_s)
+        out[c] = {"gain_ref": Stat.of(g_r), "gain_stress": Stat.of(g_s), "gain_change": paired_difference(g_s, g_r),
+                  "drop_advantage": paired_difference(si_r - si_s, sn_r - sn_s),
                   "strehl_ref": float(sn_r.mean()), "strehl_stress": float(sn_s.mean())}
     out["integrator"] = {"strehl_ref": float(si_r.mean()), "strehl_stress": float(si_s.mean())}
     return out
@@ -689,11 +639,11 @@ def claim_08_outer_scale(preset: str) -> Verdict:
     for m in ds.magnitude.values.tolist():
         s_int = {L: _strehl(ds, "integrator", magnitude=m, L0_m=L) for L in L0s}
         for c in nets:
-            g = {L: _strehl(ds, c, magnitude=m, L0_m=L) / s_int[L] - 1 for L in L0s}
+            g = {L: relative_gain(_strehl(ds, c, magnitude=m, L0_m=L), s_int[L]) for L in L0s}
             means = {L: float(v.mean()) for L, v in g.items()}
             hi, lo = max(means, key=means.get), min(means, key=means.get)
             spread = means[hi] - means[lo]
-            diff = Stat.of(g[hi] - g[lo])
+            diff = paired_difference(g[hi], g[lo])
             ok = spread < L0_TOLERANCE
             soft = not ok and diff.has_ci and not diff.positive
             oks += ok

@@ -1,0 +1,180 @@
+"""The statistics every claim, table and summary row rests on, written once.
+
+All comparisons are *paired*: the controllers ran on the same simulations (same seeds, so the
+same atmosphere and, where they make the same measurement, the same noise draws), so every
+quantity is formed per simulation first and only then averaged.
+
+* paired relative gain of a controller over a reference: per simulation ``g_i = S_i / R_i − 1``
+  (``S``, ``R``: K-band Strehl ratios, fractions in [0, 1], one value per simulation);
+* paired difference: per simulation ``d_i = a_i − b_i`` (any unit: Strehl, gain, nm²);
+* over the ``n`` simulations: the mean ``x̄`` and the Student-t confidence interval at
+  :data:`CONFIDENCE`, ``x̄ ± t(0.5 + CONFIDENCE / 2, n − 1) · sd / √n`` with ``sd`` the sample
+  standard deviation (``ddof=1``); with one simulation there is no interval (NaN);
+* the best linear predictor at a point: the linear predictor of highest mean K Strehl there, the
+  first in the registry's order on a tie.
+
+Nothing here knows about controllers, files or presets: the callers (``claims``,
+``headline_points``, ``reproduce``) select the samples and pass plain arrays.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+from scipy import stats
+
+CONFIDENCE = 0.95  # the two-sided confidence level of every interval
+NO_CI = " (n=1, no CI)"  # what Stat.text says instead of an interval when n = 1
+
+
+def t_quantile(n: int, confidence: float = CONFIDENCE) -> float:
+    """The Student-t quantile ``t(0.5 + confidence / 2, n − 1)`` of a two-sided interval over
+    ``n`` ≥ 2 samples (``confidence`` = 0.95: ``t(0.975, n − 1)``, 4.303 for n = 3)."""
+    return float(stats.t.ppf(0.5 + confidence / 2, n - 1))
+
+
+def t_half_width(samples) -> float:
+    """Half-width of the Student-t interval of the mean of ``samples`` at :data:`CONFIDENCE`:
+    ``t(0.5 + CONFIDENCE / 2, n − 1) · sd / √n``, ``sd`` with ``ddof=1``, ``n`` the number of
+    samples (flattened); NaN when n < 2 (one simulation: no interval).
+
+    samples : array-like, one value per simulation, in any unit (the half-width is in the same
+        unit); the standard deviation is taken in the array's own dtype (float32 results files
+        stay float32, as the summary has always computed them).
+    """
+    x = np.asarray(samples).ravel()
+    if x.size < 2:
+        return math.nan
+    return t_quantile(x.size) * float(x.std(ddof=1)) / math.sqrt(x.size)
+
+
+@dataclass(frozen=True)
+class Stat:
+    """Mean and Student-t CI at :data:`CONFIDENCE` of per-simulation samples (``lo``/``hi``
+    NaN when n = 1).
+
+    mean, lo, hi : in the samples' unit (gains: fractions, 0.05 = +5 %); n : number of samples.
+    """
+
+    mean: float
+    lo: float
+    hi: float
+    n: int
+
+    @classmethod
+    def of(cls, samples) -> "Stat":
+        """From ``samples`` (array-like of any shape, flattened; one value per simulation),
+        taken as float64: ``mean ± t_half_width``. Empty or non-finite samples are refused."""
+        x = np.asarray(samples, dtype=float).ravel()
+        if x.size == 0:
+            raise ValueError("no samples")
+        if not np.isfinite(x).all():
+            raise ValueError(f"non-finite samples {x}")
+        m = float(x.mean())
+        if x.size == 1:
+            return cls(m, math.nan, math.nan, 1)
+        half = t_half_width(x)
+        return cls(m, m - half, m + half, int(x.size))
+
+    @property
+    def has_ci(self) -> bool:
+        return self.n > 1
+
+    @property
+    def positive(self) -> bool:
+        """Significantly > 0: the CI's lower bound is > 0 (n = 1: the sign of the estimate)."""
+        return self.lo > 0 if self.has_ci else self.mean > 0
+
+    @property
+    def negative(self) -> bool:
+        """Significantly < 0: the CI's upper bound is < 0 (n = 1: the sign of the estimate)."""
+        return self.hi < 0 if self.has_ci else self.mean < 0
+
+    def text(self, scale: float = 100.0, unit: str = " %", digits: int = 1) -> str:
+        """``+3.1 % [+1.2, +5.0]`` (gains as fractions, shown in % by default); with n = 1 the
+        estimate followed by :data:`NO_CI`."""
+        f = f"{{:+.{digits}f}}"
+        s = f.format(scale * self.mean) + unit
+        if not self.has_ci:
+            return s + NO_CI
+        return s + f" [{f.format(scale * self.lo)}, {f.format(scale * self.hi)}]"
+
+    def as_dict(self) -> dict:
+        return {"mean": self.mean, "ci_low": self.lo, "ci_high": self.hi, "n": self.n}
+
+
+def _paired(a, b, what: str = "samples") -> tuple[np.ndarray, np.ndarray]:
+    a, b = np.asarray(a), np.asarray(b)
+    if a.shape != b.shape:
+        raise ValueError(f"unpaired {what}: shapes {a.shape} and {b.shape}")
+    return a, b
+
+
+def relative_gain(s, s_ref) -> np.ndarray:
+    """Per-simulation relative gain ``s / s_ref − 1`` (a fraction: 0.05 = +5 %).
+
+    s, s_ref : K Strehl (fractions) of the controller and of the reference on the same
+        simulations, arrays of the same shape (typically ``[sim]``); computed in their dtype.
+    """
+    a, b = _paired(s, s_ref, "Strehls")
+    return a / b - 1.0
+
+
+def paired_gain(s_net, s_ref) -> Stat:
+    """Paired relative gain of a controller over a reference: per simulation
+    ``s_net / s_ref − 1`` (fractions, float64), its mean and CI over simulations (:class:`Stat`).
+
+    s_net, s_ref : K Strehl (fractions) per simulation, arrays of the same shape.
+    """
+    return Stat.of(relative_gain(np.asarray(s_net, dtype=float), np.asarray(s_ref, dtype=float)))
+
+
+def paired_difference(a, b) -> Stat:
+    """Mean of paired differences: per simulation ``a − b``, its mean and CI (:class:`Stat`).
+
+    a, b : one value per simulation each (same shape, same unit: Strehl fractions, gains,
+        nm²); e.g. the change of a gain between two operating points on the same seeds.
+    """
+    a, b = _paired(a, b)
+    return Stat.of(a - b)
+
+
+def percent_gain_interval(s, s_ref) -> tuple[float, float]:
+    """Paired relative gain in percent, ``g_i = 100 · (s_i / s_ref_i − 1)``, as ``(mean of g,
+    t_half_width(g))`` (the half-width NaN for one simulation).
+
+    s, s_ref : K Strehl (fractions) per simulation, arrays of the same shape, computed in their
+        own dtype (float32 from the results files), the summary's arithmetic since it was
+        written; :func:`paired_gain` gives the same gain as a float64 :class:`Stat` of fractions.
+    """
+    g = 100 * relative_gain(s, s_ref)
+    return float(g.mean()), t_half_width(g)
+
+
+def pm_text(mean: float, half: float, digits: int = 1) -> str:
+    """``+3.1 ± 0.4`` (``digits`` decimals; ``nan`` for a missing half-width)."""
+    return f"{mean:+.{digits}f} ± {half:.{digits}f}"
+
+
+def highest(names: Sequence[str], mean: Callable[[str], float] | Mapping[str, float]) -> str | None:
+    """The name of ``names`` with the largest ``mean(name)``; the first of ``names`` on a tie;
+    None when ``names`` is empty.
+
+    names : candidates, in the order that decides ties; mean : name → its mean (a callable or a
+        mapping), e.g. a mean K Strehl (fraction) or a mean gain.
+    """
+    key = mean.__getitem__ if isinstance(mean, Mapping) else mean
+    return max(names, key=key) if names else None
+
+
+def best_linear(linear: Sequence[str], mean_strehl: Callable[[str], float] | Mapping[str, float]) -> str | None:
+    """The best linear predictor at a point: of ``linear`` (the linear predictors present, in
+    the controller registry's order), the one with the highest mean K Strehl over the point's
+    simulations, the first in that order on a tie; None when there is none.
+
+    mean_strehl : name → mean K Strehl (fraction) at the point, a callable or a mapping.
+    """
+    return highest(linear, mean_strehl)
