@@ -27,7 +27,7 @@ from aocompanion.artefacts import paths
 from aocompanion.artefacts.machine import cpu_model
 from aocompanion.artefacts.outputs import check_output
 from aocompanion.paper import controllers as registry, experiments as E
-from aocompanion.paper.claims import paired_gain
+from aocompanion.paper.statistics import best_linear, paired_gain
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +77,7 @@ def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
     values: dict = {}
     for p in ds.point.values:
         sub = ds.strehl_k.sel(point=p)
-        best = max(linear, key=lambda c: float(sub.sel(controller=c).mean())) if linear else None
+        best = best_linear(linear, lambda c: float(sub.sel(controller=c).mean()))
         cols = refs + ([best] if best else [])
         ref_means = ", ".join(f"{r} {100 * float(sub.sel(controller=r).mean()):.1f} %" for r in refs)
         if best:
