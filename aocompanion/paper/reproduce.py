@@ -35,6 +35,7 @@ from aocompanion.paper import claims, controllers
 from aocompanion.paper.error_budget import removable_share
 from aocompanion.paper.experiments import PAPER
 from aocompanion.paper.headline_points import gains_table
+from aocompanion.paper.statistics import best_linear, percent_gain_interval, pm_text
 from aocompanion.zoo import shipped
 
 log = logging.getLogger(__name__)
@@ -439,10 +440,8 @@ def update_readme_claims(table: str) -> bool:
 
 def _versus_best_linear(ds, dims: list[str], title: str) -> list[str]:
     """Markdown: per point of ``dims``, the linear predictor of highest mean K Strehl and each
-    network's paired gain over it, mean and 95 % CI over simulations (Student t)."""
-    import numpy as np
-    from scipy import stats
-
+    network's paired gain over it, mean and 95 % CI over simulations (Student t;
+    :func:`statistics.percent_gain_interval`)."""
     ctrls = [str(c) for c in ds.controller.values]
     lin = [c for c in controllers.names("linear") if c in ctrls]
     nets = [c for c in ctrls if controllers.is_network(c)]
@@ -450,7 +449,6 @@ def _versus_best_linear(ds, dims: list[str], title: str) -> list[str]:
         return []
     mean = ds.strehl_k.mean("sim")
     n = ds.sizes["sim"]
-    t = float(stats.t.ppf(0.975, n - 1)) if n > 1 else float("nan")
     fit = "dm-best-fit" in ctrls and "integrator" in ctrls
     share = ("; in brackets, the fraction of the removable part (the integrator's residual above the DM fitting "
              "limit, on mean K Strehl) each removes" if fit else "")
@@ -463,8 +461,8 @@ def _versus_best_linear(ds, dims: list[str], title: str) -> list[str]:
     for key in index:
         key = key if isinstance(key, tuple) else (key,)
         sel = dict(zip(dims, key))
-        best = max(lin, key=lambda c: float(mean.sel(controller=c, **sel)))
-        base = ds.strehl_k.sel(controller=best, **sel)
+        best = best_linear(lin, lambda c: float(mean.sel(controller=c, **sel)))
+        base = ds.strehl_k.sel(controller=best, **sel).values
 
         def removed(c):
             if not fit:
@@ -475,9 +473,8 @@ def _versus_best_linear(ds, dims: list[str], title: str) -> list[str]:
 
         cells = []
         for c in nets:
-            g = 100 * (ds.strehl_k.sel(controller=c, **sel) / base - 1).values
-            half = t * float(np.std(g, ddof=1)) / np.sqrt(n) if n > 1 else float("nan")
-            cells.append(f"{g.mean():+.1f} ± {half:.1f}{removed(c)}")
+            cells.append(pm_text(*percent_gain_interval(ds.strehl_k.sel(controller=c, **sel).values, base), 1)
+                         + removed(c))
         lines.append("| " + " | ".join(f"{v:g}" for v in key)
                      + f" | {best} ({100 * float(mean.sel(controller=best, **sel)):.1f}){removed(best)}"
                      + " | " + " | ".join(cells) + " |")
@@ -486,21 +483,17 @@ def _versus_best_linear(ds, dims: list[str], title: str) -> list[str]:
 
 def _closed_loop_rows(ds) -> list[str]:
     """Markdown: each closed-loop fine-tuned network against the open-loop one it started from
-    and against the integrator, per magnitude and wind multiplier (``20_closed_loop_training``)."""
-    import numpy as np
-    from scipy import stats
-
+    and against the integrator, per magnitude and wind multiplier (``20_closed_loop_training``);
+    the gains, mean and 95 % CI, are :func:`statistics.percent_gain_interval`'s."""
     ctrls = [str(c) for c in ds.controller.values]
     pairs = [(c[: -len("_closed_loop")], c) for c in ctrls if c.endswith("_closed_loop") and c[: -len("_closed_loop")] in ctrls]
     if not pairs:
         return []
     n = ds.sizes["sim"]
-    t = float(stats.t.ppf(0.975, n - 1)) if n > 1 else float("nan")
 
     def gain(a, b, **sel):
-        g = 100 * (ds.strehl_k.sel(controller=a, **sel) / ds.strehl_k.sel(controller=b, **sel) - 1).values
-        half = t * float(np.std(g, ddof=1)) / np.sqrt(n) if n > 1 else float("nan")
-        return f"{g.mean():+.2f} ± {half:.2f}"
+        return pm_text(*percent_gain_interval(ds.strehl_k.sel(controller=a, **sel).values,
+                                              ds.strehl_k.sel(controller=b, **sel).values), 2)
 
     lines = ["## Closed-loop training (`20_closed_loop_training`)",
              f"Paired relative K Strehl gain (%, mean ± 95 % CI over {n} simulations) of each network fine-tuned in closed "
