@@ -28,7 +28,6 @@ hold kind ``"linear"``; the best taps are also written as a plain linear predict
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import logging
 import math
@@ -43,11 +42,12 @@ from aocompanion.control.learned import controller_from_model
 from aocompanion.control.linear import LinearPredictiveController, LinearPredictor
 from aocompanion.control.trainable_linear import TrainableLinearPredictor
 from aocompanion.data.campaign import ParameterDistributions, draw_parameters
-from aocompanion.models.weights import CheckpointError, load_checkpoint, predictor_from_checkpoint, save_checkpoint
+from aocompanion.models.weights import CheckpointError, load_checkpoint, predictor_from_checkpoint
 from aocompanion.sim.config import preset as system_preset
 from aocompanion.sim.differentiable import rollout
 from aocompanion.sim.loop import AOSystem
-from aocompanion.train.checkpoint import RUN_FILES, clear_run
+from aocompanion.train.checkpoint import RUN_FILES
+from aocompanion.train.run import TrainingRun, write_metrics_csv
 
 CLOSED_LOOP_FILES = RUN_FILES + ("linear.pt",)  # a fine-tuned linear predictor's taps
 
@@ -120,9 +120,13 @@ def _draw(seed: int, n: int):
     return draw_parameters(ParameterDistributions(), seed, range(n)).to_sim_params()
 
 
-class ClosedLoopTrainer:
+class ClosedLoopTrainer(TrainingRun):
     """Fine-tunes the network of ``init`` (a predictor checkpoint or training directory) in
-    closed loop on ``system``; checkpoints and ``metrics.csv`` in ``out_dir``."""
+    closed loop on ``system``; checkpoints and ``metrics.csv`` in ``out_dir`` (the run's start
+    and epoch commit: :class:`~aocompanion.train.run.TrainingRun`)."""
+
+    run_files = held_files = CLOSED_LOOP_FILES
+    what = "closed-loop run"
 
     def __init__(self, config: ClosedLoopConfig, init: str | Path, out_dir: str | Path, system=None,
                  progress: bool = True) -> None:
@@ -158,6 +162,7 @@ class ClosedLoopTrainer:
         self.sums = {"loss": 0.0, "strehl": 0.0, "n": 0, "seconds": 0.0}
         self.rows: list[dict] = []
         self.best_val = -math.inf
+        self.sittings: list[dict] = []
 
     # -- state ---------------------------------------------------------------------------
     def _payload(self) -> dict:
@@ -169,10 +174,11 @@ class ClosedLoopTrainer:
                 "precision": "fp32", "epoch": self.epoch,
                 "closed_loop": {"update": self.update, "sums": dict(self.sums), "rows": [dict(r) for r in self.rows],
                                 "best_val": self.best_val, "init": self.init_path},
+                "sittings": [dict(r) for r in self.sittings],
                 **({"linear": self.model.to_predictor().state_dict()} if ck["kind"] == "linear" else {})}
 
     def _save(self, name: str) -> None:
-        save_checkpoint(self.out_dir / name, self._payload())
+        super()._save(name)
         if name == "best.pt" and self.init_ck["kind"] == "linear":
             self.model.to_predictor().save(self.out_dir / "linear.pt")
 
@@ -191,6 +197,7 @@ class ClosedLoopTrainer:
         self.opt.load_state_dict(ck["opt_p"])
         self.epoch, self.update = int(ck["epoch"]), int(state["update"])
         self.sums, self.rows, self.best_val = dict(state["sums"]), [dict(r) for r in state["rows"]], float(state["best_val"])
+        self.restore_sittings(ck)
 
     # -- work ----------------------------------------------------------------------------
     def train_step(self) -> tuple[float, float]:
@@ -230,18 +237,7 @@ class ClosedLoopTrainer:
         ``stop_after_updates``: stop (as if killed) after that many updates of this call."""
         from tqdm.auto import tqdm
 
-        last = self.out_dir / "last.pt"
-        existing = [n for n in CLOSED_LOOP_FILES if (self.out_dir / n).exists()]
-        if resume and last.exists():
-            self.resume_from(last)
-        elif resume is True:
-            raise FileNotFoundError(f"--resume: {last} does not exist, there is no closed-loop run to resume")
-        elif existing and not overwrite:
-            raise FileExistsError(f"{self.out_dir} already holds a closed-loop run ({', '.join(existing)}); pass "
-                                  f"--resume to continue it, --overwrite to replace it, or another --out")
-        elif existing:
-            removed = clear_run(self.out_dir, CLOSED_LOOP_FILES)
-            log.info("--overwrite: removed %s from %s", ", ".join(removed), self.out_dir)
+        self.start(resume, overwrite)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         c, done = self.config, 0
         if not self.rows and self.update == 0 and self.epoch == 0:
@@ -278,15 +274,8 @@ class ClosedLoopTrainer:
             improved = val > self.best_val
             if improved:
                 self.best_val = val
-            # last.pt last: it commits the epoch (see Trainer._finish_epoch)
-            if improved:
-                self._save("best.pt")
-            self._write_metrics()
-            self._save("last.pt")
+            self.commit_epoch(improved)
         return self.rows
 
     def _write_metrics(self) -> None:
-        with open(self.out_dir / "metrics.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=METRICS)
-            w.writeheader()
-            w.writerows(self.rows)
+        write_metrics_csv(self.out_dir / "metrics.csv", self.rows, METRICS)

@@ -43,7 +43,6 @@ are all-reduced and only rank 0 writes files.
 from __future__ import annotations
 
 import contextlib
-import csv
 import logging
 import math
 import os
@@ -60,21 +59,20 @@ from torch.nn import functional as F
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from aocompanion.artefacts.checksum import content_digest
-from aocompanion.artefacts.machine import cpu_model, native_bf16
+from aocompanion.artefacts.machine import native_bf16
 from aocompanion.artefacts.provenance import git_head
 from aocompanion.control.linear import LinearPredictor
 from aocompanion.models import MODEL_KINDS, build_predictor
 from aocompanion.models.discriminator import Discriminator, DiscriminatorConfig
 from aocompanion.train.checkpoint import (
     CheckpointError,
-    clear_run,
     load_checkpoint,
     non_finite_count,
     rng_state,
-    save_checkpoint,
     set_rng_state,
 )
 from aocompanion.train.mirror import MirrorMetric
+from aocompanion.train.run import TrainingRun, write_metrics_csv
 
 log = logging.getLogger(__name__)
 
@@ -323,7 +321,7 @@ def _dist_info() -> tuple[bool, int, int]:
     return world > 1, rank, world
 
 
-class Trainer:
+class Trainer(TrainingRun):
     """Trains one predictor (and its discriminator) and writes checkpoints and metrics.
 
     Parameters
@@ -683,8 +681,7 @@ class Trainer:
             raise TrainingDiverged(f"training diverged at epoch {self.epoch + 1}, step {self.step}: {bad} of "
                                    f"{total} weights are nan or inf; {path} was not written, the previous "
                                    f"checkpoint in {self.out_dir} is kept")
-        if self.rank == 0:
-            save_checkpoint(path, self._payload())
+        super()._save(name)
         if self.distributed:
             dist.barrier()
         return path
@@ -744,7 +741,7 @@ class Trainer:
         self.partial = {k: float(v) for k, v in ck["partial"].items()}
         self.history_rows = [dict(r) for r in ck["history_rows"]]
         self.best_val = float(ck["best_val"])
-        self.sittings = [dict(r) for r in ck.get("sittings") or []]
+        self.restore_sittings(ck)
         here = self.code_commits
         self.code_commits = list(ck.get("code_commits") or [])
         self.code_commits += [c for c in here if c not in self.code_commits]
@@ -757,16 +754,9 @@ class Trainer:
         if self.rank != 0:
             return
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        tmp = self.out_dir / "metrics.csv.tmp"
         bins = sorted({k for r in self.history_rows for k in r if k.startswith("val_mirror_nm_")},
                       key=lambda k: float(k.rsplit("_", 1)[1].split("-")[0]))
-        columns = list(METRIC_COLUMNS) + bins
-        with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=columns)
-            writer.writeheader()
-            for row in self.history_rows:  # rows of older checkpoints lack the newer columns
-                writer.writerow({k: row.get(k, "") for k in columns})
-        os.replace(tmp, self.out_dir / "metrics.csv")
+        write_metrics_csv(self.out_dir / "metrics.csv", self.history_rows, list(METRIC_COLUMNS) + bins)
         loss = "L1" if self.config.loss == "l1" else "modal MSE"
         plot_metrics(self.history_rows, self.out_dir / "metrics.png",
                      title=f"{self.config.kind} predictor ({loss}, {'prior' if self.disc is not None else 'no prior'})")
@@ -787,25 +777,9 @@ class Trainer:
         Raises :class:`TrainingDiverged` (writing nothing) when the loss or the weights
         become non-finite.
         """
-        if resume not in (True, False, "if-present"):
-            raise ValueError(f"resume = {resume!r} must be True, False or 'if-present'")
         cfg = self.config
         last = self.out_dir / "last.pt"
-        existing = [n for n in ("last.pt", "best.pt", "metrics.csv") if (self.out_dir / n).exists()]
-        if resume and last.exists():
-            self.resume_from(last)
-        elif resume is True:
-            raise FileNotFoundError(f"--resume: {last} does not exist, there is no run to resume; "
-                                    f"drop --resume to start a new one")
-        elif existing and not overwrite:
-            raise FileExistsError(f"{self.out_dir} already holds a training run ({', '.join(existing)}); pass "
-                                  f"--resume to continue it, --overwrite to replace it, or another --out")
-        elif existing and self.rank == 0:
-            log.info("--overwrite: removed %s from %s", ", ".join(clear_run(self.out_dir)), self.out_dir)
-        self.sittings.append({"started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                              "cpu": cpu_model(), "threads": torch.get_num_threads(), "world_size": self.world,
-                              "device": str(self.device), "code_commit": git_head(), "epoch": self.epoch,
-                              "samples_seen": self.samples_seen})
+        self.start(resume, overwrite)
         self.model.train()
         if self.disc is not None:
             self.disc.train()
@@ -857,6 +831,9 @@ class Trainer:
                  self.samples_seen, self.passes(), self.select_on, self.best_val)
         return TrainResult(self.history_rows, last, self._best_path(), self.best_val, ended_by=ended)
 
+    def _sitting_fields(self) -> dict[str, Any]:
+        return {"world_size": self.world, "epoch": self.epoch, "samples_seen": self.samples_seen}
+
     def _finish_epoch(self) -> None:
         sums = torch.tensor([self.partial[k] for k in ("loss", "l1", "adv", "dloss", "dcorrect", "n")],
                             dtype=torch.float64, device=self.device)
@@ -892,13 +869,7 @@ class Trainer:
         improved = score < self.best_val
         if improved:
             self.best_val = score
-        # last.pt is the commit point of the epoch, so it goes last: a run killed before it
-        # resumes at the epoch's end and redoes best.pt and metrics identically; written first,
-        # a kill before best.pt left a best_val whose weights were never saved
-        if improved:
-            self._save("best.pt")
-        self._write_metrics()
-        self._save("last.pt")
+        self.commit_epoch(improved)
 
     def _score(self, row: dict[str, float]) -> float:
         """An epoch's selection score: its validation ``select_on``, else its training L1."""
