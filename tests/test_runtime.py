@@ -215,3 +215,13 @@ def test_experiment_presets_run_dense_networks_in_their_engine(tmp_path):
         E.experiment_preset("smoke", dense_runtime="tensorrt")
     with pytest.raises(ValueError, match="dense_precision"):
         E.experiment_preset("smoke", dense_runtime="eager", dense_precision="int8")
+
+
+def test_onnxruntime_is_an_optional_engine_named_when_missing(monkeypatch):
+    """Without ONNX Runtime installed, asking for its engine says which extra to install."""
+    from aocompanion.models import runtime
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(runtime.importlib.util, "find_spec", lambda name, *a: None if name == "onnxruntime" else real(name, *a))
+    with pytest.raises(ImportError, match=r"aocompanion\[onnxruntime\]"):
+        runtime._onnxruntime(b"", [], RuntimeSpec("onnxruntime", "fp32", 1), None)

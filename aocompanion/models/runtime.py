@@ -291,7 +291,15 @@ def _inductor(module: nn.Module, example: tuple[torch.Tensor, ...], spec: Runtim
     return run
 
 
+def _require_onnxruntime() -> None:
+    """ImportError naming the extra when ONNX Runtime (an optional engine) is not installed."""
+    if importlib.util.find_spec("onnxruntime") is None:
+        raise ImportError("the onnxruntime engine needs ONNX Runtime, an optional dependency: "
+                          "pip install 'aocompanion[onnxruntime]' (or choose the eager or openvino runtime)")
+
+
 def _onnx_int8(onnx_bytes: bytes, names: list[str], calibration: Sequence[tuple[torch.Tensor, ...]]) -> bytes:
+    _require_onnxruntime()
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 
     class Reader(CalibrationDataReader):
@@ -318,6 +326,7 @@ def _onnx_int8(onnx_bytes: bytes, names: list[str], calibration: Sequence[tuple[
 
 
 def _onnxruntime(onnx_bytes: bytes, names: list[str], spec: RuntimeSpec, calibration):
+    _require_onnxruntime()
     import onnxruntime as ort
 
     if spec.precision == "int8":
