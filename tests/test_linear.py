@@ -200,3 +200,21 @@ def test_fit_from_samples_reads_normalised_maps():
                              phase=torch.eye(ctx.n_actuators))
     assert a.ridge == b.ridge and a.history == 5
     assert torch.allclose(a.weights, b.weights, atol=1e-4)
+
+
+def test_every_linear_predictor_file_kind_is_declared_once(tmp_path):
+    """The three fitted linear predictors share one file base: each declares its format, kind
+    and file name once, and the shipped-weights registry reads that declaration."""
+    from aocompanion.control import noise_aware_linear, spatiotemporal_linear
+    from aocompanion.control.linear import LinearPredictor, PredictorFile
+    from aocompanion.zoo.shipped import LINEAR_FORMATS
+
+    classes = (LinearPredictor, noise_aware_linear.NoiseAwareLinearPredictor, spatiotemporal_linear.SpatioTemporalPredictor)
+    assert set(PredictorFile.formats.values()) == set(classes)
+    assert {LINEAR_FORMATS[c.FORMAT] for c in classes} == {(c.KIND, c, c.FILE) for c in classes}
+    # a file of one kind is refused by another's loader, naming what it is not
+    pred = LinearPredictor(torch.eye(4)[:, :2], torch.ones(2, 3), history=3)
+    pred.save(tmp_path / "p.pt")
+    with pytest.raises(ValueError, match="noise-aware linear predictor"):
+        noise_aware_linear.NoiseAwareLinearPredictor.load(tmp_path / "p.pt")
+    assert torch.equal(LinearPredictor.load(tmp_path / "p.pt").weights, pred.weights)

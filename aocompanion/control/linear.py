@@ -133,7 +133,60 @@ def modal_prediction(p, history: torch.Tensor) -> torch.Tensor:
     return matmul_right(a.reshape(a.shape[0], 1, -1), p.weights).squeeze(1)
 
 
-class LinearPredictor:
+class PredictorFile:
+    """What the fitted linear predictors share: a file of tensors and plain values with a
+    format name and a content checksum, written atomically and checked on load.
+
+    A subclass sets ``FORMAT`` (the file's format name), ``WHAT`` (its name in messages),
+    ``KIND`` (its name in the shipped set and the figures' registry) and ``FILE`` (the file name
+    the pipeline gives it under a preset's ``linear/`` model directory), and implements
+    :meth:`state` and :meth:`from_state`. Every subclass is listed in :attr:`formats`, which the
+    shipped-weights registry reads.
+    """
+
+    FORMAT: str
+    WHAT: str
+    KIND: str
+    FILE: str
+    #: format name -> class, filled as the subclasses are defined
+    formats: dict[str, type["PredictorFile"]] = {}
+
+    def __init_subclass__(cls, **kw) -> None:
+        super().__init_subclass__(**kw)
+        if "FORMAT" in cls.__dict__:
+            PredictorFile.formats[cls.FORMAT] = cls
+
+    def state(self) -> dict:  # pragma: no cover - abstract
+        """The file's content without its format name."""
+        raise NotImplementedError
+
+    @classmethod
+    def from_state(cls, d: dict):  # pragma: no cover - abstract
+        """The predictor a file's content describes."""
+        raise NotImplementedError
+
+    def state_dict(self) -> dict:
+        return {"format": self.FORMAT, **self.state()}
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the predictor to a ``.pt`` file (tensors and plain Python values only, with a
+        content checksum), atomically: a kill during the write leaves any previous file."""
+        save_checked(path, self.state_dict())
+
+    @classmethod
+    def _check_loaded(cls, d: dict, path) -> None:
+        """More checks of a loaded file's content (ValueError naming ``path``)."""
+
+    @classmethod
+    def load(cls, path: str | os.PathLike):
+        """Read a file written by :meth:`save`; FileNotFoundError or ValueError naming the file
+        when it is missing, unreadable, not this kind of predictor, or fails its checksum."""
+        d = load_checked(path, cls.FORMAT, cls.WHAT)
+        cls._check_loaded(d, path)
+        return cls.from_state(d)
+
+
+class LinearPredictor(PredictorFile):
     """ŝ(t+lead) = B · W(Bᵀ s(t-H+1 … t)) — see the module docstring.
 
     Attributes
@@ -201,16 +254,11 @@ class LinearPredictor:
         return modes.contiguous(), self.weights.cpu().clone()
 
     # ------------------------------------------------------------------ persistence
-    def state_dict(self) -> dict:
-        return {"format": "aocompanion.linear_predictor/1", "basis": self.basis.cpu(), "weights": self.weights.cpu(),
-                "history": self.history, "lead": self.lead, "structure": self.structure, "ridge": self.ridge,
-                "fit_report": self.fit_report}
+    FORMAT, WHAT, KIND, FILE = "aocompanion.linear_predictor/1", "linear predictor", "linear", "linear.pt"
 
-    def save(self, path: str | os.PathLike) -> None:
-        """Write the predictor to a ``.pt`` file (tensors and plain Python values only, with a
-        content checksum), atomically: a kill during the write leaves any previous file."""
-
-        save_checked(path, self.state_dict())
+    def state(self) -> dict:
+        return {"basis": self.basis.cpu(), "weights": self.weights.cpu(), "history": self.history, "lead": self.lead,
+                "structure": self.structure, "ridge": self.ridge, "fit_report": self.fit_report}
 
     @classmethod
     def from_state(cls, d: dict) -> "LinearPredictor":
@@ -219,14 +267,9 @@ class LinearPredictor:
                    structure=d["structure"], ridge=float(d["ridge"]), fit_report=d["fit_report"])
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "LinearPredictor":
-        """Read a file written by :meth:`save`; FileNotFoundError or ValueError naming the file
-        when it is missing, unreadable, not a linear predictor, or fails its checksum."""
-
-        d = load_checked(path, "aocompanion.linear_predictor/1", "linear predictor")
+    def _check_loaded(cls, d: dict, path) -> None:
         if not (torch.isfinite(d["weights"]).all() and torch.isfinite(d["basis"]).all()):
             raise ValueError(f"linear predictor {path} holds non-finite filter taps or modes")
-        return cls.from_state(d)
 
 
 class LinearFitter:

@@ -11,15 +11,19 @@ simulation, the bin of its guide star; magnitudes outside the edges take the nea
 
 from __future__ import annotations
 
-import os
 import warnings
 from collections.abc import Sequence
 
 import torch
 from torch.utils.data import Dataset
 
-from aocompanion.artefacts.checksum import load_checked, save_checked
-from aocompanion.control.linear import DEFAULT_LAMBDAS, LinearPredictiveController, LinearPredictor, fit_from_samples
+from aocompanion.control.linear import (
+    DEFAULT_LAMBDAS,
+    LinearPredictiveController,
+    LinearPredictor,
+    PredictorFile,
+    fit_from_samples,
+)
 from aocompanion.sim.batching import matmul_right
 from aocompanion.sim.protocol import ControlContext
 
@@ -54,7 +58,7 @@ def _store_magnitudes(samples) -> torch.Tensor:
         return torch.as_tensor(zarr.open_group(str(samples.path), mode="r")["magnitude"][:], dtype=torch.float64)
 
 
-class NoiseAwareLinearPredictor:
+class NoiseAwareLinearPredictor(PredictorFile):
     """Per-bin :class:`LinearPredictor` s on one basis; bins [edges[i], edges[i+1])."""
     def __init__(self, edges: Sequence[float], predictors: Sequence[LinearPredictor]) -> None:
         edges = [float(e) for e in edges]
@@ -85,13 +89,13 @@ class NoiseAwareLinearPredictor:
         return torch.bucketize(torch.as_tensor(magnitude, dtype=torch.float64).cpu(), inner, right=True)
 
     # ---------------------------------------------------------------- persistence
-    def save(self, path: str | os.PathLike) -> None:
-        save_checked(path, {"format": FORMAT, "edges": list(self.edges),
-                            "predictors": [p.state_dict() for p in self.predictors]})
+    FORMAT, WHAT, KIND, FILE = FORMAT, "noise-aware linear predictor", "noise_aware", "noise_aware.pt"
+
+    def state(self) -> dict:
+        return {"edges": list(self.edges), "predictors": [p.state_dict() for p in self.predictors]}
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "NoiseAwareLinearPredictor":
-        d = load_checked(path, FORMAT, "noise-aware linear predictor")
+    def from_state(cls, d: dict) -> "NoiseAwareLinearPredictor":
         return cls(d["edges"], [LinearPredictor.from_state(q) for q in d["predictors"]])
 
 

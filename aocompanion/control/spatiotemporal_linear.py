@@ -18,13 +18,11 @@ a simulation alone equals itself in a batch.
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Sequence
 
 import torch
 
-from aocompanion.artefacts.checksum import load_checked, save_checked
-from aocompanion.control.linear import DEFAULT_LAMBDAS, LinearPredictiveController, _sample_batches
+from aocompanion.control.linear import DEFAULT_LAMBDAS, LinearPredictiveController, PredictorFile, _sample_batches
 from aocompanion.sim.batching import matmul_right
 from aocompanion.sim.protocol import ControlContext, slopes_to_maps
 
@@ -51,7 +49,7 @@ def patches(maps: torch.Tensor, index: torch.Tensor, radius: int) -> torch.Tenso
     return f.permute(0, 2, 1, 3).reshape(B, index.shape[0], -1)
 
 
-class SpatioTemporalPredictor:
+class SpatioTemporalPredictor(PredictorFile):
     """ŝ(t+lead) at each valid subaperture = Wᵀ · features(neighbourhood history).
 
     weights : [2H·(2r+1)², 2] float32 (x and y outputs); mask : [n, n] valid subapertures.
@@ -83,14 +81,14 @@ class SpatioTemporalPredictor:
         out = matmul_right(f, self.weights.to(history.device))  # [B, n_valid, 2]
         return torch.cat([out[..., 0], out[..., 1]], dim=-1)
 
-    def save(self, path: str | os.PathLike) -> None:
-        save_checked(path, {"format": FORMAT, "weights": self.weights, "mask": self.mask, "history": self.history,
-                            "lead": self.lead, "radius": self.radius, "ridge": self.ridge,
-                            "fit_report": self.fit_report})
+    FORMAT, WHAT, KIND, FILE = FORMAT, "spatio-temporal linear predictor", "spatiotemporal", "spatiotemporal.pt"
+
+    def state(self) -> dict:
+        return {"weights": self.weights, "mask": self.mask, "history": self.history, "lead": self.lead,
+                "radius": self.radius, "ridge": self.ridge, "fit_report": self.fit_report}
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "SpatioTemporalPredictor":
-        d = load_checked(path, FORMAT, "spatio-temporal linear predictor")
+    def from_state(cls, d: dict) -> "SpatioTemporalPredictor":
         return cls(d["weights"], d["mask"], int(d["history"]), int(d["lead"]), int(d["radius"]), float(d["ridge"]),
                    d["fit_report"])
 

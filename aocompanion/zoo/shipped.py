@@ -48,7 +48,6 @@ from __future__ import annotations
 import copy
 import datetime
 import hashlib
-import importlib
 import json
 import logging
 import math
@@ -60,7 +59,9 @@ from typing import Any
 
 from aocompanion.artefacts import paths
 from aocompanion.artefacts.provenance import git_head
+from aocompanion.control import noise_aware_linear, spatiotemporal_linear  # noqa: F401 - their file formats
 from aocompanion.control.gain_scan import best_gains
+from aocompanion.control.linear import PredictorFile
 from aocompanion.data.presets import PRESETS
 from aocompanion.data.store import campaign_id, open_store
 from aocompanion.models.weights import (
@@ -88,15 +89,10 @@ TYPES = ("network", "linear", "gain_scan")
 NETWORK_KEYS = ("kind", "model_config", "mask", "scale_arcsec", "history", "lead", "model", "precision",
                 "epoch", "step", "best_val", "train_config", "data", "skip", "history_rows")
 
-# linear predictor file format -> (kind, "module:class" that loads it, the file name the
-# pipeline gives it under model_dir(preset, "linear"), which the experiments look for)
-LINEAR_FORMATS = {
-    "aocompanion.linear_predictor/1": ("linear", "aocompanion.control.linear:LinearPredictor", "linear.pt"),
-    "aocompanion.noise_aware_linear_predictor/1": (
-        "noise_aware", "aocompanion.control.noise_aware_linear:NoiseAwareLinearPredictor", "noise_aware.pt"),
-    "aocompanion.spatiotemporal_linear_predictor/1": (
-        "spatiotemporal", "aocompanion.control.spatiotemporal_linear:SpatioTemporalPredictor", "spatiotemporal.pt"),
-}
+# linear predictor file format -> (kind, the class that loads it, the file name the pipeline
+# gives it under model_dir(preset, "linear"), which the experiments look for): the predictor
+# file classes declare all three (control.linear.PredictorFile)
+LINEAR_FORMATS = {fmt: (cls.KIND, cls, cls.FILE) for fmt, cls in PredictorFile.formats.items()}
 GAIN_SCAN_INSTALL = "gain_scan/gain_scan.nc"
 ACCEPTED_SOURCES = ("a training directory (best.pt, else last.pt), a predictor checkpoint (.pt), "
                     "a linear predictor (.pt: " + ", ".join(v[0] for v in LINEAR_FORMATS.values())
@@ -353,11 +349,6 @@ def verify(name: str) -> Path:
 # --- loading ----------------------------------------------------------------------------
 
 
-def _import(ref: str):
-    module, attr = ref.split(":")
-    return getattr(importlib.import_module(module), attr)
-
-
 def load_predictor(name: str):
     """The shipped ``name``, verified: the eval-mode torch predictor (CPU) of a network, the
     predictor object of a linear entry (:class:`~aocompanion.control.linear.LinearPredictor`,
@@ -373,7 +364,7 @@ def load_predictor(name: str):
         if ref is None:
             raise ShippedWeightsError(f"weights manifest {manifest_path()}: {name!r} has linear kind "
                                       f"{e.get('kind')!r}, this code loads {', '.join(v[0] for v in LINEAR_FORMATS.values())}")
-        return _import(ref).load(path)
+        return ref.load(path)
     if e["type"] == "gain_scan":
         import xarray as xr
 
@@ -615,7 +606,7 @@ def _prepare_linear(path: Path, fmt: str) -> dict:
     import torch
 
     kind, ref, file_name = LINEAR_FORMATS[fmt]
-    pred = _import(ref).load(path)
+    pred = ref.load(path)
     bad = _non_finite(torch.load(path, map_location="cpu", weights_only=True))
     if bad:
         raise ValueError(f"source = {path} holds {bad} non-finite filter values (nan or inf); it cannot be shipped")
