@@ -3,8 +3,9 @@ controller's parameters, through the DM surface, the residual phase, the Shack�
 and thresholded centre-of-gravity centroids, the POL reconstruction and the controller's own
 history or state (issue 14: closed-loop training).
 
-It runs the frame of :meth:`AOSystem.run` — the same components, called in the same order —
-with autograd on for the frames it differentiates; :meth:`AOSystem.run` itself stays as it is
+It runs the frame of :meth:`AOSystem.run` — the simulator's own loop state and frame function
+(``sim.loop._LoopState.step``) — with autograd on for the frames it differentiates and nothing
+recorded; :meth:`AOSystem.run` itself stays as it is
 (no_grad, compiled kernels, batch-invariant). The compiled kernels take their eager path when
 autograd is on (``kernels._Fused``), so the two agree to float32 rounding, not bit for bit.
 
@@ -35,17 +36,16 @@ differences can run in double precision (``tests/test_differentiable_loop.py``).
 
 from __future__ import annotations
 
-import collections
 import copy
 import dataclasses
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
-from aocompanion.sim.batching import matmul_right
-from aocompanion.sim.loop import AOSystem
+from aocompanion.sim.loop import AOSystem, _LoopState
 from aocompanion.sim.params import SimParams
-from aocompanion.sim.protocol import Controller, Observation
+from aocompanion.sim.protocol import Controller
 from aocompanion.sim.switch import Switched
 
 
@@ -120,36 +120,25 @@ def rollout(system: AOSystem, params: SimParams, controller: Controller, frames:
         raise ValueError(f"switch_frame = {switch_frame}: the frames before it need a warmup controller "
                          f"(e.g. POLIntegrator(cfg.loop.gain)), or switch_frame = 0")
     ctrl = Switched(warmup, controller, switch_frame) if switch_frame > 0 else controller
-    B, dev = params.batch, system.device
-    ctrl.reset(system.context, B)
-    atm = system.atmosphere(params)
-    seeds = params.seed.to(dev)
-    photons = system.photons_per_subaperture(params.magnitude).to(dev, torch.float32)
-    D = system.calibration.interaction_matrix
-    dtype = dtype or D.dtype
-    queue = collections.deque([torch.zeros(B, system.dm.n_act, device=dev, dtype=dtype)] * delay)
-    sc = system.science
+    ctrl.reset(system.context, params.batch)
     start = switch_frame + settle_frames
+    # the simulator's own loop state and frame (AOSystem.run's), nothing recorded
+    state = _LoopState(system, params, steps=start + frames, burn_in=start, record=np.array([], dtype=int),
+                       delay=delay, psd=False, wind_changes=None, noise=noise,
+                       dtype=dtype or system.calibration.interaction_matrix.dtype)
     variances, penalties = [], []
     for t in range(start + frames):
         # the commands on the mirror at frames start .. start + delay - 1 left the controller
         # ``delay`` frames earlier: its steps keep their graph from then, the loss from start
-        grad = t >= start - delay
         with torch.no_grad():
-            if t > 0:
-                atm.advance(cfg.loop.dt_s)
-            phi = atm.piston_free_phase_nm(sc.weight).to(dtype)
-        with torch.set_grad_enabled(grad):
-            c = queue.popleft()
-            resid, _, _, var_t, _ = sc.residual(phi, system.dm.surface_nm(c))
+            phi = state.phase(t)
+        with torch.set_grad_enabled(t >= start - delay):
             # differentiable in the residual, photon noise straight-through (ShackHartmann.measure)
-            s_res = system.wfs.measure(resid, photons, seeds, t, noise=noise)
-            s_pol = s_res + matmul_right(c, D.T)
-            queue.append(ctrl.step(Observation(t, s_pol, s_res, c)))
+            f = state.step(t, ctrl, phi)
             if t >= start:
-                variances.append(var_t)
+                variances.append(f.phase_var_rad2)
                 if command_penalty:
-                    penalties.append(c.pow(2).mean(-1))
+                    penalties.append(f.command.pow(2).mean(-1))
     var = torch.stack(variances, dim=1)  # [B, K]
     loss = var.mean()
     if command_penalty:

@@ -15,6 +15,7 @@ import copy
 import logging
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -322,6 +323,25 @@ class AOSystem:
         return ds
 
 
+class FrameStep(NamedTuple):
+    """One frame of the timeline (:meth:`_LoopState.step`): what the controller was shown
+    (None for a zero-latency reference before its step), the command on the mirror [B, n_act]
+    (nm), the residual OPD [B, n, n] (nm) and its metrics ([B]: RMS and open-loop RMS in nm, the
+    phase variance in rad² at the science wavelength, the frame's Strehl), and the POL, residual
+    and best-fit slopes [B, n_slopes] (arcsec; None where not measured)."""
+
+    observation: Observation | None
+    command: torch.Tensor
+    residual: torch.Tensor
+    rms_nm: torch.Tensor
+    open_loop_rms_nm: torch.Tensor
+    phase_var_rad2: torch.Tensor
+    strehl_frame: torch.Tensor
+    s_pol: torch.Tensor | None
+    s_res: torch.Tensor | None
+    s_star: torch.Tensor | None
+
+
 class _LoopState:
     """One batch of closed loops between frames: the atmosphere, the commands in flight, the
     per-frame metrics and the long-exposure sums. ``frame`` runs one frame of the timeline
@@ -329,7 +349,8 @@ class _LoopState:
     makes the record."""
 
     def __init__(self, system: AOSystem, params: SimParams, steps: int, burn_in: int, record: np.ndarray,
-                 delay: int, psd: bool, wind_changes, noise: bool, atmosphere: bool = True) -> None:
+                 delay: int, psd: bool, wind_changes, noise: bool, atmosphere: bool = True,
+                 dtype: torch.dtype = torch.float32) -> None:
         cfg = system.cfg
         self.system, self.params, self.steps, self.burn_in, self.delay, self.noise = \
             system, params, steps, burn_in, delay, noise
@@ -340,7 +361,9 @@ class _LoopState:
         self.atm = system.atmosphere(params) if atmosphere else None
         self.seeds = params.seed.to(dev)
         self.photons = system.photons_per_subaperture(params.magnitude).to(dev, torch.float32)
-        self.zero_cmd = torch.zeros(B, system.dm.n_act, device=dev)
+        # dtype: the optics' arithmetic (float64 for a gradient check, sim.differentiable.in_dtype)
+        self.dtype = dtype
+        self.zero_cmd = torch.zeros(B, system.dm.n_act, device=dev, dtype=dtype)
         self.queue = collections.deque([self.zero_cmd] * delay)
         self.changes = {int(w.frame): w for w in (wind_changes or [])}
         for w in self.changes.values():
@@ -388,27 +411,26 @@ class _LoopState:
         self.sky_seconds += dt
         return phi
 
-    def frame(self, t: int, controller: Controller, phi: torch.Tensor | None = None) -> Observation | None:
-        """Frame ``t`` under ``controller``; returns what the controller was shown. ``phi``: the
-        atmosphere's OPD at ``t`` (:meth:`phase`), from this state's own atmosphere when None."""
-        if phi is None:
-            phi = self.phase(t)
-        t0 = time.perf_counter()
+    def step(self, t: int, controller: Controller, phi: torch.Tensor) -> FrameStep:
+        """The frame of the timeline (module docstring) at ``t`` under ``controller``, from the
+        atmosphere's OPD ``phi``: the command on the mirror, the residual and its metrics, the
+        measurement and the controller's next command (queued). Nothing is recorded: that is
+        :meth:`frame`'s, and the differentiable rollout calls this with autograd on."""
         system, sc = self.system, self.system.science
         D = system.calibration.interaction_matrix
-        rms, ol_rms, cmd_rms, cmd_max, strehl_frame = self.per_frame.unbind(0)
+        phi = phi.to(self.dtype)
         # s* feeds only the zero-latency references and the record: skip it otherwise
         c_star = s_star = None
         if self.delay == 0 or t in self.rec_pos:
             c_star = system.best_fit_command(phi)
             s_star = matmul_right(c_star, D.T)
-        obs = None
+        obs = s_pol = s_res = None
         if self.delay == 0:
             obs = Observation(t, None, None, self.zero_cmd, s_star, c_star)
             c = controller.step(obs)
         else:
             c = self.queue.popleft()
-        resid, rms[:, t], ol_rms[:, t], var_t, strehl_frame[:, t] = sc.residual(phi, system.dm.surface_nm(c))
+        resid, rms, ol_rms, var_t, strehl_frame = sc.residual(phi, system.dm.surface_nm(c))
         if self.delay > 0 or t in self.rec_pos:
             # a zero-latency reference (oracle, DM best fit) never sees the WFS: its slopes are
             # only measured for the record. Skipping them changes nothing else: the photon
@@ -418,20 +440,33 @@ class _LoopState:
         if self.delay > 0:
             obs = Observation(t, s_pol, s_res, c, s_star)
             self.queue.append(controller.step(obs))
-        cmd_rms[:, t] = c.pow(2).mean(-1).sqrt()
-        cmd_max[:, t] = c.abs().amax(-1)
+        return FrameStep(obs, c, resid, rms, ol_rms, var_t, strehl_frame, s_pol, s_res, s_star)
+
+    def frame(self, t: int, controller: Controller, phi: torch.Tensor | None = None) -> Observation | None:
+        """Frame ``t`` under ``controller`` (:meth:`step`) and its record: the per-frame
+        metrics, the recorded slopes, and after burn-in the long-exposure PSF, variance and PSD.
+        Returns what the controller was shown. ``phi``: the atmosphere's OPD at ``t``
+        (:meth:`phase`), from this state's own atmosphere when None."""
+        if phi is None:
+            phi = self.phase(t)
+        t0 = time.perf_counter()
+        f = self.step(t, controller, phi)
+        rms, ol_rms, cmd_rms, cmd_max, strehl_frame = self.per_frame.unbind(0)
+        rms[:, t], ol_rms[:, t], strehl_frame[:, t] = f.rms_nm, f.open_loop_rms_nm, f.strehl_frame
+        cmd_rms[:, t] = f.command.pow(2).mean(-1).sqrt()
+        cmd_max[:, t] = f.command.abs().amax(-1)
         if t in self.rec_pos:
             i = self.rec_pos[t]
-            self.pol_rec[:, i], self.res_rec[:, i], self.fit_rec[:, i] = s_pol.cpu(), s_res.cpu(), s_star.cpu()
+            self.pol_rec[:, i], self.res_rec[:, i], self.fit_rec[:, i] = f.s_pol.cpu(), f.s_res.cpu(), f.s_star.cpu()
         if t >= self.burn_in:
             # the PSF core (a matrix Fourier transform) only where it is averaged
-            psf = sc.psf_core(resid)
+            psf = self.system.science.psf_core(f.residual)
             self.psf_sum = psf if self.psf_sum is None else self.psf_sum + psf
-            self.var_sum += var_t.double()
+            self.var_sum += f.phase_var_rad2.double()
             if self.psd_acc is not None:
-                self.psd_acc.add(resid)
+                self.psd_acc.add(f.residual)
         self.seconds += time.perf_counter() - t0
-        return obs
+        return f.observation
 
     def finish(self, controller_name: str) -> xr.Dataset:
         per_frame = self.per_frame.cpu()
