@@ -17,7 +17,9 @@ def test_the_registry_declares_each_controller_once_with_its_family():
     assert len(names) == len(set(names))
     assert controllers.names("network", paper=True) == ("dense", "lstm")
     assert controllers.names("linear") == ("linear", "adaptive", "linear_noise_aware", "linear_spatiotemporal")
-    assert set(controllers.names(from_start=True)) == {"integrator", "oracle", "lagged-oracle", "dm-best-fit"}
+    assert set(controllers.names(from_start=True)) == {"integrator", "integrator_paper", "oracle", "lagged-oracle",
+                                                       "dm-best-fit"}
+    assert controllers.names("classical") == ("integrator", "integrator_opt", "integrator_paper", "persistence")
     assert controllers.names(gain_reference=True) == ("integrator", "integrator_opt", "linear")
     assert claims.paper_networks() == ("dense", "lstm") and claims.linear_controllers() == controllers.names("linear")
     assert controllers.is_network("dense_closed_loop") and controllers.is_network("a_network_of_my_own")
@@ -56,7 +58,7 @@ def _points_ds(names, strehl):
 def test_a_registered_controller_reaches_every_reader(my_linear, tmp_path):
     # the figures: the preset's controllers include it wherever its artefact exists
     ctrls = E.preset_controllers("smoke", models=(), missing="skip", models_dir=tmp_path)
-    assert "linear_mine" in ctrls and list(ctrls)[:2] == ["integrator", "linear_mine"]
+    assert "linear_mine" in ctrls and list(ctrls)[:4] == ["integrator", "integrator_paper", "persistence", "linear_mine"]
     assert ctrls["linear_mine"](None).gain == 0.5
     # the plots
     assert plots._style("linear_mine") == {"color": "#123456", "label": "my linear predictor", "ls": "-"}

@@ -33,3 +33,17 @@ class POLIntegrator:
         g = self.gain
         self.u = (1 - g) * self.u + g * matmul_right(obs.pol_slopes, self.M.T)
         return self.u
+
+
+class Persistence(POLIntegrator):
+    """Persistence, ŝ(t+2) = s_pol(t): the command is M times the newest POL slopes.
+
+    In a POL loop that is the integrator at gain 1, u(t) = 0·u(t-1) + M s_pol(t), and the same
+    bits (0·u is 0 and 1·x is x for finite values). A predictor that has learned nothing beyond
+    copying its newest frame (a paper-skip network at its initialisation) is this controller; a
+    network's gain counts as prediction only where it beats it and the optimised-gain integrator.
+    """
+
+    def __init__(self, command_matrix: torch.Tensor | None = None) -> None:
+        super().__init__(1.0, command_matrix)
+        self.name = "persistence"

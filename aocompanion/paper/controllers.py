@@ -8,8 +8,11 @@ the claims, the summary and the headline points all read this table, so a new co
 
 Families:
 
-- ``classical``: the POL integrator (the paper's gain, the loop every gain is quoted against)
-  and the integrator with its gain optimised per magnitude;
+- ``classical``: the POL integrator (the paper's gain, the loop every gain is quoted against),
+  the integrator with its gain optimised per magnitude, persistence (the integrator at gain 1:
+  what a predictor that only copies its newest frame achieves) and ``integrator_paper``, the
+  paper's classical loop (gain 0.35 through the plain pseudo-inverse of D, every actuator free,
+  waffle kept: ``control.plain_reconstructor``);
 - ``linear``: the linear predictors (the claims' and the summary's "best linear predictor" is
   the best of these at each point);
 - ``network``: trained networks (a training directory under the models directory, named as the
@@ -30,9 +33,10 @@ from typing import Callable
 
 from aocompanion.control.adaptive_linear import AdaptiveLinearController, adapt_from_photons
 from aocompanion.control.gain_scan import OptimisedIntegrator, best_gains
-from aocompanion.control.integrator import POLIntegrator
+from aocompanion.control.integrator import Persistence, POLIntegrator
 from aocompanion.control.linear import LinearPredictiveController, LinearPredictor
 from aocompanion.control.noise_aware_linear import NoiseAwareController, NoiseAwareLinearPredictor
+from aocompanion.control.plain_reconstructor import PlainReconstructor
 from aocompanion.control.reference import DMBestFit, Oracle
 from aocompanion.control.spatiotemporal_linear import SpatioTemporalController, SpatioTemporalPredictor
 from aocompanion.control.watchdog import guarded
@@ -95,6 +99,15 @@ def _integrator(path, ctx):
     return lambda p: POLIntegrator(gain)
 
 
+def _integrator_paper(path, ctx):
+    gain = ctx.get("gain", 0.35)
+    return lambda p: PlainReconstructor(POLIntegrator(gain), name="integrator_paper")
+
+
+def _persistence(path, ctx):
+    return lambda p: Persistence()
+
+
 def _optimised_integrator(path, ctx):
     import xarray as xr
 
@@ -142,6 +155,10 @@ _ENTRIES = [
     ControllerEntry("integrator_opt", "classical", "optimised-gain integrator", "#8c6d31",
                     artefact="gain_scan/gain_scan.nc", build=_optimised_integrator, gain_reference=True,
                     needs="gain scan (optimised integrator)"),
+    ControllerEntry("integrator_paper", "classical", "paper's loop: POL integrator (g=0.35), plain D⁺", "#7f7f7f",
+                    linestyle="--", build=_integrator_paper, from_start=True),
+    ControllerEntry("persistence", "classical", "persistence ŝ(t+2)=s(t) (integrator g=1)", "#c49c94",
+                    linestyle=":", build=_persistence),
     ControllerEntry("linear", "linear", "linear MMSE predictor", "#17becf", artefact="linear/linear.pt",
                     build=_linear, gain_reference=True, needs="linear predictor"),
     ControllerEntry("adaptive", "linear", "adaptive linear (RLS)", "#e377c2", artefact="linear/linear.pt",

@@ -11,6 +11,11 @@ instead of relying on a singular-value cut alone, and keeps the mirror edge cont
 Waffle: the checkerboard of the Fried geometry produces no mean gradient in any
 subaperture; it is projected out of the command space explicitly, then singular values
 below sigma_max / max_condition are truncated.
+
+The paper's simulator reconstructs with a plain pseudo-inverse of D instead (every actuator
+free, waffle kept): :func:`plain_command_matrix`, the baseline its classical loop is quoted
+against (``integrator_paper`` in the figures). On the default system every one of D's 240
+singular values is above sigma_max / 310, so that pseudo-inverse inverts all 240 modes.
 """
 
 from __future__ import annotations
@@ -104,9 +109,7 @@ def _calibrate(cfg, wfs, dm, pupil) -> Calibration:
         wm = S.T.double() @ waffle.double()  # waffle seen in master coordinates
         wm = wm / wm.norm()
         Dm = Dm - (Dm @ wm)[:, None] * wm[None, :]
-    U, sv, Vh = torch.linalg.svd(Dm, full_matrices=False)
-    keep = sv >= sv[0] / c.max_condition
-    inv = (Vh[keep].T / sv[keep]) @ U[:, keep].T
+    inv, sv, keep = _truncated_inverse(Dm, c.max_condition)
     M = (S.double() @ inv).to(torch.float32)
     # Best fit over the pupil: c* = (F^T W F)^-1 F^T W Phi. A tiny Tikhonov term keeps
     # actuators that barely touch the pupil from taking huge, cancelling values.
@@ -116,6 +119,30 @@ def _calibrate(cfg, wfs, dm, pupil) -> Calibration:
     H = H + 1e-6 * H.diagonal().mean() * torch.eye(H.shape[0], dtype=H.dtype, device=H.device)
     Hinv = torch.linalg.inv(H).to(torch.float32)
     return Calibration(D, M, Hinv, S, weak, waffle, sv.to(torch.float32), int(keep.sum()))
+
+
+def _truncated_inverse(D: torch.Tensor, max_condition: float):
+    """Pseudo-inverse of the float64 ``D`` keeping singular values >= sigma_max / max_condition;
+    returns (inverse, singular values, kept mask)."""
+    U, sv, Vh = torch.linalg.svd(D, full_matrices=False)
+    keep = sv >= sv[0] / max_condition
+    return (Vh[keep].T / sv[keep]) @ U[:, keep].T, sv, keep
+
+
+# The plain pseudo-inverse's cut: 1e6 keeps every mode a float32 D resolves above its rounding
+# (~1e-7 sigma_max) and drops only a numerical null space, as numpy's and torch's pinv do.
+PLAIN_MAX_CONDITION = 1e6
+
+
+def plain_command_matrix(interaction_matrix: torch.Tensor) -> torch.Tensor:
+    """M = D+ [n_act, n_slopes] (nm per arcsec, float32): the plain pseudo-inverse of
+    ``interaction_matrix`` [n_slopes, n_act] (arcsec per nm), with no slaving, no waffle
+    filter and no conditioning cut beyond :data:`PLAIN_MAX_CONDITION`. The same bits as
+    :func:`calibrate`'s command matrix for ``dm.weak_actuators = "none"``,
+    ``calibration.filter_waffle = False`` and ``calibration.max_condition = 1e6``."""
+    with single_threaded():
+        inv, _, _ = _truncated_inverse(interaction_matrix.double(), PLAIN_MAX_CONDITION)
+        return inv.to(torch.float32)
 
 
 def best_fit_command(calib: Calibration, dm: DeformableMirror, pupil: torch.Tensor,
