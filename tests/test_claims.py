@@ -367,6 +367,22 @@ def test_table_and_dataset(home):
     assert json.loads(out.read_text())["claims"][0]["verdict"] == "partly"
 
 
+def test_the_readme_verdicts_and_claims_md_are_written_from_the_results(home):
+    from aocompanion.paper import reproduce
+
+    _save(home, "11_strehl_vs_magnitude", _mag_ds([1.02, 1.04, 1.06, 1.08], [1.0] * 4))
+    readme = home / "README.md"
+    readme.write_text(f"intro\n\n{reproduce.README_BEGIN}\nOLD-TABLE\n{reproduce.README_END}\n\nafter\n")
+    out = reproduce.write_claims("quick", ("quick", "medium"))
+    assert out == home / "results" / "claims.md" and claims.claims_table(("quick", "medium")) in out.read_text()
+    text = readme.read_text()
+    rows = text.split(reproduce.README_BEGIN)[1].split(reproduce.README_END)[0].strip().splitlines()
+    assert text.startswith("intro") and text.endswith("after\n") and "OLD-TABLE" not in text
+    assert len(rows) == 2 + 11 and rows[2].startswith("| 1 | ") and "| partly |" in rows[2]
+    assert rows[2].endswith("| not run |")  # no medium results here
+    assert max(len(r) for r in rows) < 160  # one short line a claim; the numbers are in claims.md
+
+
 def test_verdict_rejects_an_unknown_verdict():
     with pytest.raises(ValueError, match="not one of"):
         claims.Verdict(1, "c", "p", "o", "maybe", "r")

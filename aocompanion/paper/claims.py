@@ -913,6 +913,22 @@ def claims_table(presets=("quick", "medium")) -> str:
     return "\n".join(lines) + "\n"
 
 
+def verdict_table(presets=("medium", "quick")) -> str:
+    """Markdown table, one short row per claim: the claim and each preset's verdict (the
+    README's; the paper's numbers, ours and the reasons are :func:`claims_table`'s)."""
+    presets = tuple(presets)
+    if not presets:
+        raise ValueError("verdict_table needs at least one preset")
+    cols = {p: verdicts(p) for p in presets}
+    head = ["#", "claim"] + list(presets)
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for i in range(len(CLAIMS)):
+        first = cols[presets[0]][i]
+        row = [str(first.number), first.claim] + [cols[p][i].verdict for p in presets]
+        lines.append("| " + " | ".join(_cell(c) for c in row) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def _jsonable(x):
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}

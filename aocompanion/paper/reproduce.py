@@ -296,7 +296,7 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
               "(rules in its docstring; `notebooks/90_claims`): paired gains, mean and 95 % CI over simulations.",
               "", table, ""]
     if preset != "smoke":
-        update_readme_claims(table)
+        write_claims(preset, table_presets)
     f = res / "11_strehl_vs_magnitude.nc"
     if f.exists():
         ds = xr.load_dataset(f, engine="h5netcdf")
@@ -418,24 +418,36 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
     return out
 
 
-README_BEGIN, README_END = "<!-- claims:begin (written by aoc reproduce) -->", "<!-- claims:end -->"
+README_BEGIN, README_END = "<!-- verdicts:begin (written by aoc reproduce) -->", "<!-- verdicts:end -->"
 
 
-def update_readme_claims(table: str) -> bool:
-    """Put ``table`` between the claims markers of README.md; False when it has none."""
+def write_claims(preset: str, presets=("quick", "medium")) -> Path:
+    """``results_dir(preset)/claims.md``: the full claims table of ``presets`` (numbers, verdicts
+    and reasons); and the README's compact verdict table (headline preset first) between its
+    verdict markers, where it has them."""
+    out = paths.results_dir(preset) / "claims.md"
+    shown = " and ".join(f"`{p}`" for p in presets)
+    out.write_text(f"# The paper's claims, preset {shown}\n\nEach verdict is computed from the results files by "
+                   "`aocompanion.paper.claims` (its rules are in that module's docstring): paired K-Strehl gains, "
+                   "mean and 95 % CI over simulations.\n\n" + claims.claims_table(presets))
+    order = tuple(sorted(presets, key=lambda p: p != headline_preset()))
+    update_readme_verdicts(claims.verdict_table(order))
+    return out
+
+
+def update_readme_verdicts(table: str) -> bool:
+    """Put ``table`` between the verdict markers of README.md; False when it has none."""
     readme = paths.root() / "README.md"
     if not readme.exists():
         return False
     text = readme.read_text()
     if README_BEGIN not in text or README_END not in text:
-        log.warning("README.md has no claims markers; the claims table is only in summary.md")
+        log.warning("README.md has no verdict markers; the verdicts are only in claims.md and summary.md")
         return False
     head, rest = text.split(README_BEGIN, 1)
     _, tail = rest.split(README_END, 1)
     readme.write_text(head + README_BEGIN + "\n" + table.rstrip("\n") + "\n" + README_END + tail)
     return True
-
-
 
 
 def _versus_best_linear(ds, dims: list[str], title: str) -> list[str]:
