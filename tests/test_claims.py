@@ -386,3 +386,41 @@ def test_the_readme_verdicts_and_claims_md_are_written_from_the_results(home):
 def test_verdict_rejects_an_unknown_verdict():
     with pytest.raises(ValueError, match="not one of"):
         claims.Verdict(1, "c", "p", "o", "maybe", "r")
+
+
+# ---------------------------------------------------------------------------- the high-gain guard
+
+def _with_high_gain(ds, name, factor):
+    """``ds`` plus a controller ``name`` whose Strehl is the best network's times ``factor``."""
+    best = ds.strehl_k.sel(controller=["dense", "lstm"]).max("controller")
+    extra = (best * factor).expand_dims(controller=[name])
+    return xr.concat([ds, extra.to_dataset(name="strehl_k")], dim="controller")
+
+
+@pytest.mark.parametrize("baseline", ["integrator_opt", "persistence"])
+def test_claim_4_a_growing_gap_that_a_higher_gain_matches_is_not_prediction(home, baseline):
+    ds = _sweep_ds("wind_multiplier", [1.0, 5.0, 10.0], INTEG_DROP, NET_GOOD, NET_GOOD)
+    _save(home, "13_wind_speed", ds)
+    assert claims.claim_04_wind("quick").verdict == "holds"  # the rule without a high-gain baseline
+    (home / "results" / "13_wind_speed.nc").unlink()
+    _save(home, "13_wind_speed", _with_high_gain(ds, baseline, 1.02))  # the baseline beats both networks
+    v = claims.claim_04_wind("quick")
+    assert v.verdict == "partly", v.reason  # only the two "keeps its Strehl" conditions remain
+    assert "not prediction" in v.reason and baseline in v.reason
+    assert v.values["per_magnitude"]["8"]["dense"]["beats_high_gain_baselines"] is False
+    (home / "results" / "13_wind_speed.nc").unlink()
+    _save(home, "13_wind_speed", _with_high_gain(ds, baseline, 0.9))  # the networks beat it: holds again
+    assert claims.claim_04_wind("quick").verdict == "holds"
+
+
+def test_claim_10_the_lstm_must_beat_the_high_gain_baselines_at_the_servo_lag_point(home):
+    _save(home, "11_strehl_vs_magnitude", _mag_ds(np.ones((2, 4)), np.vstack([np.ones(4), 0.9 * np.ones(4)])))
+    dense = np.broadcast_to(BASE[:, None], (4, 2))
+    ds = _sweep_ds("wind_multiplier", [1.0, 10.0], dense, dense, dense * 1.1)
+    _save(home, "13_wind_speed", ds)
+    assert claims.claim_10_lstm_vs_dense("quick").verdict == "holds"
+    (home / "results" / "13_wind_speed.nc").unlink()
+    _save(home, "13_wind_speed", _with_high_gain(ds, "persistence", 1.01))
+    v = claims.claim_10_lstm_vs_dense("quick")
+    assert v.verdict == "partly" and "high-gain effect" in v.reason, v.reason
+    assert v.values["servo_lag_point"]["lstm_beats_high_gain_baselines"] is False

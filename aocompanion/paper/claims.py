@@ -18,6 +18,10 @@ arithmetic is :mod:`aocompanion.paper.statistics`'s.
 * with a single simulation (single-run figures, the smoke preset) there is no CI: the text
   says "n=1, no CI", "significant" falls back to the sign of the point estimate, and each
   reason says that the verdict rests on signs only.
+* the high-gain guard (claims 4, 5 and 10): persistence is the integrator at gain 1, and a
+  higher gain alone beats the gain-0.35 integrator where servo lag dominates. A network's gain
+  there counts as prediction only where it is also significantly above the optimised-gain
+  integrator and persistence (those of them the results hold; ``HIGH_GAIN_BASELINES``).
 * a gain over a POL integrator that has lost lock (its mean K Strehl < ``LOCK_STREHL`` = 0.1)
   says nothing about prediction; such points are named and left out where a rule says so.
 
@@ -38,7 +42,8 @@ the controller or point a claim needs) is missing. The rules, in short (details 
       (or significantly less) → holds (both pairs, every magnitude); a time trend somewhere or
       no-prior worse overall → partly; else does not hold.
  4    wind ×1 vs the largest multiplier with the integrator in lock, mag 8, both networks: gain
-      significantly larger there AND the network's Strehl drops significantly less than the
+      significantly larger there (and the network significantly above the high-gain baselines
+      there: the guard below) AND the network's Strehl drops significantly less than the
       integrator's → holds (all four); any of the four → partly; none → does not hold.
  5    as 4 with r0: the largest r0 vs the smallest with the integrator in lock.
  6    both networks' gains over the integrator at mags 8 and 16 under changing wind: all
@@ -53,8 +58,8 @@ the controller or point a claim needs) is missing. The rules, in short (details 
  9    PSD ratio net/integrator inside the control radius; mag 8: mean log ratio in a ±20° wedge
       along the wind < 0 and < that across it; mag 16: ratio < 1 over ≥ 80 % of the pixels;
       all (network, direction, magnitude) holds, some partly, none does not hold.
-10    lstm/dense − 1: > 0 at (mag 8, fastest wind) and < 0 at mag 16 (×1), both significant
-      holds, one partly, none does not hold.
+10    lstm/dense − 1: > 0 at (mag 8, fastest wind; the LSTM also above the high-gain baselines
+      there) and < 0 at mag 16 (×1), both significant holds, one partly, none does not hold.
 11    paper-width dense model, batch 1, rate 1000 / p99 ms on the CPU: fastest runtime AND eager
       fp32 on 1 thread ≥ 200 Hz holds; fastest only partly; none does not hold.
 ====  ==========================================================================================
@@ -426,6 +431,21 @@ def _stress_point(ds: xr.Dataset, coord: str, mag: float, order: list[float]) ->
     return None, skipped
 
 
+# High-gain baselines: a gain over the gain-0.35 integrator that these match is what a higher
+# loop gain buys (persistence is the integrator at gain 1), not prediction.
+HIGH_GAIN_BASELINES = ("integrator_opt", "persistence")
+
+
+def _prediction_guard(ds: xr.Dataset, net: str, **at) -> tuple[bool | None, str]:
+    """Does ``net`` beat every high-gain baseline present at ``at``, significantly (sign with
+    n = 1)? (None, "") when ``ds`` has none of them; else (beats all, text of the gains)."""
+    present = [b for b in HIGH_GAIN_BASELINES if b in _controllers(ds)]
+    if not present:
+        return None, ""
+    gains = {b: paired_gain(_strehl(ds, net, **at), _strehl(ds, b, **at)) for b in present}
+    return all(g.positive for g in gains.values()), ", ".join(f"vs {b} {g.text()}" for b, g in gains.items())
+
+
 def _sweep_claim(number: int, texts: tuple[str, str], preset: str, name: str, coord: str,
                  ascending: bool, label: str) -> Verdict:
     """Claims 4 and 5: the reference point is the mildest value of ``coord`` (first of the
@@ -448,8 +468,10 @@ def _sweep_claim(number: int, texts: tuple[str, str], preset: str, name: str, co
             texts_out.append(f"m{mag:g}: integrator lost lock beyond {label}{ref:g}")
             continue
         res = _sweep(ds, coord, ref, stress, mag, nets)
-        met = {c: {"gap_grows": res[c]["gain_change"].positive, "keeps": res[c]["drop_advantage"].positive}
-               for c in nets}
+        guard = {c: _prediction_guard(ds, c, magnitude=mag, **{coord: stress}) for c in nets}
+        # the gap only grows by prediction where the network also beats the high-gain baselines
+        met = {c: {"gap_grows": res[c]["gain_change"].positive and guard[c][0] is not False,
+                   "keeps": res[c]["drop_advantage"].positive} for c in nets}
         values["per_magnitude"][f"{mag:g}"] = {
             "stress": stress, "lost_lock": skipped,
             "integrator_strehl_ref": res["integrator"]["strehl_ref"],
@@ -458,26 +480,34 @@ def _sweep_claim(number: int, texts: tuple[str, str], preset: str, name: str, co
                    "gain_change": res[c]["gain_change"].as_dict(),
                    "drop_advantage": res[c]["drop_advantage"].as_dict(),
                    "strehl_ref": res[c]["strehl_ref"], "strehl_stress": res[c]["strehl_stress"],
+                   "beats_high_gain_baselines": guard[c][0],
                    **{k: bool(v) for k, v in met[c].items()}} for c in nets}}
         texts_out.append(f"m{mag:g} {label}{ref:g}→{label}{stress:g}: " + ", ".join(
             f"{c} {res[c]['gain_ref'].text()} → {res[c]['gain_stress'].text()}" for c in nets))
         if np.isclose(mag, BRIGHT_MAGNITUDE):
-            decided = (stress, skipped, res, met)
+            decided = (stress, skipped, res, met, guard)
     if decided is None:
         return Verdict(number, *texts, "; ".join(texts_out) or "—", "not run",
                        f"no magnitude-8 point with the integrator in lock beyond {label}{ref:g} in {name}", values)
-    stress, skipped, res, met = decided
+    stress, skipped, res, met, guard = decided
     n_true = sum(v for c in nets for v in met[c].values())
     verdict = _verdict_of(n_true, 2 * len(paper_networks())) if len(nets) == len(paper_networks()) else (
         "partly" if n_true else "does not hold")
     sig = "significantly " if int(ds.sizes["sim"]) > 1 else ""
     detail = ", ".join(f"{c}: gain change {res[c]['gain_change'].text()} "
-                       f"({'' if met[c]['gap_grows'] else 'not '}{sig}> 0), integrator's Strehl drop − {c}'s "
+                       f"({'' if res[c]['gain_change'].positive else 'not '}{sig}> 0), integrator's Strehl drop − {c}'s "
                        f"{res[c]['drop_advantage'].text(100, ' pp')} ({'' if met[c]['keeps'] else 'not '}{sig}> 0)"
                        for c in nets)
     skip = f" ({', '.join(f'{label}{v:g}' for v in skipped)} left out: integrator lost lock)" if skipped else ""
+    high_gain = [f"{c} ({guard[c][1]})" for c in nets
+                 if guard[c][0] is False and res[c]["gain_change"].positive]
+    high_gain_txt = (f"; a growing gap that does not beat the high-gain baselines at {label}{stress:g} is what a "
+                     f"higher loop gain buys, not prediction, and is not counted: {', '.join(high_gain)}"
+                     if high_gain else "")
+    unguarded = "" if any(g[0] is not None for g in guard.values()) else \
+        " (no optimised-gain integrator or persistence in the results: the high-gain guard is not applied)"
     reason = (f"At mag 8 from {label}{ref:g} to {label}{stress:g}{skip}, {n_true} of {2 * len(paper_networks())} "
-              f"conditions met — {detail}{_ci_note(int(ds.sizes['sim']))}.")
+              f"conditions met — {detail}{high_gain_txt}{unguarded}{_ci_note(int(ds.sizes['sim']))}.")
     return Verdict(number, *texts, "; ".join(texts_out), verdict, reason, values)
 
 
@@ -491,7 +521,9 @@ def claim_04_wind(preset: str) -> Verdict:
     ``13_wind_speed`` at magnitude 8 (16 reported): reference ×1 (the smallest multiplier),
     stress point the largest multiplier at which the integrator keeps lock. Per network two
     conditions: (a) the paired gain over the integrator at the stress point exceeds that at ×1
-    significantly (per-simulation difference of gains; the same seeds at every multiplier);
+    significantly (per-simulation difference of gains; the same seeds at every multiplier),
+    and at the stress point the network is significantly above the optimised-gain integrator
+    and persistence where the results hold them (the high-gain guard);
     (b) the network's Strehl drops significantly less than the integrator's from ×1 to the
     stress point (per simulation, integrator drop − network drop > 0).
     holds: (a) and (b) for both networks; partly: any of the four; does not hold: none.
@@ -760,7 +792,8 @@ def claim_10_lstm_vs_dense(preset: str) -> Verdict:
     """Claim 10, the LSTM against the dense network: per simulation S_lstm / S_dense − 1.
 
     Servo-lag point: magnitude 8 at the largest wind multiplier of ``13_wind_speed`` (should be
-    > 0). Noise point: magnitude 16 of ``11_strehl_vs_magnitude`` (more simulations; ``13`` at
+    > 0, and the LSTM there significantly above the optimised-gain integrator and persistence
+    where the results hold them: the high-gain guard). Noise point: magnitude 16 of ``11_strehl_vs_magnitude`` (more simulations; ``13`` at
     (16, ×1) if 11 is missing; should be < 0). holds: both significant in the expected sign;
     partly: one; does not hold: none.
     """
@@ -787,15 +820,24 @@ def claim_10_lstm_vs_dense(preset: str) -> Verdict:
     if lag is None or noise is None:
         miss = [_missing(preset, n) for n, d in (("13_wind_speed", d13), ("11_strehl_vs_magnitude", d11)) if d is None]
         return _not_run(10, *C10, _join(miss) or "dense and lstm not both at the servo-lag and noise points")
-    n_true = int(lag.positive) + int(noise.negative)
-    verdict = {2: "holds", 1: "partly", 0: "does not hold"}[n_true]
     sp = values["servo_lag_point"]
+    # the LSTM suits servo lag only if it predicts there: beats the high-gain baselines, not
+    # only the dense network
+    lag_guard, lag_guard_txt = _prediction_guard(d13, "lstm", magnitude=BRIGHT_MAGNITUDE,
+                                                 wind_multiplier=sp["wind_multiplier"])
+    sp["lstm_beats_high_gain_baselines"] = lag_guard
+    n_true = int(lag.positive and lag_guard is not False) + int(noise.negative)
+    verdict = {2: "holds", 1: "partly", 0: "does not hold"}[n_true]
     ctx = sp.get("gain_vs_integrator", {})
     ctx_txt = (" (there " + ", ".join(f"{c} {100 * ctx[c]['mean']:+.1f} %" for c in both) + " against the integrator)"
                if ctx else "")
+    guard_txt = ("" if lag_guard is None else
+                 f"; there the LSTM {'beats' if lag_guard else 'does not beat'} the high-gain baselines "
+                 f"({lag_guard_txt}){'' if lag_guard or not lag.positive else ': a high-gain effect, not counted'}")
     reason = (f"LSTM over dense is {lag.text()} at mag 8, wind ×{sp['wind_multiplier']:g}{ctx_txt} "
-              f"({'significantly > 0' if lag.positive else 'not significantly > 0'}) and {noise.text()} at mag 16 "
-              f"({'significantly < 0' if noise.negative else 'not significantly < 0'}){_ci_note(min(lag.n, noise.n))}.")
+              f"({'significantly > 0' if lag.positive else 'not significantly > 0'}){guard_txt}, and {noise.text()} "
+              f"at mag 16 ({'significantly < 0' if noise.negative else 'not significantly < 0'})"
+              f"{_ci_note(min(lag.n, noise.n))}.")
     ours = f"lstm/dense−1: m8 ×{sp['wind_multiplier']:g} {lag.text()}; m16 {noise.text()}"
     return Verdict(10, *C10, ours, verdict, reason, values)
 
