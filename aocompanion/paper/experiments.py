@@ -38,6 +38,7 @@ from aocompanion.sim.config import SystemConfig, preset as system_preset
 from aocompanion.sim.loop import AOSystem, WindChange
 from aocompanion.sim.params import SimParams
 from aocompanion.sim.protocol import Controller
+from aocompanion.sim.wfs import photons_per_subaperture
 
 log = logging.getLogger(__name__)
 
@@ -361,8 +362,7 @@ def strehl_vs_magnitude(controllers, preset: str | ExperimentPreset = "quick", c
     ds = run_paired(cfg, params, controllers, steps=p.steps, switch_frame=p.switch_frame, batch=p.batch,
                     desc="Strehl vs magnitude", **kw)
     ds = _unstack(ds, "magnitude", mags, p.n_sims)
-    ds["photons_per_subap"] = ("magnitude", AOSystem.cached(cfg).photons_per_subaperture(
-        torch.tensor(mags)).numpy(), {"units": "photons/subaperture/frame"})
+    ds = label_photometry(ds)
     ds["magnitude"].attrs.update({"units": "mag", "long_name": "NGS R magnitude", "training_range": "8-16"})
     return ds.drop_vars([v for v in ("rms_nm", "open_loop_rms_nm", "command_max_nm") if v in ds])
 
@@ -561,6 +561,25 @@ def psd(controllers, preset="quick", cfg=None, magnitudes=(8.0, 16.0), direction
     return _points_to_dims(ds, keys, ["direction_deg", "magnitude"], 1).isel(sim=0)
 
 
+PHOTONS_ATTRS = {"units": "photons/subaperture/frame",
+                 "long_name": "WFS photons per full subaperture per frame at the NGS magnitude"}
+
+
+def label_photometry(ds: xr.Dataset) -> xr.Dataset:
+    """``photons_per_subap`` as a coordinate along whatever ``magnitude`` lies along (its own
+    dimension, a grid's ``point``, or a scalar), computed from the magnitudes and the system the
+    results record (``config_json``; the default system otherwise). Replaces the per-simulation
+    copy a run carries, which a reshaped grid would keep for its first point only."""
+    if "magnitude" not in ds.coords and "magnitude" not in ds.data_vars:
+        return ds.drop_vars("photons_per_subap", errors="ignore")
+    cfg = SystemConfig.from_json(ds.attrs["config_json"]) if "config_json" in ds.attrs else system_preset()
+    mag = ds["magnitude"]
+    ph = photons_per_subaperture(cfg, torch.tensor(np.array(mag.values, dtype=np.float64))).numpy()
+    return ds.drop_vars("photons_per_subap", errors="ignore").assign_coords(
+        photons_per_subap=(mag.dims, ph, PHOTONS_ATTRS))
+
+
 def save(ds: xr.Dataset, path) -> None:
-    """Write results as netCDF4 (h5netcdf; the scipy engine would mangle ints and bools)."""
-    ds.to_netcdf(path, engine="h5netcdf")
+    """Write results as netCDF4 (h5netcdf; the scipy engine would mangle ints and bools), the
+    photometry labelled along the magnitudes (:func:`label_photometry`)."""
+    label_photometry(ds).to_netcdf(path, engine="h5netcdf")
