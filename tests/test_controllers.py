@@ -20,7 +20,7 @@ def test_the_registry_declares_each_controller_once_with_its_family():
     assert set(controllers.names(from_start=True)) == {"integrator", "integrator_paper", "oracle", "lagged-oracle",
                                                        "dm-best-fit"}
     assert controllers.names("classical") == ("integrator", "integrator_opt", "integrator_paper", "persistence")
-    assert controllers.names(gain_reference=True) == ("integrator", "integrator_opt", "linear")
+    assert controllers.names(gain_reference=True) == ("integrator", "integrator_opt", "integrator_paper", "linear")
     assert claims.paper_networks() == ("dense", "lstm") and claims.linear_controllers() == controllers.names("linear")
     assert controllers.is_network("dense_closed_loop") and controllers.is_network("a_network_of_my_own")
     assert not controllers.is_network("oracle")

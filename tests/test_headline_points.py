@@ -50,3 +50,17 @@ def test_bad_points_are_refused():
         run_points(CTRLS, "smoke", points=("mag12",))
     with pytest.raises(ValueError, match="n_sims"):
         run_points(CTRLS, "smoke", n_sims=1)
+
+
+def test_networks_also_run_through_the_plain_reconstructor():
+    from aocompanion.paper import controllers as registry
+    from aocompanion.paper.headline_points import with_plain_reconstructor
+
+    ctrls = with_plain_reconstructor({"integrator": CTRLS["integrator"], "net": CTRLS["net"],
+                                      "integrator_paper": registry.entry("integrator_paper").build(None, {})})
+    assert list(ctrls) == ["integrator", "net", "integrator_paper", "net@plain"]  # only networks get a variant
+    ds = run_points(ctrls, "smoke", n_sims=2, points=("mag16",), progress=False)
+    s = ds.strehl_k.sel(point="mag16")
+    assert not np.array_equal(s.sel(controller="net@plain").values, s.sel(controller="net").values)
+    table, values = gains_table(ds)
+    assert "| mag16 | net@plain |" in table and "gain_vs_integrator_paper" in values["mag16"]["net@plain"]

@@ -156,7 +156,7 @@ _ENTRIES = [
                     artefact="gain_scan/gain_scan.nc", build=_optimised_integrator, gain_reference=True,
                     needs="gain scan (optimised integrator)"),
     ControllerEntry("integrator_paper", "classical", "paper's loop: POL integrator (g=0.35), plain D⁺", "#7f7f7f",
-                    linestyle="--", build=_integrator_paper, from_start=True),
+                    linestyle="--", build=_integrator_paper, from_start=True, gain_reference=True),
     ControllerEntry("persistence", "classical", "persistence ŝ(t+2)=s(t) (integrator g=1)", "#c49c94",
                     linestyle=":", build=_persistence),
     ControllerEntry("linear", "linear", "linear MMSE predictor", "#17becf", artefact="linear/linear.pt",

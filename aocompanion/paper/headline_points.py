@@ -27,12 +27,29 @@ from aocompanion.artefacts import paths
 from aocompanion.artefacts.machine import cpu_model
 from aocompanion.artefacts.outputs import check_output
 from aocompanion.paper import controllers as registry, experiments as E
+from aocompanion.control.plain_reconstructor import PlainReconstructor
 from aocompanion.paper.statistics import best_linear, paired_gain
 
 log = logging.getLogger(__name__)
 
 POINTS = {"mag16": {"magnitude": 16.0, "wind_multiplier": 1.0},
           "mag8_winds5": {"magnitude": 8.0, "wind_multiplier": 5.0}}
+
+
+# the suffix of a network driven through the plain pseudo-inverse of D (the paper's reconstructor)
+PLAIN_SUFFIX = "@plain"
+
+
+def with_plain_reconstructor(controllers: dict) -> dict:
+    """``controllers`` plus, for each network, the same network through the plain pseudo-inverse
+    of D (``<name>@plain``), to be read against ``integrator_paper``: the paper's kind of gain,
+    over an unregularised reconstructor. The modal linear predictors predict only the modes of
+    the regularised command matrix and are not run through it."""
+    out = dict(controllers)
+    for name, factory in controllers.items():
+        if registry.is_network(name):
+            out[name + PLAIN_SUFFIX] = lambda p, f=factory, n=name: PlainReconstructor(f(p), name=n + PLAIN_SUFFIX)
+    return out
 
 
 def run_points(controllers, preset: str = "medium", n_sims: int = 25, points=tuple(POINTS), **kw) -> xr.Dataset:
@@ -124,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
     if not [c for c in ctrls if registry.is_network(c)]:
         raise FileNotFoundError(f"--preset {args.preset}: no trained network in {paths.data_dir(args.preset) / 'models'} "
                                 f"(aoc reproduce --preset {args.preset} --only 02_training installs or trains them)")
+    ctrls = with_plain_reconstructor(ctrls)
     ds = run_points(ctrls, args.preset, args.n_sims, tuple(args.points), progress=not args.no_progress)
     ds.attrs["cpu"] = cpu_model()
     E.save(ds, out)
