@@ -20,6 +20,8 @@ import logging
 import shlex
 import sys
 
+from aocompanion.artefacts.provenance import VERSION, git_head
+
 # subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("aocompanion.cli.simulate", "run closed-loop simulations of the AO system"),
@@ -109,9 +111,16 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _version() -> str:
+    """``aoc <version>`` and the checkout's commit when run from one (``+dirty`` with local changes)."""
+    head = git_head()
+    return f"aoc {VERSION}" + (f" (commit {head[:12]}{'+dirty' if head.endswith('+dirty') else ''})" if head else "")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="aoc", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    parser.add_argument("-V", "--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for name, (module, help_) in COMMANDS.items():
         p = sub.add_parser(name, help=help_)
