@@ -28,11 +28,11 @@ from aocompanion.data.campaign import Campaign
 from aocompanion.data.generate import CampaignIncomplete, RandomWalkSimulator, generate
 from aocompanion.data.store import CHUNK_ARRAYS, FLAG, StoreError, StoreMismatchError, create_or_resume, open_store
 from aocompanion.sim.config import preset
+from tests.helpers import REPO
 
 # The failing simulator below is defined here; Dask workers must unpickle it by value.
 cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
-ROOT = Path(__file__).resolve().parents[1]
 CAMPAIGN = Campaign(n_sims=10, seed=11, sims_per_chunk=3, steps=200, burn_in=40, n_windows=3, window_frames=40)
 CFG = preset("gemini")
 SIM = RandomWalkSimulator(lose_lock_above=14.0)
@@ -195,7 +195,7 @@ SIGINT_SCRIPT = textwrap.dedent("""
 
 def test_sigint_then_resume(reference, client, tmp_path):
     path = tmp_path / "sigint.zarr"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen([sys.executable, "-c", SIGINT_SCRIPT, str(path), CAMPAIGN.to_json()], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:

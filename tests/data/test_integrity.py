@@ -31,8 +31,8 @@ from aocompanion.data.generate import RandomWalkSimulator, generate
 from aocompanion.data.samples import SPLITS, TrainingSamples
 from aocompanion.data.store import CHUNK_ARRAYS, FLAG, StoreError, open_store, write_chunk
 from aocompanion.sim.config import preset
+from tests.helpers import REPO
 
-ROOT = Path(__file__).resolve().parents[1]
 # chunk k holds simulations 3k .. 3k+2 (chunk 3: simulation 9 alone)
 CAMPAIGN = Campaign(n_sims=10, seed=11, sims_per_chunk=3, steps=200, burn_in=40, n_windows=3, window_frames=40)
 CFG = preset("gemini")
@@ -210,7 +210,7 @@ def test_a_second_writer_exits_naming_the_lock_and_its_pid(tmp_path, monkeypatch
     monkeypatch.setattr(gen, "AOSimulator", RandomWalkSimulator)
     path = tmp_path / "busy.zarr"
     holder = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(path)], stdin=subprocess.PIPE,
-                              stdout=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(ROOT)})
+                              stdout=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(REPO)})
     try:
         assert holder.stdout.readline().strip() == b"locked"
         rc = main(["dataset", "--preset", "smoke", "--out", str(path), "--workers", "0", "--no-progress"])
@@ -261,7 +261,7 @@ def test_ctrl_c_prints_one_line(tmp_path):
     script = tmp_path / "ctrl_c.py"
     script.write_text(CTRL_C)
     proc = subprocess.Popen([sys.executable, str(script), str(path)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(ROOT)},
+                            stderr=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(REPO)},
                             start_new_session=True)
     try:
         deadline = time.monotonic() + 120

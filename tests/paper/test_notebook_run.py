@@ -7,12 +7,12 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
 from aocompanion.artefacts import paths
 from aocompanion.paper import notebook_run
+from tests.helpers import REPO
 
 DEFAULTS = {"models": ("dense", "lstm"), "models_required": True, "n_sims": 5}
 
@@ -60,7 +60,7 @@ def test_papermill_with_a_string_for_a_list_stops_in_the_set_up_cell(home, tmp_p
     any simulation, and nothing is written over the preset's results."""
     import papermill
 
-    nb = Path(__file__).resolve().parent.parent / "notebooks" / "13_wind_speed.ipynb"
+    nb = REPO / "notebooks" / "13_wind_speed.ipynb"
     before = sorted(p.name for p in paths.results_dir("smoke").iterdir())
     with pytest.raises(papermill.PapermillExecutionError) as err:
         papermill.execute_notebook(str(nb), str(tmp_path / "out.ipynb"), parameters={"preset": "smoke", "models": "dense"},
