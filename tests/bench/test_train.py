@@ -12,20 +12,14 @@ import pytest
 
 from aocompanion.artefacts.machine import native_bf16
 from aocompanion.bench.train import cpu_model
-
-
-def _one_cpu() -> None:
-    """One CPU for the child: it times every core it may use, and two threads beside the other
-    test worker spin against each other."""
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+from tests.helpers import one_cpu
 
 
 def test_bench_train_quick_structure():
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     out = subprocess.run([sys.executable, "-m", "aocompanion.cli", "bench", "train", "--quick", "--json",
                           "--device", "cpu"], capture_output=True, text=True, check=True, env=env, timeout=300,
-                         preexec_fn=_one_cpu)
+                         preexec_fn=one_cpu)
     res = json.loads(out.stdout)
     assert set(res) == {"_meta", "cpu"}
     meta = res["_meta"]

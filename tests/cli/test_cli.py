@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 
 import pytest
 
 from aocompanion.cli import main
+from tests.helpers import one_cpu
 
 
 def test_simulate_json_has_the_contract_keys(capsys):
@@ -47,16 +47,9 @@ def test_simulate_rejects_bad_input_naming_the_parameter(argv, word, capsys):
     assert word in err, err
 
 
-def _one_cpu() -> None:
-    """Run the child on one CPU: a benchmark takes every core it may use, and two threads
-    beside the other test worker spin against each other (a quick bench took 205 s so)."""
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
-
-
 def test_bench_sim_quick_structure():
     out = subprocess.run([sys.executable, "-m", "aocompanion.cli", "bench", "sim", "--quick", "--json"],
-                         capture_output=True, text=True, check=True, preexec_fn=_one_cpu)
+                         capture_output=True, text=True, check=True, preexec_fn=one_cpu)
     res = json.loads(out.stdout)
     assert set(res["frames_per_s"]) == {"1", "64"} and all(v > 0 for v in res["frames_per_s"].values())
     assert res["device"] == "cpu"
