@@ -3,13 +3,13 @@ naming the problem, exits non-zero and leaves existing files untouched (issue 15
 
 from __future__ import annotations
 
-import hashlib
 import shutil
 from pathlib import Path
 
 import pytest
 
 from aocompanion.cli import COMMANDS, main
+from tests.helpers import file_hashes, one_line
 
 
 def _flip(path: Path, at: float = 0.6, n: int = 64) -> None:
@@ -40,11 +40,6 @@ def work(campaign, tmp_path_factory):
     (d / "a_file").write_text("not a directory")
     (d / "exists.nc").write_text("a result that must not be replaced by accident")
     return d
-
-
-def _tree(path: Path) -> dict[str, str]:
-    return {str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(path.rglob("*")) if p.is_file()}
 
 
 TRAIN = ["train", "--model", "dense", "--preset", "smoke", "--max-steps-per-epoch", "2", "--no-progress"]
@@ -118,7 +113,7 @@ def test_every_command_has_cases():
 
 @pytest.mark.parametrize("argv, word", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
 def test_one_line_non_zero_and_nothing_touched(argv, word, work, campaign, capsys):
-    before, before_campaign = _tree(work), _tree(campaign["dir"])
+    before, before_campaign = file_hashes(work), file_hashes(campaign["dir"])
     argv = [a.replace("{w}", str(work)) for a in argv]
     rc = main(argv)
     err = capsys.readouterr().err
@@ -129,6 +124,14 @@ def test_one_line_non_zero_and_nothing_touched(argv, word, work, campaign, capsy
     assert len(lines) == 1, err
     assert lines[0].startswith(f"{command}: "), err
     assert word in lines[0], err
-    assert _tree(work) == before
-    assert _tree(campaign["dir"]) == before_campaign
+    assert file_hashes(work) == before
+    assert file_hashes(campaign["dir"]) == before_campaign
     assert not any((work / n).exists() for n in ("new.zarr", "new.pt", "new", "new.ts"))
+
+
+@pytest.mark.parametrize("command", ["simulate", "dataset"])
+def test_seeds_have_one_range_everywhere(command, tmp_path, capsys):
+    """Before: ``--seed -1`` was accepted by simulate and refused by dataset."""
+    extra = ["--out", str(tmp_path / "s.zarr")] if command == "dataset" else []
+    assert main([command, "--seed", "-1", *extra]) == 2
+    assert "[0, 2**62]" in one_line(capsys.readouterr().err, command)

@@ -133,6 +133,22 @@ def test_controller_pads_batches_independently_and_round_trips(tmp_path):
         LinearPredictiveController(q).reset(_fake_context(n_slopes=14, n_act=6), 1)
 
 
+def test_a_damaged_linear_predictor_is_refused(tmp_path):
+    from aocompanion.control.linear import LinearPredictor
+
+    basis = torch.linalg.qr(torch.randn(12, 12, dtype=torch.float64))[0][:, :4]
+    lp = LinearPredictor(basis, torch.randn(4, 3, dtype=torch.float64), history=3, lead=2)
+    path = tmp_path / "linear.pt"
+    lp.save(path)
+    assert torch.equal(LinearPredictor.load(path).weights, lp.weights)
+    raw = bytearray(path.read_bytes())
+    i = raw.find(lp.weights.contiguous().numpy().tobytes()[:16])
+    raw[i:i + 8] = b"\x7f" * 8
+    path.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="sha256"):
+        LinearPredictor.load(path)
+
+
 @pytest.mark.slow
 def test_linear_predictor_on_simulator_beats_persistence_and_integrator_at_mag16(gemini):
     """Train on 16 POL-integrator runs (mags 8 and 16, 300 frames; 4 of them the validation

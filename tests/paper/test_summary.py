@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import xarray as xr
 
+from aocompanion.cli import main
 from aocompanion.paper.reproduce import write_summary
+from tests.helpers import one_line
 
 
 def test_summary_gains_are_paired_and_lost_lock_is_named(tmp_path, monkeypatch):
@@ -50,3 +52,29 @@ def test_summary_compares_each_network_with_the_best_linear_predictor(tmp_path, 
     g = np.array([2.0, 5.0, 8.0])
     half = stats.t.ppf(0.975, 2) * g.std(ddof=1) / np.sqrt(3)
     assert f"| 16 | adaptive (86.3) | {g.mean():+.1f} ± {half:.1f} |" in text, text
+
+
+def test_summary_only_without_results_is_an_error(tmp_path, monkeypatch, capsys):
+    """Before: a header-only summary and exit 0."""
+    monkeypatch.setenv("AOC_HOME", str(tmp_path))
+    assert main(["reproduce", "--preset", "smoke", "--summary-only"]) == 2
+    assert "no results" in one_line(capsys.readouterr().err, "reproduce")
+    assert not (tmp_path / "results" / "smoke" / "summary.md").exists()
+
+
+def test_a_paper_summary_does_not_replace_the_quick_one(tmp_path, monkeypatch, capsys):
+    """Before: paper's results lay at the top level with quick's, so ``--preset paper
+    --summary-only`` found the quick results and wrote over results/summary.md under the header
+    'preset paper'. Now paper has its own results/paper, where there are none: exit 2."""
+    monkeypatch.setenv("AOC_HOME", str(tmp_path))
+    top = tmp_path / "results"
+    top.mkdir()
+    (top / "11_strehl_vs_magnitude.nc").write_bytes(b"the quick preset's")
+    (top / "summary.md").write_text("quick summary\n")
+    assert main(["reproduce", "--preset", "paper", "--summary-only"]) == 2
+    assert "no results" in one_line(capsys.readouterr().err, "reproduce")
+    assert (top / "summary.md").read_text() == "quick summary\n"
+    from aocompanion.artefacts import paths
+
+    assert paths.results_dir("paper", create=False) == top / "paper"
+    assert paths.figures_dir("paper") == tmp_path / "figures" / "paper"

@@ -18,7 +18,8 @@ from torch.utils.data import Dataset
 from aocompanion.artefacts import machine as machine_module
 from aocompanion.sim.protocol import maps_to_slopes
 from aocompanion.train.checkpoint import CheckpointError, load_checkpoint
-from aocompanion.train.trainer import METRIC_COLUMNS, EpochSampler, TrainConfig, Trainer, native_bf16
+from aocompanion.train.trainer import METRIC_COLUMNS, EpochSampler, TrainConfig, Trainer, TrainingDiverged, native_bf16
+from tests.helpers import REPO, Toy, toy_trainer
 
 
 class WaveSamples(Dataset):
@@ -429,6 +430,24 @@ def test_corrupted_checkpoint_gives_a_clear_error(tmp_path):
         load_checkpoint(tmp_path / "missing.pt")
 
 
+def test_a_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path):
+    """Before: 'train L1 nan, best inf', exit 0 and a last.pt of NaN weights."""
+    toy_trainer(tmp_path, Toy()).fit()
+    good = (tmp_path / "last.pt").read_bytes()
+    t = toy_trainer(tmp_path, Toy(nan_at=20), epochs=2, checkpoint_every=0)
+    with pytest.raises(TrainingDiverged, match="diverged"):
+        t.fit(resume=True)
+    assert (tmp_path / "last.pt").read_bytes() == good  # the epoch-1 checkpoint, untouched
+    # saving every step: the checkpoints of the steps before the NaN batch are written (they are
+    # good), the diverged state never is
+    t = toy_trainer(tmp_path, Toy(nan_at=20), epochs=2, checkpoint_every=1)
+    with pytest.raises(TrainingDiverged, match="diverged"):
+        t.fit(resume=True)
+    ck = load_checkpoint(tmp_path / "last.pt")
+    assert all(torch.isfinite(v).all() for v in ck["model"].values())
+    assert ck["step"] < t.step + 1 and ck["epoch"] == 1
+
+
 def test_epoch_sampler_is_a_function_of_seed_and_epoch():
     a = EpochSampler(50, shuffle=True, seed=3)
     a.set_epoch(4)
@@ -469,8 +488,8 @@ def test_two_process_gloo_run_matches_rank_sharding(tmp_path, precision):
     script = tmp_path / "worker.py"
     script.write_text(textwrap.dedent(f"""
         import sys, torch
-        sys.path.insert(0, {os.path.dirname(__file__)!r})
-        from test_trainer import WaveSamples
+        sys.path.insert(0, {str(REPO)!r})
+        from tests.train.test_trainer import WaveSamples
         from aocompanion.train.trainer import TrainConfig, Trainer
         torch.set_num_threads(1)
         cfg = TrainConfig(kind="dense", model=dict(width=4, blocks=2, layers=2),
