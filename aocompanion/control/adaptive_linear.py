@@ -16,7 +16,7 @@ independent of the regressors' past, so the least-squares filter is the same. λ
 many frames of data (P starts at I / (prior_frames · var_k), var_k each mode's POL variance
 over the first H + lead frames), so the filter starts as the batch fit and moves off it as the
 run's own statistics accumulate. With λ = 1 and a vanishing prior the filter after N frames is
-the ordinary least-squares fit of those N pairs (``tests/test_adaptive_linear.py``).
+the ordinary least-squares fit of those N pairs (``tests/control/test_adaptive_linear.py``).
 
 Batch invariance: every operation is elementwise or a reduction over a per-simulation axis
 (no GEMM across simulations), so a simulation alone equals itself inside a batch.

@@ -5,7 +5,7 @@ parameter) on the history of POL slopes, through the command matrix M. ``a = (1,
 the POL "integrator" of gain 1 (the command is the newest POL reconstruction); a POL
 integrator of gain g is the infinite-tap filter a_k = g (1 − g)^k, which H taps truncate. It
 serves the finite-difference gradient check of the differentiable loop
-(``tests/test_differentiable_loop.py``) and as a baseline a fine-tune can start from.
+(``tests/sim/test_differentiable.py``) and as a baseline a fine-tune can start from.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ and in this process alike, and the thread-sensitive factorisations (the calibrat
 inverse, the atmosphere's extrusion matrices: ``torch.linalg`` solve / eigh) run under
 :func:`aocompanion.sim.batching.single_threaded` whatever the caller's thread count; the valid mask
 of a new store is computed single-threaded too. So a chunk's bytes do not depend on the number
-of workers, on the order of the chunks or on an interruption (``tests/test_store.py``, bitwise),
+of workers, on the order of the chunks or on an interruption (``tests/data/test_store.py``, bitwise),
 and ``workers=0`` gives the same bytes as the Dask workers (measured on the real simulator:
 bitwise equal with 2 torch threads in this process; the test requires only float32 rounding).
 ``torch_threads=None`` (leave the thread count) gives that up, as may an ``AOSystem`` the caller

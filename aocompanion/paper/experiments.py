@@ -252,7 +252,7 @@ def run_paired(cfg: SystemConfig, params: SimParams, controllers: Mapping[str, C
     shared_warmup : simulate the atmosphere once per batch for every controller and the
         warm-up frames once, forking the loop at the switch (``AOSystem.run_forked``; the same
         bits as one full run per controller, which ``shared_warmup=False`` runs:
-        tests/test_forked_runs.py).
+        tests/sim/test_forked_runs.py).
     """
     system = AOSystem.cached(cfg, device)
     B = params.batch

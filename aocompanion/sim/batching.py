@@ -20,7 +20,7 @@ they are not already (an input's alignment matters where the weight is a transpo
 output splits its work between threads otherwise than a lone GEMM does ([9, 20] @ [20, 16]
 differed at two threads, at any alignment), and for some shapes it runs another kernel even on
 one thread ([16, 218] @ [218, 1], aligned). The padded output, never contiguous, makes torch
-run one GEMM per simulation, each the call a simulation alone makes. ``tests/test_batching.py``
+run one GEMM per simulation, each the call a simulation alone makes. ``tests/sim/test_batching.py``
 checks the loop's shapes and their neighbours at 1 and 2 threads, alone against a fresh copy,
 on the machine it runs on.
 """

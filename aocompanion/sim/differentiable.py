@@ -31,7 +31,7 @@ at the science wavelength (rad², ``ScienceCamera.residual``): −log of the Mar
 optionally plus ``command_penalty`` × the mean squared command (nm²).
 
 Float64: :func:`in_dtype` casts a system's tensors, so a gradient check against finite
-differences can run in double precision (``tests/test_differentiable_loop.py``).
+differences can run in double precision (``tests/sim/test_differentiable.py``).
 """
 
 from __future__ import annotations

@@ -90,9 +90,9 @@ def normal(key: torch.Tensor, n: int, dtype: torch.dtype = torch.float32) -> tor
 # The second-order expansion alone, used before, gives a pmf whose chi-square excess over
 # 10**6 draws is ~27 at lam = 15 (detectable); the third-order terms and the midpoint term
 # -z / (24 sqrt(lam)) bring it to ~1 at 15 and ~4 at 12 (computed by integrating the map
-# over z). Tested in tests/test_rng.py: the uniforms' edge bit patterns and the extreme-u
+# over z). Tested in tests/sim/test_rng.py: the uniforms' edge bit patterns and the extreme-u
 # quantiles, mean and variance at lam from 1e-3 to 2000 on both sides of the switch, and the
-# pmf by chi-square at lam = 3 and 15; tests/test_wfs.py checks the sensor's photon counts
+# pmf by chi-square at lam = 3 and 15; tests/sim/test_wfs.py checks the sensor's photon counts
 # (per-pixel mean and variance) in both branches.
 POISSON_EXACT_BELOW = 12.0
 # Terms of the exact branch: at lam just below the switch P(X >= 39) < 1e-11, far below the

@@ -5,7 +5,7 @@ whose matrix products differ).
 Bit for bit for every controller built from the simulator's own products (``aocompanion.
 batching``: one aligned GEMM per simulation, whatever the CPU). The learned controllers' network
 runs in oneDNN, which picks other convolution kernels for other batch sizes, so there the
-guarantee is the stated 1e-5 relative (``tests/test_learned_controller.py``), with photon noise
+guarantee is the stated 1e-5 relative (``tests/control/test_learned.py``), with photon noise
 off: a last-bit change would otherwise flip single photons, which the comparison could not tell
 from a real batch dependence.
 """

@@ -19,7 +19,7 @@ N_ACT = 40
 SCALE = 0.2
 
 
-def _context(seed=0):  # as tests/test_learned_controller.py: an annular 16x16 grid, random D
+def _context(seed=0):  # as tests/control/test_learned.py: an annular 16x16 grid, random D
     g = torch.Generator().manual_seed(seed)
     c = torch.arange(16) - 7.5
     yy, xx = torch.meshgrid(c, c, indexing="ij")

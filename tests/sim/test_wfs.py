@@ -269,7 +269,7 @@ def _poisson_z_scores(lam, s1, s2, draws: int) -> dict[str, float]:
 def test_photon_counts_are_poisson_about_the_noise_free_spots(gemini, monkeypatch, mag):
     """The counts ``measure`` centroids are Poisson about the noise-free image of a
     structured wavefront, per pixel, in both branches of ``rng.poisson_from_uniform``
-    (exact CDF below lam = 12, Cornish–Fisher above; tests/test_rng.py checks the sampler on
+    (exact CDF below lam = 12, Cornish–Fisher above; tests/sim/test_rng.py checks the sampler on
     its own, this the sensor's use of it: image, flux scaling, per-simulation keys).
 
     1 000 draws of 204 subapertures × 64 pixels. Tolerances are 5 sigma of the statistics

@@ -1,5 +1,5 @@
 """The mirror-error metric of the trainer (train.mirror) against the pupil RMS of the mirror
-shape the error commands, computed directly (the route of tests/test_open_loop.py)."""
+shape the error commands, computed directly (the route of tests/train/test_open_loop.py)."""
 
 from __future__ import annotations
 
