@@ -1,5 +1,5 @@
 """Every ``aoc`` command, given a missing path, a damaged file or a bad value, prints one line
-naming the problem, exits non-zero and leaves existing files untouched (issue 15, item 2)."""
+naming the problem, exits non-zero and leaves existing files untouched."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The adaptive (RLS) linear predictor of issue 13: it converges to the batch least-squares fit
+"""The adaptive (RLS) linear predictor: it converges to the batch least-squares fit
 on stationary data (its batch invariance: tests/control/test_batch_invariance.py)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Campaign store integrity (issue 15): damaged chunks are found, named and rewritten; one writer
+"""Campaign store integrity: damaged chunks are found, named and rewritten; one writer
 at a time; a quiet Ctrl-C; stores written before chunk hashes.
 
 Damage is done to the files themselves, as a disk, a copy or a person would: 8 bytes flipped in

@@ -1,5 +1,5 @@
-"""A preset with shipped weights regenerates its figures without training (issue 12): after a
-retrain, ``aoc ship`` everything; then 01_campaign simulates only the campaign's first chunk and
+"""A preset with shipped weights regenerates its figures without training: after a retrain,
+``aoc ship`` everything; then 01_campaign simulates only the campaign's first chunk and
 02_training installs and checks the shipped files instead of training. Run on the smoke preset
 in a scratch AOC_HOME (the repository's own weights/ are not touched)."""
 

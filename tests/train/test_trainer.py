@@ -1,4 +1,4 @@
-"""Adversarial trainer: learning, the prior, resume, checkpoints (issue 4, points 2 and 3)."""
+"""Adversarial trainer: learning, the prior, resume, checkpoints."""
 
 from __future__ import annotations
 
