@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import xarray as xr
@@ -11,12 +9,12 @@ import xarray as xr
 from aocompanion.paper import experiments as E
 from aocompanion.sim.config import SystemConfig, preset
 from aocompanion.sim.wfs import photons_per_subaperture
+from tests.helpers import REPO
 
-ROOT = Path(__file__).resolve().parents[2]
-RESULTS = sorted(p for p in (ROOT / "results").rglob("*.nc") if "smoke" not in p.parts and "variants" not in p.parts)
+RESULTS = sorted(p for p in (REPO / "results").rglob("*.nc") if "smoke" not in p.parts and "variants" not in p.parts)
 
 
-@pytest.mark.parametrize("path", RESULTS, ids=lambda p: str(p.relative_to(ROOT / "results")))
+@pytest.mark.parametrize("path", RESULTS, ids=lambda p: str(p.relative_to(REPO / "results")))
 def test_photons_per_subaperture_lies_along_the_magnitudes(path):
     ds = xr.open_dataset(path, engine="h5netcdf")
     if "magnitude" not in ds.variables:
