@@ -7,7 +7,6 @@ import pytest
 
 
 def test_experiments_refuse_missing_controllers_unless_asked(tmp_path, monkeypatch):
-    """Before: a missing network, gain scan or linear predictor was skipped with a warning."""
     from aocompanion.paper import experiments
 
     monkeypatch.setenv("AOC_HOME", str(tmp_path))
@@ -16,4 +15,5 @@ def test_experiments_refuse_missing_controllers_unless_asked(tmp_path, monkeypat
     with pytest.raises(FileNotFoundError, match="trained model 'dense'"):
         experiments.preset_controllers("smoke", models=("dense",), baselines=False)
     ctrls = experiments.preset_controllers("smoke", models=("dense",), missing="skip")
-    assert set(ctrls) == {"integrator", "oracle", "dm-best-fit"}  # the references stay
+    # what needs no artefact stays: the integrators, persistence and the references
+    assert set(ctrls) == {"integrator", "integrator_paper", "persistence", "oracle", "dm-best-fit"}
