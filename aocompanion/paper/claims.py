@@ -79,6 +79,7 @@ import xarray as xr
 
 from aocompanion.artefacts import paths
 from aocompanion.paper import controllers
+from aocompanion.paper.error_budget import removable_share
 from aocompanion.paper.statistics import (
     CONFIDENCE,
     NO_CI,
@@ -128,7 +129,10 @@ class Verdict:
     number : 1..11; claim : short text; paper : the paper's number or statement;
     ours : our numbers as text (paired gains with 95 % CIs; where no number has an interval,
     "n=1, no CI" is said once in front); verdict : one of ``VERDICTS``; reason : one sentence
-    generated from the numbers; values : the raw numbers (JSON-able after ``_jsonable``).
+    generated from the numbers; values : the raw numbers (JSON-able after ``_jsonable``);
+    ceiling : what any controller could gain at the claim's deciding point, as text (the
+    zero-lag, noise-free oracle's paired gain over the integrator, and the share of the
+    removable error each network removes; :func:`_ceiling`), "" where the results lack it.
     """
 
     number: int
@@ -138,6 +142,7 @@ class Verdict:
     verdict: str
     reason: str
     values: dict = field(default_factory=dict)
+    ceiling: str = ""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "ours", _compact(self.ours))
@@ -240,6 +245,26 @@ C1 = (">55 % K-Strehl gain over the classical loop at magnitude 16",
       "> 55 % relative K-band Strehl gain over the POL integrator at NGS mag 16 (abstract)")
 
 
+def _ceiling(ds: xr.Dataset, nets, **at) -> tuple[Stat | None, dict[str, float], str]:
+    """The reachable ceiling at ``at``: the oracle's paired gain over the integrator (the most
+    any predictor of this loop could gain: zero lag, no noise) and, per network, the share of
+    the removable error it removes, (S − S_int) / (S_fit − S_int) on mean K Strehl, S_fit the
+    DM fitting limit (``dm-best-fit``; the oracle where the results predate it). (None, {}, "")
+    without an oracle."""
+    ctrls = _controllers(ds)
+    if "oracle" not in ctrls or "integrator" not in ctrls:
+        return None, {}, ""
+    s_int = _strehl(ds, "integrator", **at)
+    oracle = paired_gain(_strehl(ds, "oracle", **at), s_int)
+    top = "dm-best-fit" if "dm-best-fit" in ctrls else "oracle"
+    s_top = float(_strehl(ds, top, **at).mean())
+    share = {c: removable_share(float(_strehl(ds, c, **at).mean()), float(s_int.mean()), s_top) for c in nets}
+    text = (f"oracle {oracle.text()} over the integrator; removed share of the removable error "
+            f"(to {'the DM fitting limit' if top == 'dm-best-fit' else 'the oracle'}): "
+            + ", ".join(f"{c} {v:+.2f}" for c, v in share.items()))
+    return oracle, share, text
+
+
 def claim_01_faint_gain(preset: str) -> Verdict:
     """Claim 1, *a network*: the better of dense and lstm (higher mean gain) decides.
 
@@ -268,15 +293,22 @@ def claim_01_faint_gain(preset: str) -> Verdict:
     vs_lin = {c: paired_gain(_strehl(ds, c, **at), _strehl(ds, best_lin, **at)) for c in nets} if best_lin else {}
     threshold_ok = (b.lo if b.has_ci else b.mean) >= PAPER_FAINT_GAIN
     verdict = "holds" if threshold_ok else ("partly" if b.positive else "does not hold")
+    ceiling, share, ceiling_text = _ceiling(ds, nets, **at)
+    # the paper's number is out of reach when even the oracle's gain stays below it
+    unreachable = ceiling is not None and (ceiling.hi if ceiling.has_ci else ceiling.mean) < PAPER_FAINT_GAIN
     lock = float(s_int.mean())
     ph = _photons(ds, **at)
     lost = f", a loop that has lost lock (mean Strehl {100 * lock:.1f} %)" if lock < LOCK_STREHL else ""
     what = {"holds": f"reaches the paper's {100 * PAPER_FAINT_GAIN:.0f} %",
             "partly": f"is significantly positive but below the paper's {100 * PAPER_FAINT_GAIN:.0f} %",
             "does not hold": "is not significantly positive"}[verdict]
+    reach = (f" Not reachable as stated in this loop: the zero-lag, noise-free oracle gains only "
+             f"{ceiling.text()} over this integrator at mag 16, below the paper's "
+             f"{100 * PAPER_FAINT_GAIN:.0f} %; judged on the removable error instead, {best} removes "
+             f"{share[best]:+.2f} of it ({'some' if b.positive else 'none'})." if unreachable else "")
     reason = (f"The better network ({best}) gains {b.text()} over the integrator at mag 16"
               f"{f' ({ph:.2f} photons/subap/frame)' if ph is not None else ''}{lost}, which {what}"
-              f"{_ci_note(b.n)}.")
+              f"{_ci_note(b.n)}.{reach}")
     ours = _join([", ".join(f"{c} {g[c].text()}" for c in nets),
                   ("vs integrator_opt: " + ", ".join(f"{c} {vs_opt[c].text()}" for c in nets)) if vs_opt else "",
                   (f"vs best linear ({best_lin}): " + ", ".join(f"{c} {vs_lin[c].text()}" for c in nets)) if vs_lin else ""])
@@ -284,8 +316,10 @@ def claim_01_faint_gain(preset: str) -> Verdict:
               "integrator_mean_strehl": lock, "threshold": PAPER_FAINT_GAIN,
               "gain_vs_integrator": {c: g[c].as_dict() for c in nets},
               "gain_vs_integrator_opt": {c: v.as_dict() for c, v in vs_opt.items()},
-              "best_linear": best_lin, "gain_vs_best_linear": {c: v.as_dict() for c, v in vs_lin.items()}}
-    return Verdict(1, *C1, ours, verdict, reason, values)
+              "best_linear": best_lin, "gain_vs_best_linear": {c: v.as_dict() for c, v in vs_lin.items()},
+              "ceiling_gain_oracle_vs_integrator": None if ceiling is None else ceiling.as_dict(),
+              "removable_share": share, "reachable": None if ceiling is None else not unreachable}
+    return Verdict(1, *C1, ours, verdict, reason, values, ceiling_text)
 
 
 C2 = ("gains at every magnitude, bright stars included (servo lag)",
@@ -943,14 +977,15 @@ def claims_table(presets=("quick", "medium")) -> str:
             log.warning("presets %s and %s read the same results directory %s", p,
                         next(k for k, v in seen.items() if v == d), d)
         seen[p] = d
-    head = ["#", "claim", "paper"] + [h for p in presets for h in (f"ours ({p})", f"verdict ({p})")]
+    head = ["#", "claim", "paper"] + [h for p in presets
+                                      for h in (f"ours ({p})", f"ceiling ({p})", f"verdict ({p})")]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for i in range(len(CLAIMS)):
         first = cols[presets[0]][i]
         row = [str(first.number), first.claim, first.paper]
         for p in presets:
             v = cols[p][i]
-            row += [v.ours, f"**{v.verdict}** — {v.reason}"]
+            row += [v.ours, v.ceiling or "—", f"**{v.verdict}** — {v.reason}"]
         lines.append("| " + " | ".join(_cell(c) for c in row) + " |")
     return "\n".join(lines) + "\n"
 

@@ -123,6 +123,22 @@ def test_claim_1_judges_the_better_network(home):
     assert v.verdict == "holds" and v.values["better"] == "lstm"
 
 
+@pytest.mark.parametrize("oracle_factor, reachable", [(1.3, False), (1.9, True)])
+def test_claim_1_names_the_ceiling_and_says_when_the_papers_number_is_out_of_reach(home, oracle_factor, reachable):
+    ds = _mag_ds([1.05] * 4, [1.0] * 4)
+    ds["strehl_k"].loc[{"controller": "oracle"}] = ds.strehl_k.sel(controller="integrator") * oracle_factor
+    _save(home, "11_strehl_vs_magnitude", ds)
+    v = claims.claim_01_faint_gain("quick")
+    assert v.values["reachable"] is reachable
+    assert v.values["ceiling_gain_oracle_vs_integrator"]["mean"] == pytest.approx(oracle_factor - 1)
+    # no dm-best-fit here: the oracle is the top; dense gains 5 % of the integrator's Strehl
+    share = 0.05 / (oracle_factor - 1)
+    assert v.values["removable_share"]["dense"] == pytest.approx(share)
+    assert ("Not reachable as stated" in v.reason) is (not reachable)
+    assert v.ceiling.startswith("oracle +") and f"dense {share:+.2f}" in v.ceiling
+    assert v.verdict == "partly"  # the gain rule itself is unchanged
+
+
 def test_claim_2_every_magnitude_leaves_out_lost_lock(home):
     mags = (8.0, 12.0, 16.0, 18.0)
     integ = np.tile(BASE, (4, 1))
@@ -356,7 +372,8 @@ def test_table_and_dataset(home):
     _save(home, "11_strehl_vs_magnitude", _mag_ds([1.02, 1.04, 1.06, 1.08], [1.0] * 4))
     table = claims.claims_table(("quick", "medium"))
     lines = table.strip().splitlines()
-    assert lines[0] == "| # | claim | paper | ours (quick) | verdict (quick) | ours (medium) | verdict (medium) |"
+    assert lines[0] == ("| # | claim | paper | ours (quick) | ceiling (quick) | verdict (quick) | ours (medium) "
+                        "| ceiling (medium) | verdict (medium) |")
     assert len(lines) == 2 + 11
     assert "**partly**" in lines[2] and "**not run**" in lines[2]
     d = claims.claims_dataset("quick")
