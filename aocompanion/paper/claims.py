@@ -26,17 +26,19 @@ arithmetic is :mod:`aocompanion.paper.statistics`'s.
   says nothing about prediction; such points are named and left out where a rule says so.
 
 "The networks" are ``dense`` and ``lstm`` (both trained with the adversarial prior). A claim
-about *a network* is judged on the better of the two (higher mean gain); a claim about *the
-networks* needs both. Each function's docstring says which, and gives its rule.
+about *a network* is judged on the one fixed in advance for its magnitude (``judged_network``:
+the ConvLSTM where servo lag dominates, the dense CNN where noise does, as the paper assigns
+them), never the better of the two after the fact; a claim about *the networks* needs both. Each function's docstring says which, and gives its rule.
 
 Verdicts: ``holds`` / ``partly`` / ``does not hold``, or ``not run`` when the results file (or
 the controller or point a claim needs) is missing. The rules, in short (details per function):
 
 ====  ==========================================================================================
- 1    better network's gain over the integrator at mag 16: CI low ≥ +55 % holds; significantly
-      > 0 partly; else does not hold.
- 2    per magnitude with the integrator in lock, better network's gain significantly > 0: at
-      all holds, at some partly, at none does not hold.
+ 1    the dense network's gain over the integrator at mag 16: CI low ≥ +55 % holds; significantly
+      > 0 partly; else does not hold. The ceiling (the oracle's gain) is named; where it is
+      below +55 % the claim is "not reachable as stated" and read on the removable share.
+ 2    per magnitude with the integrator in lock, the judged network's gain significantly > 0:
+      at all holds, at some partly, at none does not hold.
  3    residual-variance improvement over the integrator, first vs last quarter after the switch:
       no-prior network's improvement significantly shrinks while the prior network's does not
       (or significantly less) → holds (both pairs, every magnitude); a time trend somewhere or
@@ -265,8 +267,32 @@ def _ceiling(ds: xr.Dataset, nets, **at) -> tuple[Stat | None, dict[str, float],
     return oracle, share, text
 
 
+# The network each "a network" claim is judged on, fixed in advance from the paper's own
+# statement (abstract, conclusions): the ConvLSTM where servo lag dominates, the dense CNN where
+# noise does. Our integrator's error budget (19_error_budget, winds x 1: temporal 366 nm^2 at
+# every magnitude; noise 219 nm^2 at magnitude 10, 944 at 12) puts the crossover between
+# magnitudes 10 and 12; it depends on the loop, not on any network's result.
+SERVO_LAG_BELOW_MAGNITUDE = 11.0
+
+
+def judged_network(magnitude: float) -> str:
+    """The paper's network a claim about *a network* is judged on at ``magnitude``:
+    ``lstm`` below :data:`SERVO_LAG_BELOW_MAGNITUDE` (servo lag dominates), ``dense`` above."""
+    return "lstm" if magnitude < SERVO_LAG_BELOW_MAGNITUDE else "dense"
+
+
+def _judged(nets: list[str], magnitude: float) -> tuple[str, str]:
+    """(the network to judge at ``magnitude``, a note when the results lack it and the other
+    one stands in)."""
+    fixed = judged_network(magnitude)
+    if fixed in nets:
+        return fixed, ""
+    return nets[0], f" ({fixed}, the network fixed for this magnitude, is not in the results; {nets[0]} stands in)"
+
+
 def claim_01_faint_gain(preset: str) -> Verdict:
-    """Claim 1, *a network*: the better of dense and lstm (higher mean gain) decides.
+    """Claim 1, *a network*: the dense CNN decides (fixed in advance: :func:`judged_network`;
+    the paper assigns the noise-dominated faint end to its feed-forward model).
 
     Paired gain over ``integrator`` at magnitude 16 (``11_strehl_vs_magnitude``).
     holds: its CI lower bound ≥ +55 %; partly: significantly > 0 but not that large;
@@ -284,7 +310,7 @@ def claim_01_faint_gain(preset: str) -> Verdict:
     at = {"magnitude": FAINT_MAGNITUDE}
     s_int = _strehl(ds, "integrator", **at)
     g = {c: paired_gain(_strehl(ds, c, **at), s_int) for c in nets}
-    best = highest(nets, lambda c: g[c].mean)
+    best, stand_in = _judged(nets, FAINT_MAGNITUDE)
     b = g[best]
     vs_opt = ({c: paired_gain(_strehl(ds, c, **at), _strehl(ds, "integrator_opt", **at)) for c in nets}
               if "integrator_opt" in _controllers(ds) else {})
@@ -306,13 +332,15 @@ def claim_01_faint_gain(preset: str) -> Verdict:
              f"{ceiling.text()} over this integrator at mag 16, below the paper's "
              f"{100 * PAPER_FAINT_GAIN:.0f} %; judged on the removable error instead, {best} removes "
              f"{share[best]:+.2f} of it ({'some' if b.positive else 'none'})." if unreachable else "")
-    reason = (f"The better network ({best}) gains {b.text()} over the integrator at mag 16"
+    reason = (f"The judged network ({best}, fixed in advance for the noise-dominated faint end{stand_in}) "
+              f"gains {b.text()} over the integrator at mag 16"
               f"{f' ({ph:.2f} photons/subap/frame)' if ph is not None else ''}{lost}, which {what}"
               f"{_ci_note(b.n)}.{reach}")
     ours = _join([", ".join(f"{c} {g[c].text()}" for c in nets),
                   ("vs integrator_opt: " + ", ".join(f"{c} {vs_opt[c].text()}" for c in nets)) if vs_opt else "",
                   (f"vs best linear ({best_lin}): " + ", ".join(f"{c} {vs_lin[c].text()}" for c in nets)) if vs_lin else ""])
-    values = {"magnitude": FAINT_MAGNITUDE, "photons_per_subap": ph, "n_sims": b.n, "better": best,
+    values = {"magnitude": FAINT_MAGNITUDE, "photons_per_subap": ph, "n_sims": b.n, "judged": best,
+              "better_after_the_fact": highest(nets, lambda c: g[c].mean),
               "integrator_mean_strehl": lock, "threshold": PAPER_FAINT_GAIN,
               "gain_vs_integrator": {c: g[c].as_dict() for c in nets},
               "gain_vs_integrator_opt": {c: v.as_dict() for c, v in vs_opt.items()},
@@ -327,10 +355,12 @@ C2 = ("gains at every magnitude, bright stars included (servo lag)",
 
 
 def claim_02_every_magnitude(preset: str) -> Verdict:
-    """Claim 2, *a network*: at each magnitude the better of dense and lstm decides.
+    """Claim 2, *a network*: at each magnitude the network fixed in advance for it decides
+    (:func:`judged_network`: the ConvLSTM where servo lag dominates, the dense CNN where noise
+    does), not the better of the two after the fact.
 
     Per magnitude of ``11_strehl_vs_magnitude`` where the integrator keeps lock (mean Strehl
-    ≥ 0.1): is the better network's paired gain over ``integrator`` significantly > 0?
+    ≥ 0.1): is the judged network's paired gain over ``integrator`` significantly > 0?
     holds: at all those magnitudes; partly: at some; does not hold: at none. The magnitudes
     where it fails and those left out (lost lock) are listed.
     """
@@ -347,7 +377,7 @@ def claim_02_every_magnitude(preset: str) -> Verdict:
             lost.append(m)
             continue
         g = {c: paired_gain(_strehl(ds, c, magnitude=m), s_int) for c in nets}
-        best = highest(nets, lambda c: g[c].mean)
+        best, _ = _judged(nets, m)
         per[m] = (best, g[best])
         if not g[best].positive:
             fails.append(m)
@@ -355,12 +385,13 @@ def claim_02_every_magnitude(preset: str) -> Verdict:
     verdict = _verdict_of(n_ok, len(per)) if per else "not run"
     n = next(iter(per.values()))[1].n if per else ds.sizes["sim"]
     fmt = ", ".join(f"{m:g}" for m in fails) or "none"
-    reason = (f"The better network's gain is significantly positive at {n_ok} of {len(per)} magnitudes "
+    reason = (f"The judged network's gain (lstm below mag {SERVO_LAG_BELOW_MAGNITUDE:g}, dense above: fixed in "
+              f"advance) is significantly positive at {n_ok} of {len(per)} magnitudes "
               f"with the integrator in lock (fails at: {fmt})"
               f"{'; left out, integrator lost lock: ' + ', '.join(f'{m:g}' for m in lost) if lost else ''}"
               f"{_ci_note(n)}.")
     ours = "; ".join(f"m{m:g} {b} {st.text()}" for m, (b, st) in per.items())
-    values = {"n_sims": n, "per_magnitude": {f"{m:g}": {"better": b, **st.as_dict()} for m, (b, st) in per.items()},
+    values = {"n_sims": n, "per_magnitude": {f"{m:g}": {"judged": b, **st.as_dict()} for m, (b, st) in per.items()},
               "fails": fails, "lost_lock": lost}
     return Verdict(2, *C2, ours, verdict, reason, values)
 

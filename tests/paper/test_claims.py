@@ -109,7 +109,7 @@ def test_claim_1_faint_gain_rule(home, factor, expected):
     _save(home, "11_strehl_vs_magnitude", _mag_ds(factor, [1.0, 1.0, 1.0, 1.0]))
     v = claims.claim_01_faint_gain("quick")
     assert v.verdict == expected, v.reason
-    assert v.values["better"] == "dense"
+    assert v.values["judged"] == "dense"
     assert v.values["best_linear"] == "adaptive"
     g = np.asarray(factor) - 1
     assert v.values["gain_vs_integrator"]["dense"]["mean"] == pytest.approx(g.mean())
@@ -117,10 +117,25 @@ def test_claim_1_faint_gain_rule(home, factor, expected):
     assert "dense " + claims.Stat.of(g).text() in v.ours
 
 
-def test_claim_1_judges_the_better_network(home):
+def test_claim_1_judges_the_network_fixed_in_advance_not_the_better_one(home):
+    # the ConvLSTM would reach +63 %, but the faint end is the dense network's (judged_network)
     _save(home, "11_strehl_vs_magnitude", _mag_ds([0.9] * 4, [1.60, 1.62, 1.64, 1.66]))
     v = claims.claim_01_faint_gain("quick")
-    assert v.verdict == "holds" and v.values["better"] == "lstm"
+    assert v.values["judged"] == "dense" and v.values["better_after_the_fact"] == "lstm"
+    assert v.verdict == "does not hold", v.reason
+
+
+def test_claim_2_judges_the_lstm_where_servo_lag_dominates_and_dense_where_noise_does(home):
+    mags = (8.0, 16.0)
+    up, down = [1.05] * 4, [0.95] * 4
+    # the better network at each magnitude is the "wrong" one: judged on the fixed ones, it fails
+    _save(home, "11_strehl_vs_magnitude", _mag_ds(np.vstack([up, down]), np.vstack([down, up]), mags))
+    v = claims.claim_02_every_magnitude("quick")
+    assert [v.values["per_magnitude"][k]["judged"] for k in ("8", "16")] == ["lstm", "dense"]
+    assert v.verdict == "does not hold", v.reason
+    (home / "results" / "11_strehl_vs_magnitude.nc").unlink()
+    _save(home, "11_strehl_vs_magnitude", _mag_ds(np.vstack([down, up]), np.vstack([up, down]), mags))
+    assert claims.claim_02_every_magnitude("quick").verdict == "holds"
 
 
 @pytest.mark.parametrize("oracle_factor, reachable", [(1.3, False), (1.9, True)])
@@ -145,13 +160,14 @@ def test_claim_2_every_magnitude_leaves_out_lost_lock(home):
     integ[3] = 0.05  # lost lock at 18: left out whatever the networks do there
     up = np.array([1.02, 1.03, 1.04, 1.05])
     dense = np.vstack([up, up, up, [0.5] * 4])
-    _save(home, "11_strehl_vs_magnitude", _mag_ds(dense, np.ones((4, 4)), mags, integ))
+    lstm = np.vstack([up, np.ones((3, 4))])  # mag 8 is judged on the ConvLSTM (judged_network)
+    _save(home, "11_strehl_vs_magnitude", _mag_ds(dense, lstm, mags, integ))
     v = claims.claim_02_every_magnitude("quick")
     assert v.verdict == "holds", v.reason
     assert v.values["lost_lock"] == [18.0] and v.values["fails"] == []
 
     dense[1] = [0.98, 1.02, 0.99, 1.01]  # not significant at 12
-    _save(home, "11_strehl_vs_magnitude", _mag_ds(dense, np.ones((4, 4)), mags, integ))
+    _save(home, "11_strehl_vs_magnitude", _mag_ds(dense, lstm, mags, integ))
     v = claims.claim_02_every_magnitude("quick")
     assert v.verdict == "partly" and v.values["fails"] == [12.0] and "fails at: 12" in v.reason
 
