@@ -15,6 +15,10 @@ arithmetic is :mod:`aocompanion.paper.statistics`'s.
   (``sd`` with ``ddof=1``). Differences of gains, of Strehl drops and of residual variances are
   handled the same way, per simulation first.
 * "significantly positive": the CI's lower bound is > 0 (negative: its upper bound < 0).
+  Where a claim combines several conditions (claims 2, 4, 5 and 6), each is significant only
+  after the Holm–Bonferroni correction over that claim's family of conditions
+  (``statistics.holm_positive``, one-sided at the intervals' 2.5 %), so "partly" (any of them)
+  is not a multiple-comparisons artefact.
 * with a single simulation (single-run figures, the smoke preset) there is no CI: the text
   says "n=1, no CI", "significant" falls back to the sign of the point estimate, and each
   reason says that the verdict rests on signs only.
@@ -88,6 +92,7 @@ from aocompanion.paper.statistics import (
     Stat,
     best_linear,
     highest,
+    holm_positive,
     paired_difference,
     paired_gain,
     relative_gain,
@@ -379,14 +384,14 @@ def claim_02_every_magnitude(preset: str) -> Verdict:
         g = {c: paired_gain(_strehl(ds, c, magnitude=m), s_int) for c in nets}
         best, _ = _judged(nets, m)
         per[m] = (best, g[best])
-        if not g[best].positive:
-            fails.append(m)
+    sig = holm_positive({m: st for m, (_, st) in per.items()})  # over the magnitudes
+    fails = [m for m in per if not sig[m]]
     n_ok = len(per) - len(fails)
     verdict = _verdict_of(n_ok, len(per)) if per else "not run"
     n = next(iter(per.values()))[1].n if per else ds.sizes["sim"]
     fmt = ", ".join(f"{m:g}" for m in fails) or "none"
     reason = (f"The judged network's gain (lstm below mag {SERVO_LAG_BELOW_MAGNITUDE:g}, dense above: fixed in "
-              f"advance) is significantly positive at {n_ok} of {len(per)} magnitudes "
+              f"advance) is significantly positive (Holm-corrected over the magnitudes) at {n_ok} of {len(per)} magnitudes "
               f"with the integrator in lock (fails at: {fmt})"
               f"{'; left out, integrator lost lock: ' + ', '.join(f'{m:g}' for m in lost) if lost else ''}"
               f"{_ci_note(n)}.")
@@ -534,9 +539,11 @@ def _sweep_claim(number: int, texts: tuple[str, str], preset: str, name: str, co
             continue
         res = _sweep(ds, coord, ref, stress, mag, nets)
         guard = {c: _prediction_guard(ds, c, magnitude=mag, **{coord: stress}) for c in nets}
-        # the gap only grows by prediction where the network also beats the high-gain baselines
-        met = {c: {"gap_grows": res[c]["gain_change"].positive and guard[c][0] is not False,
-                   "keeps": res[c]["drop_advantage"].positive} for c in nets}
+        # the conditions significant after Holm over the family of (network, condition); the gap
+        # only grows by prediction where the network also beats the high-gain baselines
+        holm = holm_positive({(c, k): res[c][k] for c in nets for k in ("gain_change", "drop_advantage")})
+        met = {c: {"gap_grows": holm[(c, "gain_change")] and guard[c][0] is not False,
+                   "keeps": holm[(c, "drop_advantage")]} for c in nets}
         values["per_magnitude"][f"{mag:g}"] = {
             "stress": stress, "lost_lock": skipped,
             "integrator_strehl_ref": res["integrator"]["strehl_ref"],
@@ -550,22 +557,22 @@ def _sweep_claim(number: int, texts: tuple[str, str], preset: str, name: str, co
         texts_out.append(f"m{mag:g} {label}{ref:g}→{label}{stress:g}: " + ", ".join(
             f"{c} {res[c]['gain_ref'].text()} → {res[c]['gain_stress'].text()}" for c in nets))
         if np.isclose(mag, BRIGHT_MAGNITUDE):
-            decided = (stress, skipped, res, met, guard)
+            decided = (stress, skipped, res, met, guard, holm)
     if decided is None:
         return Verdict(number, *texts, "; ".join(texts_out) or "—", "not run",
                        f"no magnitude-8 point with the integrator in lock beyond {label}{ref:g} in {name}", values)
-    stress, skipped, res, met, guard = decided
+    stress, skipped, res, met, guard, holm = decided
     n_true = sum(v for c in nets for v in met[c].values())
     verdict = _verdict_of(n_true, 2 * len(paper_networks())) if len(nets) == len(paper_networks()) else (
         "partly" if n_true else "does not hold")
-    sig = "significantly " if int(ds.sizes["sim"]) > 1 else ""
+    sig = "significantly (Holm over the four) " if int(ds.sizes["sim"]) > 1 else ""
     detail = ", ".join(f"{c}: gain change {res[c]['gain_change'].text()} "
-                       f"({'' if res[c]['gain_change'].positive else 'not '}{sig}> 0), integrator's Strehl drop − {c}'s "
+                       f"({'' if holm[(c, 'gain_change')] else 'not '}{sig}> 0), integrator's Strehl drop − {c}'s "
                        f"{res[c]['drop_advantage'].text(100, ' pp')} ({'' if met[c]['keeps'] else 'not '}{sig}> 0)"
                        for c in nets)
     skip = f" ({', '.join(f'{label}{v:g}' for v in skipped)} left out: integrator lost lock)" if skipped else ""
     high_gain = [f"{c} ({guard[c][1]})" for c in nets
-                 if guard[c][0] is False and res[c]["gain_change"].positive]
+                 if guard[c][0] is False and holm[(c, "gain_change")]]
     high_gain_txt = (f"; a growing gap that does not beat the high-gain baselines at {label}{stress:g} is what a "
                      f"higher loop gain buys, not prediction, and is not counted: {', '.join(high_gain)}"
                      if high_gain else "")
@@ -625,13 +632,14 @@ def _beats(number: int, texts: tuple[str, str], preset: str, name: str, what: st
         s_int = _strehl(ds, "integrator", magnitude=m)
         for c in nets:
             res[(m, c)] = paired_gain(_strehl(ds, c, magnitude=m), s_int)
-    n_true = sum(st.positive for st in res.values())
+    sig = holm_positive(res)  # over the (magnitude, network) conditions
+    n_true = sum(sig.values())
     verdict = _verdict_of(n_true, len(ds.magnitude) * len(paper_networks())) if len(nets) == len(paper_networks()) else (
         "partly" if n_true else "does not hold")
-    losers = [f"{c} at mag {m:g}" for (m, c), st in res.items() if not st.positive]
+    losers = [f"{c} at mag {m:g}" for (m, c) in res if not sig[(m, c)]]
     n = int(ds.sizes["sim"])
     reason = (f"{what}: {n_true} of {len(res)} (network, magnitude) gains over the integrator are "
-              f"{'significantly ' if n > 1 else ''}positive"
+              f"{'significantly (Holm-corrected) ' if n > 1 else ''}positive"
               f"{' (not: ' + ', '.join(losers) + ')' if losers else ''}{_ci_note(n)}.")
     ours = "; ".join(f"m{m:g} {c} {st.text()}" for (m, c), st in res.items())
     values = {"n_sims": n, "gain_vs_integrator": {f"{m:g}": {c: res[(m, c)].as_dict() for c in nets}

@@ -93,6 +93,18 @@ class Stat:
         """Significantly < 0: the CI's upper bound is < 0 (n = 1: the sign of the estimate)."""
         return self.hi < 0 if self.has_ci else self.mean < 0
 
+    @property
+    def p_positive(self) -> float:
+        """One-sided p-value of "mean > 0" (Student t, n − 1 degrees of freedom, the standard
+        error the interval was built from); NaN when n = 1. ``positive`` is ``p_positive <
+        (1 − CONFIDENCE) / 2``."""
+        if not self.has_ci:
+            return math.nan
+        se = (self.hi - self.lo) / (2 * t_quantile(self.n))
+        if se == 0:
+            return 0.0 if self.mean > 0 else 1.0
+        return float(stats.t.sf(self.mean / se, self.n - 1))
+
     def text(self, scale: float = 100.0, unit: str = " %", digits: int = 1) -> str:
         """``+3.1 % [+1.2, +5.0]`` (gains as fractions, shown in % by default); with n = 1 the
         estimate followed by :data:`NO_CI`."""
@@ -104,6 +116,25 @@ class Stat:
 
     def as_dict(self) -> dict:
         return {"mean": self.mean, "ci_low": self.lo, "ci_high": self.hi, "n": self.n}
+
+
+def holm_positive(family: Mapping, alpha: float = (1 - CONFIDENCE) / 2) -> dict:
+    """Which of ``family``'s :class:`Stat` s are significantly > 0 after the Holm–Bonferroni
+    correction over the family (one-sided, familywise level ``alpha``; the default matches the
+    intervals' own one-sided level, so a family of one is ``Stat.positive``).
+
+    Holm's step-down: sort the p-values ascending, reject while ``p_(k) ≤ alpha / (m − k)``
+    (k = 0, 1, ...), stop at the first that fails. Stats with n = 1 have no p-value and keep
+    their sign rule (the claims say so: signs only). Returns {key: bool} in ``family``'s order.
+    """
+    out = {k: bool(s.positive) for k, s in family.items() if not s.has_ci}
+    tested = sorted(((s.p_positive, k) for k, s in family.items() if s.has_ci), key=lambda pk: pk[0])
+    m = len(tested)
+    rejecting = True
+    for i, (p, k) in enumerate(tested):
+        rejecting = rejecting and p <= alpha / (m - i)
+        out[k] = rejecting
+    return {k: out[k] for k in family}
 
 
 def _paired(a, b, what: str = "samples") -> tuple[np.ndarray, np.ndarray]:

@@ -457,3 +457,18 @@ def test_claim_10_the_lstm_must_beat_the_high_gain_baselines_at_the_servo_lag_po
     v = claims.claim_10_lstm_vs_dense("quick")
     assert v.verdict == "partly" and "high-gain effect" in v.reason, v.reason
     assert v.values["servo_lag_point"]["lstm_beats_high_gain_baselines"] is False
+
+
+def test_claim_6_one_marginal_condition_of_four_is_not_significant_after_holm(home):
+    marginal, null = 1 + np.array([0.01, 0.02, 0.03, 0.04]), 1 + np.array([-0.02, 0.01, 0.0, -0.01])
+    coords = {"magnitude": [8.0, 16.0], "sim": np.arange(4)}
+    integ = np.tile(BASE, (2, 1))
+    ds = _strehl_ds({"integrator": integ, "dense": integ * np.vstack([marginal, null]), "lstm": integ * null},
+                    ("magnitude", "sim"), coords)
+    _save(home, "15_changing_wind", ds)
+    v = claims.claim_06_changing_wind("quick")
+    # alone, dense at mag 8 is significant (CI low > 0); one of four, it is not (Holm)
+    assert claims.paired_gain(ds.strehl_k.sel(controller="dense", magnitude=8.0).values,
+                              integ[0]).positive
+    assert v.verdict == "does not hold", v.reason
+    assert "Holm" in v.reason

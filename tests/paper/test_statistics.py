@@ -92,3 +92,19 @@ def test_the_callers_use_this_module():
     assert claims.paired_gain is S.paired_gain and claims.Stat is S.Stat
     assert claims.CONFIDENCE == S.CONFIDENCE == 0.95 and claims.NO_CI is S.NO_CI
     assert headline_points.paired_gain is S.paired_gain and headline_points.best_linear is S.best_linear
+
+
+def test_holm_corrects_a_family_and_a_family_of_one_is_the_interval_rule():
+    from aocompanion.paper.statistics import holm_positive
+
+    Stat = S.Stat
+    marginal = Stat.of([0.01, 0.02, 0.03, 0.04])   # t = 3.87 on 3 dof: one-sided p = 0.015
+    strong = Stat.of([0.50, 0.51, 0.52, 0.53])     # p ~ 1e-6
+    null = Stat.of([-0.02, 0.01, 0.0, -0.01])
+    assert marginal.positive and 0.01 < marginal.p_positive < 0.02
+    assert holm_positive({"m": marginal}) == {"m": True}  # alone: the CI rule
+    # four conditions: the marginal one fails alpha/3 = 0.0083 once the strong one is rejected
+    out = holm_positive({"a": marginal, "b": strong, "c": null, "d": null})
+    assert out == {"a": False, "b": True, "c": False, "d": False}
+    single = Stat.of([0.3])  # n = 1: no p-value, the sign rule
+    assert holm_positive({"x": single, "a": marginal}) == {"x": True, "a": True}
