@@ -3,6 +3,7 @@ runs from."""
 
 from __future__ import annotations
 
+import datetime
 import re
 import subprocess
 
@@ -29,3 +30,31 @@ def git_head() -> str | None:
     if not COMMIT.fullmatch(head):
         return None
     return head + ("+dirty" if dirty else "")
+
+
+# what every results file cites (CF ``references``)
+PAPER_REFERENCE = ("Swanson R., Lamb M., Correia C. M., Sivanandam S., Kutulakos K., 2021, MNRAS, 'Closed Loop "
+                   "Predictive Control of Adaptive Optics Systems with Convolutional Neural Networks', "
+                   "arXiv:2103.06327")
+CONVENTIONS = "CF-1.10"
+
+
+def source() -> str:
+    """CF ``source``: the code that made a file, ``aocompanion <version> (commit <sha>[+dirty])``."""
+    head = git_head()
+    return f"aocompanion {VERSION}" + (f" (commit {head})" if head else " (not a git checkout)")
+
+
+def cf_attributes(attrs: dict, title: str, what: str) -> dict:
+    """``attrs`` with the CF global attributes a results file carries: ``Conventions``,
+    ``title``, ``source``, ``references`` and ``history``, to which one dated line is appended,
+    ``<UTC time>: <what> with <source>`` (CF: the newest last). Existing keys other than
+    ``history`` are replaced."""
+    now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    src = source()
+    line = f"{now}: {what} with {src}"
+    history = attrs.get("history")
+    out = dict(attrs)
+    out.update({"Conventions": CONVENTIONS, "title": title, "source": src, "references": PAPER_REFERENCE,
+                "history": f"{history}\n{line}" if history else line})
+    return out

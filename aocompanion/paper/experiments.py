@@ -27,7 +27,7 @@ import xarray as xr
 from tqdm.auto import tqdm
 
 from aocompanion.artefacts import paths
-from aocompanion.artefacts.provenance import VERSION as __version__
+from aocompanion.artefacts.provenance import VERSION as __version__, cf_attributes
 from aocompanion.control.integrator import POLIntegrator
 from aocompanion.control.learned import controller_runtime, load_controller
 from aocompanion.control.reference import Oracle
@@ -579,7 +579,30 @@ def label_photometry(ds: xr.Dataset) -> xr.Dataset:
         photons_per_subap=(mag.dims, ph, PHOTONS_ATTRS))
 
 
-def save(ds: xr.Dataset, path) -> None:
-    """Write results as netCDF4 (h5netcdf; the scipy engine would mangle ints and bools), the
-    photometry labelled along the magnitudes (:func:`label_photometry`)."""
-    label_photometry(ds).to_netcdf(path, engine="h5netcdf")
+# units of the coordinates and variables the figures share, where a results file lacks them
+# (string labels such as ``controller`` carry none: CF units are for numbers)
+DEFAULT_UNITS = {"sim": "1", "seed": "1", "magnitude": "mag", "magnitude_lo": "mag", "magnitude_hi": "mag",
+                 "wind_multiplier": "1", "direction_deg": "degree", "r0_m": "m", "L0_m": "m", "frame": "1",
+                 "n_samples": "1", "strehl_k": "1", "run_strehl_k": "1", "term_strehl": "1", "epoch": "1",
+                 "controller_strehl_k": "1", "removable_fraction": "1", "integrator_gain": "1"}
+
+
+def label_results(ds: xr.Dataset, title: str, what: str) -> xr.Dataset:
+    """``ds`` as a results file carries it: the photometry along the magnitudes
+    (:func:`label_photometry`), :data:`DEFAULT_UNITS` where a numeric variable lacks units, and
+    the CF global attributes (``provenance.cf_attributes``: Conventions, title, source with the
+    code commit, references, history)."""
+    ds = label_photometry(ds)
+    for name in ds.variables:
+        v = ds[name]
+        if "units" not in v.attrs and name in DEFAULT_UNITS and v.dtype.kind in "biuf":
+            ds[name].attrs["units"] = DEFAULT_UNITS[name]
+    return ds.assign_attrs(cf_attributes(dict(ds.attrs), title, what))
+
+
+def save(ds: xr.Dataset, path, title: str | None = None) -> None:
+    """Write results as netCDF4 (h5netcdf; the scipy engine would mangle ints and bools),
+    labelled (:func:`label_results`; ``title`` defaults to the file's name)."""
+    path = Path(path)
+    label_results(ds, title or f"aocompanion results: {path.stem}", f"{path.name} written").to_netcdf(
+        path, engine="h5netcdf")

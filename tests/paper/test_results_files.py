@@ -40,3 +40,15 @@ def test_label_photometry_replaces_a_grids_first_point_copy():
     assert out["photons_per_subap"].dims == ("magnitude",)
     ratio = float(out.photons_per_subap[0] / out.photons_per_subap[1])
     assert ratio == pytest.approx(10 ** (0.4 * 8.0), rel=1e-12)  # 8 magnitudes apart
+
+
+@pytest.mark.parametrize("path", RESULTS, ids=lambda p: str(p.relative_to(ROOT / "results")))
+def test_results_files_carry_cf_attributes_and_units(path):
+    ds = xr.open_dataset(path, engine="h5netcdf")
+    for key in ("Conventions", "title", "source", "references", "history"):
+        assert ds.attrs.get(key), f"global attribute {key} missing"
+    assert ds.attrs["Conventions"].startswith("CF-") and "arXiv:2103.06327" in ds.attrs["references"]
+    assert "aocompanion" in ds.attrs["source"] and "/" not in ds.attrs["history"].split(" with ")[0][20:]
+    # numbers carry units; string labels (controller names, bins) are not quantities
+    missing = [v for v in ds.variables if ds[v].dtype.kind in "biuf" and "units" not in ds[v].attrs]
+    assert not missing, f"no units on {missing}"
