@@ -42,7 +42,7 @@ def test_label_photometry_replaces_a_grids_first_point_copy():
     assert ratio == pytest.approx(10 ** (0.4 * 8.0), rel=1e-12)  # 8 magnitudes apart
 
 
-@pytest.mark.parametrize("path", RESULTS, ids=lambda p: str(p.relative_to(ROOT / "results")))
+@pytest.mark.parametrize("path", RESULTS, ids=lambda p: str(p.relative_to(REPO / "results")))
 def test_results_files_carry_cf_attributes_and_units(path):
     ds = xr.open_dataset(path, engine="h5netcdf")
     for key in ("Conventions", "title", "source", "references", "history"):
