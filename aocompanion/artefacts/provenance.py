@@ -13,18 +13,22 @@ VERSION = "0.1.0"  # the package's version (pyproject.toml reads it from here)
 
 COMMIT = re.compile(r"[0-9a-f]{40}")
 
+# what "+dirty" looks at: the code that computes, not the outputs it writes (results, figures
+# and weights are tracked too, and a run rewrites them as it goes)
+CODE_PATHS = ("aocompanion", "notebooks", "tools", "pyproject.toml", "environment.lock")
+
 
 def git_head() -> str | None:
     """``git rev-parse HEAD`` of the repository root, with ``+dirty`` appended when tracked
-    files differ from it; None when the root is not a git checkout (an installed package)."""
+    code (:data:`CODE_PATHS`) differs from it; None when the root is not a git checkout (an installed package)."""
     root = paths.root()
     if not (root / ".git").exists():  # not a parent directory's repository
         return None
     try:
         head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
                               timeout=30, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=30, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--",
+                                *CODE_PATHS], capture_output=True, text=True, timeout=30, check=True).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None
     if not COMMIT.fullmatch(head):
