@@ -341,7 +341,7 @@ def generate(path: str | os.PathLike, campaign: Campaign, cfg: Any, *, simulator
 
 def _generate(path, campaign, cfg, simulator, workers, scheduler, client, device, torch_threads,
               progress) -> GenerateReport:
-    from tqdm.auto import tqdm
+    from aocompanion.artefacts.progress import tqdm
 
     store = prepare(path, campaign, cfg, simulator)
     damaged, adopted = check_and_repair(store)

@@ -29,8 +29,8 @@ from __future__ import annotations
 
 import numpy as np
 import xarray as xr
-from tqdm.auto import tqdm
 
+from aocompanion.artefacts.progress import tqdm
 from aocompanion.control.integrator import POLIntegrator
 from aocompanion.control.reference import DMBestFit, LaggedOracle, Oracle
 from aocompanion.sim.loop import AOSystem

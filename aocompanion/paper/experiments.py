@@ -24,9 +24,9 @@ from typing import Callable, Mapping
 import numpy as np
 import torch
 import xarray as xr
-from tqdm.auto import tqdm
 
 from aocompanion.artefacts import paths
+from aocompanion.artefacts.progress import tqdm
 from aocompanion.artefacts.provenance import VERSION as __version__, cf_attributes
 from aocompanion.control.integrator import POLIntegrator
 from aocompanion.control.learned import controller_runtime, load_controller

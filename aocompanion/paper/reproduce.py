@@ -161,7 +161,7 @@ def _reproduce(preset: str, only: list[str] | None, progress: bool, retrain: boo
     from concurrent.futures import ThreadPoolExecutor, wait
 
     import papermill
-    from tqdm.auto import tqdm
+    from aocompanion.artefacts.progress import tqdm
 
     out_dir = paths.results_dir(preset) / "notebooks"
     out_dir.mkdir(parents=True, exist_ok=True)

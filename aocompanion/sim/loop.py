@@ -20,8 +20,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 import xarray as xr
-from tqdm.auto import tqdm
 
+from aocompanion.artefacts.progress import tqdm
 from aocompanion.artefacts.provenance import VERSION as __version__
 from aocompanion.sim import kernels
 from aocompanion.sim.atmosphere import LayeredAtmosphere

@@ -235,7 +235,7 @@ class ClosedLoopTrainer(TrainingRun):
         """Train to ``config.epochs``; ``resume`` True / "if-present" continues ``last.pt``;
         ``overwrite``: a new run replaces the run files already in ``out_dir``.
         ``stop_after_updates``: stop (as if killed) after that many updates of this call."""
-        from tqdm.auto import tqdm
+        from aocompanion.artefacts.progress import tqdm
 
         self.start(resume, overwrite)
         self.out_dir.mkdir(parents=True, exist_ok=True)

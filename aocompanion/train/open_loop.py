@@ -21,9 +21,9 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 from torch import nn
-from tqdm.auto import tqdm
 
 from aocompanion.artefacts import paths
+from aocompanion.artefacts.progress import tqdm
 from aocompanion.models import ConvLSTMPredictor
 
 log = logging.getLogger(__name__)

@@ -947,7 +947,7 @@ def plateau_schedule(scores: list[float], patience: int | None, min_improvement:
 def _progress(total: int, desc: str, enabled: bool):
     if not enabled:
         return None
-    from tqdm.auto import tqdm
+    from aocompanion.artefacts.progress import tqdm
 
     return tqdm(total=total, desc=desc, unit="step", leave=False, dynamic_ncols=True)
 
