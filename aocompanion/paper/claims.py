@@ -117,6 +117,7 @@ LOCK_STREHL = 0.1  # below this mean K Strehl the POL integrator has lost lock
 FAINT_MAGNITUDE = 16.0
 BRIGHT_MAGNITUDE = 8.0
 PAPER_FAINT_GAIN = 0.55  # "> 55 %" at magnitude 16
+PAPER_INTEGRATOR_FAINT_STREHL = 0.42  # the paper's integrator at magnitude 16 (its Fig. 7)
 LAYERS_MARGIN = 0.01  # 1 percentage point of gain: claim 7
 L0_TOLERANCE = 0.02  # 2 percentage points of gain spread across L0: claim 8
 PSD_WEDGE_DEG = 20.0  # half-width of the along/across wedges: claim 9
@@ -295,6 +296,26 @@ def _judged(nets: list[str], magnitude: float) -> tuple[str, str]:
     return nets[0], f" ({fixed}, the network fixed for this magnitude, is not in the results; {nets[0]} stands in)"
 
 
+def _integrator_like_papers(ds: xr.Dataset, net: str) -> dict | None:
+    """Where our integrator's mean K Strehl falls to the paper's integrator's at magnitude 16
+    (:data:`PAPER_INTEGRATOR_FAINT_STREHL`): the magnitude, interpolated linearly between the
+    simulated ones, and ``net``'s paired gain at the nearest simulated magnitude. None when the
+    integrator never falls that low in the results, or ``net`` is missing."""
+    if net not in _controllers(ds) or "magnitude" not in ds.dims or ds.sizes["magnitude"] < 2:
+        return None
+    mags = np.sort(ds.magnitude.values.astype(float))
+    s = np.array([float(_strehl(ds, "integrator", magnitude=m).mean()) for m in mags])
+    below = np.nonzero(s <= PAPER_INTEGRATOR_FAINT_STREHL)[0]
+    if below.size == 0 or below[0] == 0:
+        return None
+    i = below[0]  # first magnitude at or below the paper's Strehl; interpolate from the one before
+    m42 = mags[i - 1] + (s[i - 1] - PAPER_INTEGRATOR_FAINT_STREHL) / (s[i - 1] - s[i]) * (mags[i] - mags[i - 1])
+    near = float(mags[np.argmin(np.abs(mags - m42))])
+    gain = paired_gain(_strehl(ds, net, magnitude=near), _strehl(ds, "integrator", magnitude=near))
+    return {"magnitude_interpolated": float(m42), "magnitude": near, "integrator_strehl": float(
+        _strehl(ds, "integrator", magnitude=near).mean()), "gain": gain}
+
+
 def claim_01_faint_gain(preset: str) -> Verdict:
     """Claim 1, *a network*: the dense CNN decides (fixed in advance: :func:`judged_network`;
     the paper assigns the noise-dominated faint end to its feed-forward model).
@@ -325,6 +346,11 @@ def claim_01_faint_gain(preset: str) -> Verdict:
     threshold_ok = (b.lo if b.has_ci else b.mean) >= PAPER_FAINT_GAIN
     verdict = "holds" if threshold_ok else ("partly" if b.positive else "does not hold")
     ceiling, share, ceiling_text = _ceiling(ds, nets, **at)
+    # the paper's classical loop: the plain pseudo-inverse integrator, where the results have it
+    vs_paper = ({c: paired_gain(_strehl(ds, c, **at), _strehl(ds, "integrator_paper", **at)) for c in nets}
+                if "integrator_paper" in _controllers(ds) else {})
+    # where our integrator is as good as the paper's at magnitude 16 (42 % K Strehl)
+    like_paper = _integrator_like_papers(ds, best)
     # the paper's number is out of reach when even the oracle's gain stays below it
     unreachable = ceiling is not None and (ceiling.hi if ceiling.has_ci else ceiling.mean) < PAPER_FAINT_GAIN
     lock = float(s_int.mean())
@@ -341,7 +367,19 @@ def claim_01_faint_gain(preset: str) -> Verdict:
               f"gains {b.text()} over the integrator at mag 16"
               f"{f' ({ph:.2f} photons/subap/frame)' if ph is not None else ''}{lost}, which {what}"
               f"{_ci_note(b.n)}.{reach}")
+    paper_txt = ""
+    if vs_paper:
+        s_paper = float(_strehl(ds, "integrator_paper", **at).mean())
+        paper_txt = (f" Against the paper's kind of classical loop (integrator_paper, the plain pseudo-inverse: "
+                     f"{100 * s_paper:.1f} % K Strehl here against our integrator's {100 * lock:.1f} %), "
+                     f"{best} gains {vs_paper[best].text()}.")
+    if like_paper:
+        paper_txt += (f" Our integrator falls to the paper's {100 * PAPER_INTEGRATOR_FAINT_STREHL:.0f} % at magnitude "
+                      f"≈ {like_paper['magnitude_interpolated']:.1f}; at {like_paper['magnitude']:g}, the nearest "
+                      f"simulated, {best} gains {like_paper['gain'].text()} over it.")
+    reason += paper_txt
     ours = _join([", ".join(f"{c} {g[c].text()}" for c in nets),
+                  ("vs integrator_paper: " + ", ".join(f"{c} {vs_paper[c].text()}" for c in nets)) if vs_paper else "",
                   ("vs integrator_opt: " + ", ".join(f"{c} {vs_opt[c].text()}" for c in nets)) if vs_opt else "",
                   (f"vs best linear ({best_lin}): " + ", ".join(f"{c} {vs_lin[c].text()}" for c in nets)) if vs_lin else ""])
     values = {"magnitude": FAINT_MAGNITUDE, "photons_per_subap": ph, "n_sims": b.n, "judged": best,
@@ -351,7 +389,10 @@ def claim_01_faint_gain(preset: str) -> Verdict:
               "gain_vs_integrator_opt": {c: v.as_dict() for c, v in vs_opt.items()},
               "best_linear": best_lin, "gain_vs_best_linear": {c: v.as_dict() for c, v in vs_lin.items()},
               "ceiling_gain_oracle_vs_integrator": None if ceiling is None else ceiling.as_dict(),
-              "removable_share": share, "reachable": None if ceiling is None else not unreachable}
+              "removable_share": share, "reachable": None if ceiling is None else not unreachable,
+              "gain_vs_integrator_paper": {c: v.as_dict() for c, v in vs_paper.items()},
+              "where_integrator_is_papers": None if not like_paper else
+              {**like_paper, "gain": like_paper["gain"].as_dict()}}
     return Verdict(1, *C1, ours, verdict, reason, values, ceiling_text)
 
 

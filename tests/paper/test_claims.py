@@ -472,3 +472,18 @@ def test_claim_6_one_marginal_condition_of_four_is_not_significant_after_holm(ho
                               integ[0]).positive
     assert v.verdict == "does not hold", v.reason
     assert "Holm" in v.reason
+
+
+def test_claim_1_reads_the_papers_classical_loop_and_where_our_integrator_is_as_good_as_its(home):
+    mags = (8.0, 12.0, 16.0)
+    integ = np.vstack([BASE + 0.15, BASE - 0.16, BASE - 0.36])  # means 0.81, 0.50, 0.30
+    ds = _mag_ds(np.full((3, 4), 1.1), np.ones((3, 4)), mags, integ)
+    paper = (ds.strehl_k.sel(controller="integrator") * 0.8).expand_dims(controller=["integrator_paper"])
+    ds = xr.concat([ds, paper.to_dataset(name="strehl_k")], dim="controller")
+    _save(home, "11_strehl_vs_magnitude", ds)
+    v = claims.claim_01_faint_gain("quick")
+    assert v.values["gain_vs_integrator_paper"]["dense"]["mean"] == pytest.approx(1.1 / 0.8 - 1)
+    w = v.values["where_integrator_is_papers"]
+    assert w["magnitude_interpolated"] == pytest.approx(12 + (0.50 - 0.42) / (0.50 - 0.30) * 4)
+    assert w["magnitude"] == 12.0 and w["gain"]["mean"] == pytest.approx(0.1)
+    assert "integrator_paper" in v.reason and "vs integrator_paper: dense +37.5 %" in v.ours
