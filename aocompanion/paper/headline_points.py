@@ -1,6 +1,7 @@
-"""The two operating points issue 12 asks a verdict at: magnitude 16 (Table-1 winds) and
-magnitude 8 with the winds × 5, each network's paired K-Strehl gain over the POL integrator,
-the optimised-gain integrator and the linear predictor, mean and 95 % CI over simulations.
+"""The two headline operating points: magnitude 16 (Table-1 winds) and magnitude 8 with the
+winds × 5; each network's paired K-Strehl gain over the POL integrator, the optimised-gain
+integrator, the paper's classical loop (integrator_paper) and the linear predictors, mean and
+95 % CI over simulations; each network also through the plain pseudo-inverse (``@plain``).
 
 The points are those of the figures, on the same simulations: magnitude 16 is
 ``11_strehl_vs_magnitude``'s (``experiments.strehl_vs_magnitude`` restricted to one magnitude:
@@ -31,6 +32,8 @@ from aocompanion.control.plain_reconstructor import PlainReconstructor
 from aocompanion.paper.statistics import best_linear, paired_gain
 
 log = logging.getLogger(__name__)
+
+WHAT = __doc__.split("\n\n")[0]  # what the table says it is (its first paragraph)
 
 POINTS = {"mag16": {"magnitude": 16.0, "wind_multiplier": 1.0},
           "mag8_winds5": {"magnitude": 8.0, "wind_multiplier": 5.0}}
@@ -77,7 +80,7 @@ def run_points(controllers, preset: str = "medium", n_sims: int = 25, points=tup
     out["magnitude"] = ("point", [POINTS[p]["magnitude"] for p in points], {"units": "mag"})
     out["wind_multiplier"] = ("point", [POINTS[p]["wind_multiplier"] for p in points],
                               {"long_name": "factor on the base winds [5, 10, 25] m/s"})
-    out.attrs.update({"preset": preset, "n_sims": int(n_sims), "what": __doc__.split("\n\n")[0]})
+    out.attrs.update({"preset": preset, "n_sims": int(n_sims), "what": WHAT})
     return out
 
 
@@ -153,6 +156,6 @@ def _write_table(ds: xr.Dataset, out: Path, preset: str) -> None:
     table, _ = gains_table(ds)
     out.with_suffix(".md").write_text(
         f"# Paired K-Strehl gains at the headline points, preset `{preset}`\n\n"
-        f"{ds.attrs['what']}\n\nMean and 95 % Student-t CI over {ds.attrs['n_sims']} paired simulations "
+        f"{WHAT}\n\nMean and 95 % Student-t CI over {ds.attrs['n_sims']} paired simulations "
         f"(per simulation S_network / S_reference - 1). CPU: {ds.attrs['cpu']}.\n\n{table}\n")
     print(table)
