@@ -1,5 +1,5 @@
 """``aoc bench closed-loop``: seconds per closed-loop update and peak memory against the window
-length K and the batch (issue 14), for the quick- and paper-width dense CNNs (random weights:
+length K and the batch, for the quick- and paper-width dense CNNs (random weights:
 the cost does not depend on them) on the Gemini system.
 
 Each (width, K, batch) point runs in a fresh process (``multiprocessing`` spawn) so its peak

@@ -76,7 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true",
                         help="resume even though --data is another campaign than the run was trained on")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    cl = parser.add_argument_group("closed-loop fine-tuning (issue 14; aocompanion.train.closed_loop)")
+    cl = parser.add_argument_group("closed-loop fine-tuning (back-propagation through the simulated loop)")
     cl.add_argument("--closed-loop", action="store_true",
                     help="fine-tune --init in closed loop, back-propagating the residual through the simulator")
     cl.add_argument("--init", default=None, metavar="CHECKPOINT", help="what to fine-tune: a trained network (checkpoint or training directory) or a fitted "

@@ -21,7 +21,7 @@ the ordinary least-squares fit of those N pairs (``tests/control/test_adaptive_l
 Batch invariance: every operation is elementwise or a reduction over a per-simulation axis
 (no GEMM across simulations), so a simulation alone equals itself inside a batch.
 Cost at batch 1 (K = 218, H = 20): about K·H² = 87 000 multiply-adds a frame for P, measured
-in ``aoc bench``-style timing in the note of issue 13.
+in ``aoc bench``-style timing.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """A parameterised linear controller with gradients: u(t) = M Σ_k a_k s_pol(t − k).
 
-The smallest controller closed-loop training can act on (issue 14): H taps ``a`` (a torch
+The smallest controller closed-loop training can act on: H taps ``a`` (a torch
 parameter) on the history of POL slopes, through the command matrix M. ``a = (1, 0, …)`` is
 the POL "integrator" of gain 1 (the command is the newest POL reconstruction); a POL
 integrator of gain g is the infinite-tap filter a_k = g (1 − g)^k, which H taps truncate. It
@@ -51,7 +51,7 @@ class TappedPOLController(nn.Module):
 
 class TrainableLinearPredictor(nn.Module):
     """A fitted :class:`~aocompanion.control.linear.LinearPredictor` whose filter taps are a
-    torch parameter, so closed-loop training can fine-tune it (issue 14) like a network.
+    torch parameter, so closed-loop training can fine-tune it like a network.
 
     It computes exactly what the predictor computes (the same modal projection and reduction),
     and stands in for it wherever a ``LinearPredictor`` is used (``LinearPredictiveController``

@@ -10,7 +10,7 @@ three use the Gemini system of design §1 and the design §1 parameter distribut
   the constant for why that many.
 - ``medium``: MEDIUM_N_SIMS = 2 000 simulations (10× quick), the same timing, in chunks of 16:
   the largest campaign these 2-core machines make in well under an hour (~25 min at the
-  measured 74-101 sims/min), for the paper-width networks of issue 12.
+  measured 74-101 sims/min), for the paper-width networks.
 - ``paper``: 20 000 simulations → 100 000 windows, in chunks of 32 (larger batches keep a GPU
   busy; 625 chunks spread over a cluster).
 """

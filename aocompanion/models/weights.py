@@ -23,7 +23,7 @@ it loads with ``torch.load(weights_only=True)`` (no pickled code is executed on 
   mixed precision, which were all fp32). The weights are float32 in either precision.
 
 Writes are atomic (temporary file + ``os.replace``) so a kill during a save leaves the
-previous checkpoint intact. Every file written since issue 15 carries ``sha256``, a digest of
+previous checkpoint intact. Every file written since checksums were introduced carries ``sha256``, a digest of
 its content (:func:`content_digest`), checked on load: ``torch.load`` reads flipped bytes
 inside a tensor without complaint (the zip records' CRCs are not checked), so damaged weights
 would otherwise load silently. Files without it (written before) load with a warning.

@@ -73,7 +73,7 @@ class ExperimentPreset:
     seed: int = 10_000  # test simulations; training campaigns use other seeds
     budget_magnitudes: tuple[float, ...] = (6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0)
     budget_sims: int = 8  # per (magnitude, wind multiplier) point of the error budget
-    closed_loop_sims: int = 25  # per point of the closed-loop training comparison (issue 14)
+    closed_loop_sims: int = 25  # per point of the closed-loop training comparison
     # the engine that runs the dense networks in the loop (aocompanion.models.runtime, one
     # thread: the figure notebooks run one per core); eager fp32 is the module itself
     dense_runtime: str = "eager"
@@ -194,7 +194,7 @@ def standard_controllers(model_dirs: Mapping[str, str] | None = None, gain: floa
 
 # networks a preset trains beyond the paper's pair: on medium, the quick design (the linear
 # predictor as the skip connection) at the paper's widths, so the skip's effect is measured at
-# scale (issue 12); every figure that shows "dense" / "lstm" shows these beside them
+# scale; every figure that shows "dense" / "lstm" shows these beside them
 SECOND_PAIR = {"medium": {"dense": "dense_linskip", "lstm": "lstm_linskip"}}
 
 
@@ -395,7 +395,7 @@ def prior_effect(controllers, preset="quick", cfg=None, magnitudes=(12.0, 16.0),
     return ds
 
 
-# closed-loop fine-tuning per preset (issue 14; ``aoc train --closed-loop`` options): which
+# closed-loop fine-tuning per preset (``aoc train --closed-loop`` options): which
 # networks, and the update budget (~6 s an update at batch 4, K 20 on one core, results/bench)
 CLOSED_LOOP_TRAINING = {
     "smoke": {"models": ("dense",), "frames": 3, "settle_frames": 2, "updates_per_epoch": 1, "sims": 1, "epochs": 1,
@@ -411,7 +411,7 @@ CLOSED_LOOP_TRAINING = {
 
 
 def closed_loop_comparison(controllers, preset="quick", cfg=None, **kw):
-    """Closed-loop training against open-loop training (issue 14): magnitudes 8, 14 and 16 with
+    """Closed-loop training against open-loop training: magnitudes 8, 14 and 16 with
     the base winds [5, 10, 25] m/s × 1 and × 5, r0 and directions at Table-1 values,
     ``closed_loop_sims`` paired simulations per point (seeds of their own)."""
 

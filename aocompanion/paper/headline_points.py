@@ -90,8 +90,8 @@ def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
     refs = [r for r in registry.names(gain_reference=True) if r in ctrls]  # integrator, optimised, linear
     linear = [c for c in registry.names("linear") if c in ctrls]
     nets = [c for c in ctrls if registry.is_network(c)]
-    # the best linear predictor of each point (highest mean K Strehl): issue 13's question of
-    # what nonlinearity buys
+    # the best linear predictor of each point (highest mean K Strehl): what the networks'
+    # nonlinearity buys
     heads = [f"vs {r}" for r in refs] + (["vs best linear"] if linear else [])
     lines = ["| point | network | mean K Strehl | " + " | ".join(heads) + " |", "|---|---|---|" + "---|" * len(heads)]
     values: dict = {}

@@ -347,7 +347,7 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
             lines.append(f"\nPaper (full scale): > {100 * PAPER['headline_relative_gain_mag16']:.0f} % at mag 16.")
         lines.append("")
     f = res / "headline_points.nc"
-    if f.exists():  # issue 12's two operating points, run on their own (aocompanion.paper.headline_points)
+    if f.exists():  # the two headline operating points, run on their own (aocompanion.paper.headline_points)
 
         ds = xr.load_dataset(f, engine="h5netcdf")
         lines += ["## Paired K-Strehl gains at magnitude 16 and at magnitude 8 with the winds × 5",

@@ -1,7 +1,7 @@
 """The closed loop with gradients: a loss over K frames differentiated with respect to the
 controller's parameters, through the DM surface, the residual phase, the Shack–Hartmann spots
 and thresholded centre-of-gravity centroids, the POL reconstruction and the controller's own
-history or state (issue 14: closed-loop training).
+history or state (closed-loop training).
 
 It runs the frame of :meth:`AOSystem.run` — the simulator's own loop state and frame function
 (``sim.loop._LoopState.step``) — with autograd on for the frames it differentiates and nothing

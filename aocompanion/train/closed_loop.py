@@ -1,5 +1,5 @@
 """Closed-loop fine-tuning: train a predictor on the residual wavefront of the loop it closes,
-by back-propagation through the simulated loop (issue 14; :mod:`aocompanion.sim.differentiable`).
+by back-propagation through the simulated loop (:mod:`aocompanion.sim.differentiable`).
 
 One update: B simulations drawn from the campaign's Table-1 distributions (a fresh draw per
 update: the parameters of update ``u`` of epoch ``e`` are those of campaign seed
@@ -60,7 +60,7 @@ METRICS = ("epoch", "updates", "train_loss", "train_strehl_marechal", "val_streh
 class ClosedLoopConfig:
     """A closed-loop fine-tune.
 
-    frames : K, frames of the differentiated window (>= 1; issue 14: 10-50).
+    frames : K, frames of the differentiated window (>= 1; 10-50 in practice).
     settle_frames : the network's own frames before the window, without gradient (>= 0).
     switch_frame : frames of the POL integrator (gain 0.35) before the network (>= 1).
     batch : simulations per update (>= 1).
