@@ -84,6 +84,18 @@ def run_points(controllers, preset: str = "medium", n_sims: int = 25, points=tup
     return out
 
 
+# below this K Strehl a loop has lost lock (as the claims' rule): a gain over it is a ratio to
+# almost nothing, and its interval says so
+LOCK_STREHL = 0.1
+
+
+def _lost(strehl: xr.DataArray) -> str:
+    """`` (lost lock in k of n simulations: read the mean Strehls, not the ratios)`` or ""."""
+    s = np.asarray(strehl.values, dtype=float)
+    k = int((s < LOCK_STREHL).sum())
+    return f" (lost lock in {k} of {s.size} simulations: read the mean Strehls, not the ratios)" if k else ""
+
+
 def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
     """Markdown table (one row per network and point) and the numbers as a dict."""
     ctrls = [str(c) for c in ds.controller.values]
@@ -99,7 +111,8 @@ def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
         sub = ds.strehl_k.sel(point=p)
         best = best_linear(linear, lambda c: float(sub.sel(controller=c).mean()))
         cols = refs + ([best] if best else [])
-        ref_means = ", ".join(f"{r} {100 * float(sub.sel(controller=r).mean()):.1f} %" for r in refs)
+        ref_means = ", ".join(f"{r} {100 * float(sub.sel(controller=r).mean()):.1f} %{_lost(sub.sel(controller=r))}"
+                              for r in refs)
         if best:
             ref_means += f"; best linear: {best} {100 * float(sub.sel(controller=best).mean()):.1f} %"
         lines.append(f"| {p} | *references* | {ref_means} |" + " |" * len(heads))

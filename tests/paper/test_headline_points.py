@@ -64,3 +64,15 @@ def test_networks_also_run_through_the_plain_reconstructor():
     assert not np.array_equal(s.sel(controller="net@plain").values, s.sel(controller="net").values)
     table, values = gains_table(ds)
     assert "| mag16 | net@plain |" in table and "gain_vs_integrator_paper" in values["mag16"]["net@plain"]
+
+
+def test_a_reference_that_lost_lock_is_named_in_the_table():
+    import xarray as xr
+
+    s = np.array([[[0.6, 0.62, 0.64], [0.5, 0.02, 0.55], [0.7, 0.71, 0.72]]])  # point, controller, sim
+    ds = xr.Dataset({"strehl_k": (("point", "controller", "sim"), s)},
+                    coords={"point": ["mag16"], "controller": ["integrator", "integrator_paper", "net"],
+                            "sim": np.arange(3)})
+    table, _ = gains_table(ds)
+    assert "integrator_paper 35.7 % (lost lock in 1 of 3 simulations" in table
+    assert "integrator 62.0 %," in table  # in lock: no note
