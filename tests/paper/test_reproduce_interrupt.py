@@ -25,8 +25,13 @@ while pathlib.Path(os.environ["AOC_HOME"], "block").exists():
 print("done {name}")'''
 
 DRIVER = textwrap.dedent('''
+    import signal
     import sys
     from pathlib import Path
+    # A job started in the background without job control (nohup, `make test &` in a script)
+    # inherits SIGINT ignored, and Python keeps that: restore the terminal's default, so the
+    # Ctrl-C this test sends reaches the run as it would in a terminal.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     from aocompanion import cli
     from aocompanion.paper import reproduce
     def summary(preset, timings=None):  # no results to summarise here
