@@ -2,7 +2,8 @@
 
 Each subcommand lives in the module that owns its work and exposes
 ``add_arguments(parser)`` and ``run(args) -> int``; benchmarks expose a function returning a
-JSON-serialisable dict. Modules are imported lazily so ``aoc --help`` stays fast.
+JSON-serialisable dict. Only the module of the command being run is imported (its parser
+included), so ``aoc --help`` lists the commands without importing torch or zarr.
 
 Every failure ends in one line on stderr, ``aoc <command>: <message>``, never a traceback
 (``-v`` shows it): exit 2 for bad input (a value out of range, a missing, damaged or
@@ -21,6 +22,14 @@ import shlex
 import sys
 
 from aocompanion.artefacts.provenance import VERSION, git_head
+
+DESCRIPTION = ("aocompanion: simulate an 8 m telescope's adaptive-optics loop, train neural predictors "
+               "on pseudo-open-loop slopes, close the loop with them and regenerate the paper's figures.")
+EPILOG = """examples:
+  aoc simulate --magnitude 12 --steps 200        one closed loop, K-band Strehl and residual
+  aoc models --verify                            check the shipped weights
+  aoc reproduce --preset medium                  every figure, from the shipped weights
+  aoc COMMAND --help                             the options of one command"""
 
 # subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -41,6 +50,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 # ``--key value`` pairs and returns a dict printed as JSON.
 BENCHES: dict[str, str] = {
     "sim": "aocompanion.bench.sim:bench_sim",
+    "cli": "aocompanion.bench.cli:bench_cli",
     "infer": "aocompanion.bench.infer:bench_infer",
     "dataset": "aocompanion.bench.dataset:bench_dataset",
     "train": "aocompanion.bench.train:bench_train",
@@ -117,14 +127,40 @@ def _version() -> str:
     return f"aoc {VERSION}" + (f" (commit {head[:12]}{'+dirty' if head.endswith('+dirty') else ''})" if head else "")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="aoc", description=__doc__.splitlines()[0])
+class _VersionAction(argparse.Action):
+    """``--version``, its text computed only when asked (it runs git)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser._print_message(_version() + "\n", sys.stdout)  # stdout, as argparse's own version action
+        parser.exit(0)
+
+
+def command_of(argv: list[str]) -> str | None:
+    """The subcommand ``argv`` names (its first word not an option; the top-level options
+    take no value), or None."""
+    for word in argv:
+        if not word.startswith("-"):
+            return word
+    return None
+
+
+def build_parser(only: str | None = "*") -> argparse.ArgumentParser:
+    """The ``aoc`` parser. Every subcommand is listed; ``only`` says whose arguments are added
+    (which imports that command's module): ``"*"`` all of them, a command name that one,
+    None none (enough for ``aoc --help``)."""
+    parser = _Parser(prog="aoc", description=DESCRIPTION, epilog=EPILOG,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
-    parser.add_argument("-V", "--version", action="version", version=_version())
+    parser.add_argument("-V", "--version", action=_VersionAction, help="show the version and the code's commit")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for name, (module, help_) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_)
+        p = sub.add_parser(name, help=help_, description=help_[:1].upper() + help_[1:] + ".")
         p.set_defaults(_module=module)
+        if only != "*" and only != name:
+            continue
         try:
             importlib.import_module(module).add_arguments(p)
         except ModuleNotFoundError as err:  # a subcommand whose module is not built yet
@@ -145,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        args, extra = build_parser().parse_known_args(argv)
+        args, extra = build_parser(command_of(argv)).parse_known_args(argv)
     except SystemExit as stop:  # argparse: --help (0) or a bad argument (2, already printed)
         return int(stop.code or 0)
     if extra:  # reported by the subcommand, whose name the top-level parser would leave out
