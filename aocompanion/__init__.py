@@ -9,8 +9,8 @@ from aocompanion.artefacts.provenance import VERSION as __version__
 
 def __getattr__(name: str):
     # lazily, so that ``import aocompanion`` does not import torch
-    if name == "load_predictor":
-        from aocompanion.zoo.shipped import load_predictor
+    if name in ("load_predictor", "load_controller"):
+        from aocompanion.zoo import shipped
 
-        return load_predictor
+        return getattr(shipped, name)
     raise AttributeError(f"module 'aocompanion' has no attribute {name!r}")

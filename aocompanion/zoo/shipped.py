@@ -61,7 +61,8 @@ from aocompanion.artefacts import paths
 from aocompanion.artefacts.provenance import git_head
 from aocompanion.control import noise_aware_linear, spatiotemporal_linear  # noqa: F401 - their file formats
 from aocompanion.control.gain_scan import best_gains
-from aocompanion.control.linear import PredictorFile
+from aocompanion.control import learned
+from aocompanion.control.linear import LinearPredictiveController, LinearPredictor, PredictorFile
 from aocompanion.data.presets import PRESETS
 from aocompanion.data.store import campaign_id, open_store
 from aocompanion.models.weights import (
@@ -373,6 +374,28 @@ def load_predictor(name: str):
                               f"this code loads {', '.join(TYPES)}")
 
 
+def load_controller(name: str, **runtime):
+    """A controller of the shipped network ``name`` (or of the pooled linear predictor,
+    ``"<preset>/linear"``), verified and ready for :meth:`~aocompanion.sim.loop.AOSystem.run`:
+    it takes POL slopes in arcsec and applies the network's own normalisation
+    (``scale_arcsec``, kept in the checkpoint). Named as the model (``"dense"``), as in the
+    figures. ``runtime``: ``runtime=``, ``precision=``, ``threads=``
+    (:func:`aocompanion.control.learned.load_controller`); the figures of a preset run the
+    dense networks in that preset's engine (``paper.experiments.ExperimentPreset.dense_runtime``)."""
+    preset, model = split_name(name)
+    e = entry(name)
+    path = _verify_entry(name, e)
+    if e["type"] == "network":
+        return learned.load_controller(path, name=model, **runtime)
+    if e["type"] == "linear" and e.get("kind") == "linear":
+        if runtime:
+            raise ValueError(f"runtime options {sorted(runtime)} apply to networks; {name!r} is a linear predictor")
+        return LinearPredictiveController(LinearPredictor.load(path), name=model)
+    raise ValueError(f"name = {name!r} is a {e['type']}{' (' + e['kind'] + ')' if e.get('kind') else ''}, which "
+                     f"needs more than its file to run (the magnitude, the system); load_controller builds the "
+                     f"networks and {preset}/linear; use load_predictor({name!r}) and the figures' registry")
+
+
 # --- shipping ---------------------------------------------------------------------------
 
 
@@ -646,7 +669,10 @@ def ship(name: str, source: str | os.PathLike, *, campaign_store: str | os.PathL
     code_commit : the git commit of the code that made it; default: the one the checkpoint
         records, else ``git rev-parse HEAD`` of the repository (None outside a git checkout).
 
-    Everything is checked before anything is written; ValueError names the parameter.
+    A network whose checkpoint records uncommitted code (a commit with ``+dirty``, in any
+    sitting) is refused, as is a file shipped from a dirty tree without ``code_commit``: a
+    shipped artefact names the code that made it. Everything is checked before anything is
+    written; ValueError names the parameter.
     """
     preset, model = split_name(name)
     commit = _check_commit(code_commit)
@@ -657,10 +683,19 @@ def ship(name: str, source: str | os.PathLike, *, campaign_store: str | os.PathL
         trained_on, recorded, metrics = ck.get("data"), ck.get("code_commit"), _metrics_csv(src)
         if recorded and commit and recorded != commit:  # e.g. trained in a dirty tree, committed since
             log.warning("%s records code commit %s; shipped with code_commit %s as given", src, recorded, commit)
+        dirty = [c for c in [recorded, *(ck.get("code_commits") or [])] if isinstance(c, str) and c.endswith("+dirty")]
+        if dirty:
+            raise ValueError(f"source = {src} was trained from uncommitted code (code commit {dirty[0]}): a "
+                             f"shipped network must name the code that made it; commit the code, train again "
+                             f"from the clean tree and ship that")
         commit = commit or recorded
     else:
         fields = _prepare_linear(src, fmt) if kind == "linear" else _prepare_gain_scan(src)
         trained_on = None
+        here = git_head() if commit is None else None
+        if here is not None and here.endswith("+dirty"):
+            raise ValueError(f"source = {src}: the code here differs from its commit ({here}), so the file "
+                             f"cannot name the code that made it; commit the code, or give code_commit")
     campaign = _campaign_info(campaign_store, trained_on)
     models = _read_manifest()
     clash = [n for n, e in models.items()

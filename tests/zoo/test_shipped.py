@@ -45,10 +45,15 @@ def trained(tmp_path_factory):
     from aocompanion.train.trainer import TrainConfig, Trainer
 
     out = tmp_path_factory.mktemp("run") / "dense"
+    home = tmp_path_factory.mktemp("home")
     cfg = TrainConfig(kind="dense", model=dict(width=4, blocks=1, layers=2, history=3), discriminator=(4, 4, 4, 4),
                       epochs=1, batch_size=8, lr=1e-3, progress=False, precision="fp32", seed=1)
     torch.manual_seed(0)
-    Trainer(cfg, _Waves(), _Waves(8, seed=1), out, data_info={"campaign_id": "0123456789abcdef"}).fit()
+    with pytest.MonkeyPatch.context() as mp:
+        # outside the checkout, so the run records no code commit: shipping it must not depend
+        # on whether this checkout has uncommitted changes (ship refuses a dirty one)
+        mp.setenv("AOC_HOME", str(home))
+        Trainer(cfg, _Waves(), _Waves(8, seed=1), out, data_info={"campaign_id": "0123456789abcdef"}).fit()
     return out
 
 
@@ -424,3 +429,39 @@ def test_load_predictor_says_the_manifest_is_missing(medium_copy):
     (medium_copy / "manifest.json").unlink()
     with pytest.raises(shipped.UnknownWeightsError, match="no weights manifest"):
         shipped.load_predictor("medium/dense")
+
+
+@pytest.mark.parametrize("field", ["code_commit", "code_commits"])
+def test_a_network_trained_from_uncommitted_code_is_refused(home, trained, tmp_path, field):
+    from aocompanion.models.weights import save_checkpoint
+
+    ck = load_checkpoint(trained / "best.pt")
+    ck.pop("sha256", None)
+    dirty = "0123456789abcdef0123456789abcdef01234567+dirty"
+    ck[field] = dirty if field == "code_commit" else ["0123456789abcdef0123456789abcdef01234567", dirty]
+    save_checkpoint(tmp_path / "dirty" / "best.pt", ck)
+    with pytest.raises(ValueError, match=r"source = .*uncommitted code \(code commit 0123456789ab.*\+dirty\)"):
+        shipped.ship("smoke/dense", tmp_path / "dirty")
+    assert not (home / "weights" / "manifest.json").exists()  # nothing written
+
+
+def test_a_file_shipped_from_a_dirty_tree_needs_its_commit(home, tmp_path, monkeypatch):
+    _linear("linear", tmp_path / "linear.pt")
+    monkeypatch.setattr(shipped, "git_head", lambda: "0123456789abcdef0123456789abcdef01234567+dirty")
+    with pytest.raises(ValueError, match="differs from its commit"):
+        shipped.ship("smoke/linear", tmp_path / "linear.pt")
+    assert shipped.ship("smoke/linear", tmp_path / "linear.pt", code_commit="1234567")["code_commit"] == "1234567"
+
+
+def test_load_controller_by_name_builds_the_network_and_the_pooled_linear(medium_copy):
+    import aocompanion
+
+    dense = aocompanion.load_controller("medium/dense")
+    assert dense.name == "dense" and hasattr(dense, "step")
+    ck = load_checkpoint(medium_copy / "medium" / "dense.pt")
+    assert dense.scale_arcsec == pytest.approx(float(ck["scale_arcsec"]))  # the normalisation travels with it
+    assert aocompanion.load_controller("medium/linear").name == "linear"
+    with pytest.raises(ValueError, match="medium/noise_aware.*needs more than its file"):
+        aocompanion.load_controller("medium/noise_aware")
+    with pytest.raises(shipped.UnknownWeightsError, match="no shipped weights named 'medium/nothing'"):
+        aocompanion.load_controller("medium/nothing")
