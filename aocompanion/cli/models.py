@@ -25,6 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--preset", choices=PRESETS, default=None, help="only this preset's weights")
     parser.add_argument("--json", action="store_true", help="one JSON object: the manifest path and its entries")
+    parser.add_argument("--cards", action="store_true",
+                        help="write the model cards (weights/PRESET/MODEL_CARD.md) of every preset that ships "
+                             "networks, or of --preset, from the manifest and the committed results")
     parser.add_argument("--verify", action="store_true",
                         help="check the manifest, every entry and file (sha256, size), files no entry names and "
                              "the complete sets; exit 2 naming each problem")
@@ -78,9 +81,23 @@ def _table(entries: list[dict]) -> str:
                      .rstrip() for r in rows)
 
 
+def _cards(preset: str | None) -> int:
+    from aocompanion.paper.model_cards import write_cards
+    from aocompanion.zoo.shipped import list_models
+
+    presets = [preset] if preset else sorted({e["name"].split("/")[0] for e in list_models() if e["type"] == "network"})
+    if not presets:
+        raise ValueError("no preset ships a network (see aoc models); nothing to write cards for")
+    for p in presets:
+        print(f"wrote {write_cards(p)}")
+    return 0
+
+
 def _models(args: argparse.Namespace) -> int:
     from aocompanion.zoo.shipped import ShippedWeightsError, audit, list_models, manifest_path
 
+    if args.cards:
+        return _cards(args.preset)
     report = audit(args.preset) if args.verify else None
     try:
         entries = [e for e in list_models(args.preset) if isinstance(e, dict)]

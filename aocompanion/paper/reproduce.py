@@ -31,7 +31,7 @@ from pathlib import Path
 from aocompanion.artefacts import paths
 from aocompanion.artefacts.machine import cpu_model
 from aocompanion.data.lock import writer_lock
-from aocompanion.paper import claims, controllers
+from aocompanion.paper import claims, controllers, model_cards
 from aocompanion.paper.error_budget import removable_share
 from aocompanion.paper.experiments import PAPER
 from aocompanion.paper.headline_points import gains_table
@@ -297,6 +297,8 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
               "", table, ""]
     if preset != "smoke":
         write_claims(preset, table_presets)
+    if any(e["type"] == "network" for e in shipped.list_models(preset)):  # the cards quote these results
+        model_cards.write_cards(preset)
     f = res / "11_strehl_vs_magnitude.nc"
     if f.exists():
         ds = xr.load_dataset(f, engine="h5netcdf")

@@ -83,6 +83,7 @@ COMPLETE_SETS = {"medium": ("dense", "lstm", "dense_noprior", "lstm_noprior", "d
                             "dense_closed_loop", "dense_noprior_closed_loop",  # 20_closed_loop_training
                             "linear", "noise_aware", "spatiotemporal", "gain_scan")}
 FORMAT = "aocompanion-weights-manifest"
+CARD = "MODEL_CARD.md"  # <preset>/MODEL_CARD.md: the model cards, generated (paper.model_cards), no entry
 VERSION = 1
 TYPES = ("network", "linear", "gain_scan")
 
@@ -295,7 +296,7 @@ def audit(preset: str | None = None) -> dict:
     """Everything ``aoc models --verify`` checks, for every preset or ``preset``'s only: the
     manifest exists and reads; each entry is well-formed (its name its key, each field of the
     right kind); each file it names exists with the size and sha256 it records; no other file
-    lies in ``weights/``; a preset with a declared complete set (:data:`COMPLETE_SETS`) ships
+    lies in ``weights/`` (but the generated model cards, :data:`CARD`); a preset with a declared complete set (:data:`COMPLETE_SETS`) ships
     all of it. Returns {"manifest", "entries", "files", "verified": [names], "problems":
     [one line each]}; nothing raises."""
     if preset is not None:
@@ -330,7 +331,8 @@ def audit(preset: str | None = None) -> dict:
     if under.is_dir():
         for f in sorted(under.rglob("*")):
             rel = f.relative_to(root).as_posix()
-            if f.is_file() and rel != "manifest.json" and not f.name.startswith(".") and rel not in referenced:
+            if f.is_file() and rel != "manifest.json" and f.name != CARD and not f.name.startswith(".") \
+                    and rel not in referenced:
                 problems.append(f"{f} is in {root} but no manifest entry names it (ship it with aoc ship, or remove it)")
     for p in ([preset] if preset is not None else sorted({k.split("/")[0] for k in models} | set(COMPLETE_SETS))):
         if p in COMPLETE_SETS and any(k.split("/")[0] == p for k in models):

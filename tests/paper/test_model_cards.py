@@ -1,0 +1,76 @@
+"""Model cards: generated from the manifest and the results, with every field a reader needs,
+and the committed cards are what the generator writes today."""
+
+from __future__ import annotations
+
+import re
+import shutil
+
+import pytest
+import xarray as xr
+
+from aocompanion.artefacts import paths
+from aocompanion.paper import model_cards
+from aocompanion.paper.statistics import paired_gain
+from aocompanion.zoo import shipped
+from tests.helpers import REPO
+
+FIELDS = ("| architecture |", "| input |", "| output |", "| training data |", "| recipe |", "| training ended |",
+          "| code |", "| load |", "**Open loop.**", "**Closed loop.**", "**Intended use.**", "**Limitations.**")
+
+
+@pytest.fixture
+def home(tmp_path, monkeypatch):
+    """The repository's shipped weights and medium results in a temporary AOC_HOME."""
+    monkeypatch.setenv("AOC_HOME", str(tmp_path))
+    shutil.copytree(REPO / "weights", tmp_path / "weights")
+    (tmp_path / "results" / "medium").mkdir(parents=True)
+    for f in ("02_training_open_loop.nc", "headline_points.nc"):
+        shutil.copy(REPO / "results" / "medium" / f, tmp_path / "results" / "medium" / f)
+    return tmp_path
+
+
+def _sections(text: str) -> dict[str, str]:
+    parts = re.split(r"^## `([^`]+)`.*$", text, flags=re.M)
+    return dict(zip(parts[1::2], parts[2::2]))
+
+
+def test_every_shipped_network_has_a_card_with_every_field(home):
+    text = model_cards.write_cards("medium").read_text()
+    nets = [e["name"] for e in shipped.list_models("medium") if e["type"] == "network"]
+    cards = _sections(text)
+    assert sorted(cards) == sorted(nets)
+    for name, card in cards.items():
+        missing = [f for f in FIELDS if f not in card]
+        assert not missing, (name, missing)
+
+
+def test_a_card_quotes_the_results_and_says_what_is_wrong(home):
+    cards = _sections(model_cards.write_cards("medium").read_text())
+    hp = xr.load_dataset(paths.results_dir("medium") / "headline_points.nc", engine="h5netcdf")
+    sub = hp.strehl_k.sel(point="mag16")
+    g = paired_gain(sub.sel(controller="dense").values, sub.sel(controller="integrator").values)
+    dense = cards["medium/dense"]
+    assert f"| magnitude 16, Table-1 winds | {100 * float(sub.sel(controller='dense').mean()):.1f} % | {g.text()} |" \
+        in dense
+    # the shipped dense CNN kept its first epoch: the card must not pass it off as converged
+    assert "**not converged**" in dense and "kept epoch 1" in dense
+    assert "worse than persistence" in dense and "loses to the POL integrator at magnitude 16" in dense
+    assert "uncommitted code" in cards["medium/dense_closed_loop"]  # trained from a dirty tree
+    assert "0.1953 arcsec" in dense  # the normalisation a user must apply
+
+
+def test_the_cards_pass_the_audit(home):
+    model_cards.write_cards("medium")
+    assert shipped.audit("medium")["problems"] == []
+
+
+def test_the_committed_cards_are_what_the_generator_writes(home):
+    # a card quoting stale numbers is worse than none: regenerate with aoc models --cards
+    committed = (REPO / "weights" / "medium" / model_cards.CARD).read_text()
+    assert model_cards.write_cards("medium").read_text() == committed
+
+
+def test_a_preset_without_networks_is_refused(home):
+    with pytest.raises(ValueError, match="preset = 'quick' ships no network"):
+        model_cards.write_cards("quick")
