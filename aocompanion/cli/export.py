@@ -1,16 +1,19 @@
-"""``aoc export DIR --format torchscript|onnx``: a trained predictor as a standalone model file."""
+"""``aoc export DIR --format exported|onnx``: a trained predictor as a standalone model file
+(``torch.export`` program or ONNX; :mod:`aocompanion.train.export`)."""
 
 from __future__ import annotations
 
 import argparse
 
-from aocompanion.train.export import FORMATS
+from aocompanion.train.export import FORMATS, SUFFIX
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("path", help="training directory (best.pt, else last.pt) or checkpoint file")
-    parser.add_argument("--format", choices=FORMATS, default="torchscript", help="output format")
-    parser.add_argument("--out", default=None, help="output file (default: DIR/export/<kind>.ts|.onnx, "
+    parser.add_argument("--format", choices=FORMATS, default="exported",
+                        help="exported: a torch.export program (.pt2; torch.export.load(path).module()); onnx: "
+                             "ONNX from it, for onnxruntime (default exported)")
+    parser.add_argument("--out", default=None, help="output file (default: DIR/export/<kind>.pt2|.onnx, "
                                                      "which replaces the previous export of that checkpoint)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing --out file and the .json beside it")
@@ -25,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     if not Path(args.path).exists():
         raise FileNotFoundError(f"{args.path}: no training directory or checkpoint there")
     if args.out is not None:  # the default location replaces the previous export of its checkpoint by design
-        out = check_output(args.out, option="--out", suffixes=(".ts" if args.format == "torchscript" else ".onnx",),
+        out = check_output(args.out, option="--out", suffixes=(SUFFIX[args.format],),
                            overwrite=args.overwrite)
         meta = out.with_suffix(".json")
         if meta.exists() and not args.overwrite:

@@ -1,8 +1,10 @@
-"""Export parity (issue 4, point 3): TorchScript and ONNX Runtime match eager within 1e-5."""
+"""Export parity: the torch.export program and its ONNX (run by ONNX Runtime) match eager
+within 1e-5, at a batch other than the example's, with no deprecation warning from the export."""
 
 from __future__ import annotations
 
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -36,10 +38,14 @@ CASES = [("dense", dict(width=8, blocks=2, layers=3)), ("lstm", dict(encoder=16,
 
 
 @pytest.mark.parametrize("kind, config", CASES)
-@pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
+@pytest.mark.parametrize("fmt", ["exported", "onnx"])
 def test_export_parity(tmp_path, kind, config, fmt):
     model, ck = _checkpoint(tmp_path, kind, config)
-    out = export(tmp_path, fmt)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out = export(tmp_path, fmt)
+    deprecations = [str(w.message) for w in caught if issubclass(w.category, (DeprecationWarning, FutureWarning))]
+    assert deprecations == []
     meta = json.loads(out.with_suffix(".json").read_text())
     assert meta["kind"] == kind and meta["scale_arcsec"] == 0.3 and np.array(meta["mask"]).shape == (16, 16)
     g = torch.Generator().manual_seed(0)
@@ -57,8 +63,9 @@ def test_export_parity(tmp_path, kind, config, fmt):
         with torch.no_grad():
             pred, new_state = model.step(inputs[0], inputs[1:])
         expected = (pred, *new_state)
-    if fmt == "torchscript":
-        loaded = torch.jit.load(str(out))
+    if fmt == "exported":
+        assert out.suffix == ".pt2"
+        loaded = torch.export.load(str(out)).module()
         with torch.no_grad():
             got = loaded(*inputs)
         got = (got,) if isinstance(got, torch.Tensor) else tuple(got)
@@ -78,3 +85,5 @@ def test_export_rejects_unknown_format(tmp_path):
     _checkpoint(tmp_path, *CASES[0])
     with pytest.raises(ValueError, match="export format"):
         export(tmp_path, "tflite")
+    with pytest.raises(ValueError, match="'torchscript' is no longer written.*use 'exported'"):
+        export(tmp_path, "torchscript")
