@@ -22,6 +22,7 @@ import shlex
 import sys
 
 from aocompanion.artefacts.provenance import VERSION, git_head
+from aocompanion.cli.types import HelpFormatter
 
 DESCRIPTION = ("aocompanion: simulate an 8 m telescope's adaptive-optics loop, train neural predictors "
                "on pseudo-open-loop slopes, close the loop with them and regenerate the paper's figures.")
@@ -41,10 +42,39 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("aocompanion.cli.export", "export a trained predictor"),
     "models": ("aocompanion.cli.models", "list and verify the shipped trained weights (weights/)"),
     "ship": ("aocompanion.cli.models", "add trained weights to the shipped weights (weights/)"),
-    "reproduce": ("aocompanion.paper.reproduce", "run the figure notebooks with papermill"),
-    "headline-points": ("aocompanion.paper.headline_points",
+    "reproduce": ("aocompanion.cli.reproduce", "run the figure notebooks with papermill"),
+    "headline-points": ("aocompanion.cli.headline_points",
                         "paired gains of each network at magnitude 16 and at magnitude 8 with the winds x 5"),
 }
+
+# subcommand -> examples, shown as the epilog of its --help
+EXAMPLES: dict[str, tuple[str, ...]] = {
+    "simulate": ("aoc simulate --magnitude 12 --steps 200",
+                 "aoc simulate --magnitude 16 --batch 8 --out run.nc --progress",
+                 "aoc simulate --controller oracle --json"),
+    "dataset": ("aoc dataset --preset quick --out data/quick/campaign.zarr",
+                "aoc dataset --preset medium --out data/medium/campaign.zarr --workers 2"),
+    "dataset-info": ("aoc dataset-info --data data/quick/campaign.zarr",
+                     "aoc dataset-info --data data/quick/campaign.zarr --verify --json"),
+    "fit-linear": ("aoc fit-linear --data data/quick/campaign.zarr --out data/quick/models/linear/linear.pt",
+                   "aoc fit-linear --data data/quick/campaign.zarr --out noise_aware.pt --noise-aware 8 11 14 16"),
+    "train": ("aoc train --model dense --preset quick --data data/quick/campaign.zarr --out data/quick/models/dense "
+              "--skip-from data/quick/models/linear/linear.pt",
+              "aoc train --model lstm --preset medium --data data/medium/campaign.zarr --out runs/lstm --resume"),
+    "export": ("aoc export --checkpoint data/quick/models/dense",
+               "aoc export --checkpoint data/quick/models/dense --format onnx --out dense.onnx"),
+    "models": ("aoc models", "aoc models --preset medium --verify", "aoc models --cards"),
+    "ship": ("aoc ship quick/dense data/quick/models/dense --campaign data/quick/campaign.zarr",),
+    "reproduce": ("aoc reproduce --preset quick --only 13_wind_speed", "aoc reproduce --preset auto --jobs 2",
+                  "aoc reproduce --preset medium --summary-only"),
+    "headline-points": ("aoc headline-points --preset medium", "aoc headline-points --preset medium --table-only"),
+    "bench": ("aoc bench sim --json", "aoc bench train --quick", "aoc bench cli"),
+}
+
+
+def _epilog(name: str) -> str:
+    return "examples:\n" + "\n".join(f"  {e}" for e in EXAMPLES[name])
+
 
 # benchmark name -> "module:function"; the function takes keyword arguments parsed from
 # ``--key value`` pairs and returns a dict printed as JSON.
@@ -127,6 +157,11 @@ def _version() -> str:
     return f"aoc {VERSION}" + (f" (commit {head[:12]}{'+dirty' if head.endswith('+dirty') else ''})" if head else "")
 
 
+class _CommandHelp(HelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults shown one way (:class:`~aocompanion.cli.types.HelpFormatter`), examples kept
+    on their lines."""
+
+
 class _VersionAction(argparse.Action):
     """``--version``, its text computed only when asked (it runs git)."""
 
@@ -157,7 +192,8 @@ def build_parser(only: str | None = "*") -> argparse.ArgumentParser:
     parser.add_argument("-V", "--version", action=_VersionAction, help="show the version and the code's commit")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for name, (module, help_) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_, description=help_[:1].upper() + help_[1:] + ".")
+        p = sub.add_parser(name, help=help_, description=help_[:1].upper() + help_[1:] + ".", epilog=_epilog(name),
+                           formatter_class=_CommandHelp)
         p.set_defaults(_module=module)
         if only != "*" and only != name:
             continue
@@ -167,7 +203,8 @@ def build_parser(only: str | None = "*") -> argparse.ArgumentParser:
             if err.name is None or not module.startswith(err.name):
                 raise
             p.set_defaults(_missing=str(err))
-    b = sub.add_parser("bench", help="benchmarks (JSON out)")
+    b = sub.add_parser("bench", help="benchmarks (JSON out)", description="Benchmarks (JSON out).",
+                       epilog=_epilog("bench"), formatter_class=_CommandHelp)
     b.add_argument("name", choices=sorted(BENCHES))
     b.add_argument("--json", action="store_true", help="one-line JSON")
     b.add_argument("--quick", action="store_true", help="fewer repetitions (for tests)")

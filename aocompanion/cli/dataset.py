@@ -11,15 +11,14 @@ import argparse
 import json
 import sys
 
-from aocompanion.cli.types import non_negative_int, positive_int, seed
+from aocompanion.cli.types import add_preset, add_progress, non_negative_int, positive_int, seed
 from aocompanion.data.presets import PRESETS
 
 RESUME = "again"  # Ctrl-C: cli.main prints this same command as the way to resume
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="quick",
-                        help="campaign size (default: quick)")
+    add_preset(parser, "quick", "the campaign's size and conditions")
     parser.add_argument("--out", required=True, help="path of the zarr store (created, or resumed if it exists)")
     parser.add_argument("--sims", type=positive_int, default=None,
                         help="number of simulations (default: the preset's)")
@@ -30,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="LocalCluster worker processes (default: one per core; 0: run in this process)")
     parser.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler")
     parser.add_argument("--device", default="cpu", help="simulator device: cpu, cuda or cuda:N (default: cpu)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress(parser)
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
@@ -45,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     status = 0
     try:
         report = generate(args.out, campaign, cfg, workers=args.workers, scheduler=args.scheduler,
-                          device=str(device), progress=not args.no_progress)
+                          device=str(device), progress=args.progress)
     except CampaignIncomplete as err:
         print(f"aoc dataset: {err}", file=sys.stderr)
         report, status = None, 1

@@ -1,4 +1,4 @@
-"""``aoc dataset-info PATH [--json] [--verify]``: what a campaign store holds and what is missing.
+"""``aoc dataset-info --data STORE [--json] [--verify]``: what a campaign store holds and what is missing.
 
 ``--verify`` reads every written chunk and checks it against the SHA-256 recorded when it was
 written (:mod:`aocompanion.data.integrity`); chunks of a store written before chunk hashes are
@@ -19,10 +19,11 @@ import numpy as np
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("path", help="campaign store (zarr)")
+    parser.add_argument("--data", required=True, metavar="STORE", help="campaign store (zarr; aoc dataset)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--verify", action="store_true",
-                        help="read every chunk and check it against its recorded hash; exit 1 if any is damaged")
+                        help="read every chunk and check it against its recorded hash; exit 2 naming the "
+                             "damaged chunks if any")
 
 
 def _read_per_chunk(g, name: str, store, dtype, fill) -> tuple[np.ndarray, list[int]]:
@@ -116,13 +117,13 @@ def run(args: argparse.Namespace) -> int:
     from aocompanion.data.store import StoreError
 
     try:
-        info = store_info(args.path, verify=args.verify)
+        info = store_info(args.data, verify=args.verify)
     except StoreError as err:
         if args.json:
-            print(json.dumps({"path": args.path, "error": str(err)}))
+            print(json.dumps({"path": args.data, "error": str(err)}))
         raise
     verify = info.get("verify")
-    status = 0 if verify is None or verify["ok"] else 1
+    status = 0 if verify is None or verify["ok"] else 2  # a damaged file is bad input, as everywhere
     if args.json:
         print(json.dumps(info))
     else:

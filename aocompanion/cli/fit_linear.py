@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from aocompanion.cli.types import add_system
 from aocompanion.control.linear import STRUCTURES
 
 
@@ -18,14 +19,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output file, e.g. data/quick/models/linear/linear.pt")
     parser.add_argument("--structure", choices=STRUCTURES, default="modal",
                         help="per-mode filters (default; the only one usable as --skip-from) or the full map")
-    parser.add_argument("--system", default="gemini", help="system preset the campaign was simulated with")
+    add_system(parser, help="system configuration the campaign was simulated with")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     parser.add_argument("--spatiotemporal", type=int, default=None, metavar="RADIUS",
                         help="fit the spatio-temporal predictor instead: one filter over each subaperture's "
-                             "(2R+1)x(2R+1) neighbourhood history, shared by all (control/spatiotemporal_linear.py)")
+                             "(2R+1)x(2R+1) neighbourhood history, shared by all subapertures")
     parser.add_argument("--noise-aware", type=float, nargs="+", default=None, metavar="MAG",
                         help="fit one modal predictor per guide-star magnitude bin between these edges "
-                             "(e.g. 8 11 14 16): the noise-aware predictor (control/noise_aware_linear.py)")
+                             "(e.g. 8 11 14 16): the noise-aware predictor")
 
 
 def run(args: argparse.Namespace) -> int:

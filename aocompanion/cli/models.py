@@ -11,6 +11,8 @@ import argparse
 import json
 import sys
 
+from aocompanion.cli.types import add_preset
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     if parser.prog.split()[-1] == "ship":
@@ -21,9 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--commit", default=None, metavar="SHA",
                             help="git commit of the code that trained it (default: the checkpoint's, else HEAD)")
         return
-    from aocompanion.artefacts.paths import PRESETS
-
-    parser.add_argument("--preset", choices=PRESETS, default=None, help="only this preset's weights")
+    add_preset(parser, None, "only this preset's weights (default: every preset's)")
     parser.add_argument("--json", action="store_true", help="one JSON object: the manifest path and its entries")
     parser.add_argument("--cards", action="store_true",
                         help="write the model cards (weights/PRESET/MODEL_CARD.md) of every preset that ships "

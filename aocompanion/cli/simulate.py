@@ -9,14 +9,16 @@ import time
 
 import torch
 
-from aocompanion.cli.types import finite_float, non_negative_int, positive_int, seed
+from aocompanion.cli.types import add_progress, add_system, finite_float, non_negative_int, positive_int, seed
 from aocompanion.sim.config import preset
 
 OUT_SUFFIXES = (".nc", ".zarr")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="gemini", help="system preset (default gemini)")
+    add_system(p, help="system configuration (gemini: the paper's Gemini-like 8 m system)")
+    # --preset is a workload size in the other commands: refused here with the name to use
+    p.add_argument("--preset", dest="_preset", default=None, help=argparse.SUPPRESS)
     p.add_argument("--magnitude", type=finite_float, default=8.0, help="NGS R magnitude (default 8)")
     p.add_argument("--r0", type=finite_float, default=None, help="r0 at 500 nm, m (default 0.15)")
     p.add_argument("--L0", type=finite_float, default=None, help="outer scale, m (default 30)")
@@ -35,12 +37,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "fitting error); open: no correction")
     p.add_argument("--no-noise", action="store_true", help="no photon or read noise in the wavefront sensor")
     p.add_argument("--gain", type=finite_float, default=None, help="integrator gain (default 0.35)")
-    p.add_argument("--wfs-mode", choices=("diffractive", "geometric"), default=None)
-    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--wfs-mode", choices=("diffractive", "geometric"), default=None,
+                   help="wavefront-sensor model: diffractive (the spots imaged, default) or geometric (mean gradients)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--out", default=None, help="write the run: netCDF (h5netcdf) for .nc, zarr for .zarr")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--progress", action="store_true", help="show a progress bar")
+    add_progress(p, default=False)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -57,7 +60,10 @@ def run(args: argparse.Namespace) -> int:
     if args.gain is not None:
         overrides["loop.gain"] = args.gain
     try:
-        cfg = preset(args.preset, overrides)
+        if args._preset is not None:
+            raise ValueError(f"--preset {args._preset}: the system configuration is --system here (--preset is a "
+                             f"workload size in dataset, train and reproduce)")
+        cfg = preset(args.system, overrides)
         if args.batch < 1:
             raise ValueError(f"--batch = {args.batch} must be >= 1")
         if args.steps < 1:

@@ -9,7 +9,8 @@ from __future__ import annotations
 import argparse
 import logging
 
-from aocompanion.cli.types import finite_float, non_negative_int, positive_float, positive_int, seed, unit_fraction
+from aocompanion.cli.types import (add_preset, add_progress, finite_float, non_negative_int, positive_float, positive_int,
+                                   seed, unit_fraction)
 from aocompanion.train.presets import PRESETS, train_preset
 from aocompanion.train.trainer import LOSSES
 
@@ -23,8 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="predictor kind (required, except with --closed-loop, which takes --init's)")
     parser.add_argument("--data", default=None, help="campaign store (aoc dataset; required, except with --closed-loop)")
     parser.add_argument("--out", required=True, help="directory for checkpoints and metrics")
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="quick",
-                        help="network widths and training length (default: quick)")
+    add_preset(parser, "quick", "network widths and training length")
     parser.add_argument("--gamma", type=finite_float, default=None, help="adversarial weight (default 5)")
     parser.add_argument("--no-prior", action="store_true", help="no discriminator (gamma 0)")
     parser.add_argument("--prior-real", choices=("input", "target"), default="input",
@@ -75,7 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     resume.add_argument("--overwrite", action="store_true", help="start a new run, replacing the one in OUT")
     parser.add_argument("--force", action="store_true",
                         help="resume even though --data is another campaign than the run was trained on")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress(parser)
     cl = parser.add_argument_group("closed-loop fine-tuning (back-propagation through the simulated loop)")
     cl.add_argument("--closed-loop", action="store_true",
                     help="fine-tune --init in closed loop, back-propagating the residual through the simulator")
@@ -116,7 +116,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
                            updates_per_epoch=args.updates_per_epoch, epochs=args.epochs or 5,
                            lr=args.lr or 1e-5, command_penalty=args.command_penalty, seed=args.seed + 1,
                            val_sims=args.val_sims, switch_frame=args.switch_frame, val_steps=args.val_steps)
-    trainer = ClosedLoopTrainer(cfg, args.init, args.out, progress=not args.no_progress)
+    trainer = ClosedLoopTrainer(cfg, args.init, args.out, progress=args.progress)
     rows = trainer.fit(resume=True if args.resume else ("if-present" if args.resume_if_present else False),
                        overwrite=args.overwrite)
     print(f"closed-loop fine-tune of {args.init}: validation K Strehl "
@@ -208,7 +208,7 @@ def run(args: argparse.Namespace) -> int:
                              else preset.max_steps_for(args.model)),
         checkpoint_every=args.checkpoint_every,
         num_workers=args.workers,
-        progress=not args.no_progress,
+        progress=args.progress,
         skip_from=args.skip_from,
         precision=args.precision,
         patience=args.patience if args.patience is not None else preset.patience,

@@ -64,3 +64,44 @@ def unit_fraction(text: str) -> float:
     if not 0 <= value < 1:
         raise argparse.ArgumentTypeError(f"{value:g} is outside the accepted range [0, 1)")
     return value
+
+
+# --- the options every command spells the same way --------------------------------------
+
+# workload sizes, smallest first (artefacts.paths.PRESETS; repeated here so that building a
+# parser imports nothing: a test checks the two agree)
+PRESETS = ("smoke", "quick", "medium", "paper")
+
+
+def add_preset(parser: argparse.ArgumentParser, default: str | None, what: str, *, auto: bool = False) -> None:
+    """``--preset``: a workload size (campaign, network widths, experiment sizes), one of
+    :data:`PRESETS` in that order (and ``auto`` where a command resolves it)."""
+    parser.add_argument("--preset", choices=PRESETS + (("auto",) if auto else ()), default=default,
+                        help=f"workload size: {what}")
+
+
+def add_system(parser: argparse.ArgumentParser, help: str = "system configuration") -> None:
+    """``--system``: a system configuration (telescope, wavefront sensor, DM, loop)."""
+    parser.add_argument("--system", default="gemini", help=help)
+
+
+def add_progress(parser: argparse.ArgumentParser, default: bool = True) -> None:
+    """``--progress`` / ``--no-progress``: a progress bar on stderr."""
+    action = parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=default)
+    action.help = "a progress bar on stderr"  # argparse's own default note would read "(default: True)"
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default, written one way, ``(default: X)``, unless the
+    help already says it; nothing is added for positionals, plain flags and options without a
+    default. A ``--x/--no-x`` pair shows the spelling that is on by default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if isinstance(action, argparse.BooleanOptionalAction):
+            on, off = action.option_strings[0], action.option_strings[-1]
+            return f"{text} (default: {on if action.default else off})"
+        if "default" in text or action.default in (None, False, argparse.SUPPRESS) or not action.option_strings:
+            return text
+        value = " ".join(map(str, action.default)) if isinstance(action.default, (list, tuple)) else str(action.default)
+        return f"{text} (default: {value.replace('%', '%%')})"

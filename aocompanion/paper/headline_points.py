@@ -17,7 +17,6 @@ figures take hours (see the README), these two points minutes.
 
 from __future__ import annotations
 
-import argparse
 import logging
 from pathlib import Path
 
@@ -126,46 +125,7 @@ def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
     return "\n".join(lines), values
 
 
-def add_arguments(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("--preset", default="medium", help="whose trained networks and experiment sizes (default medium)")
-    ap.add_argument("--n-sims", type=int, default=25, help="paired simulations per point (default 25)")
-    ap.add_argument("--points", nargs="+", default=list(POINTS), choices=list(POINTS))
-    ap.add_argument("--out", default=None, help="default: results/<preset>/headline_points.nc (and .md beside it)")
-    ap.add_argument("--no-progress", action="store_true")
-    ap.add_argument("--table-only", action="store_true", help="rewrite the .md from an existing .nc (no simulation)")
-    ap.add_argument("--overwrite", action="store_true", help="replace an existing --out (.nc and the .md beside it)")
-
-
-def run(args: argparse.Namespace) -> int:
-    if args.preset not in E.EXPERIMENT_PRESETS:
-        raise ValueError(f"--preset {args.preset!r} is not one of {', '.join(E.EXPERIMENT_PRESETS)}")
-    out = Path(args.out) if args.out else paths.results_dir(args.preset) / "headline_points.nc"
-    if args.table_only:
-        if not out.is_file():
-            raise FileNotFoundError(f"--table-only: {out} does not exist; run aoc headline-points --preset {args.preset}")
-        ds = xr.load_dataset(out, engine="h5netcdf")
-        _write_table(ds, out, args.preset)
-        return 0
-    # every input checked before the first simulation
-    if args.n_sims < 2:
-        raise ValueError(f"--n-sims {args.n_sims} must be >= 2 (a confidence interval needs two simulations)")
-
-    check_output(out, option="--out", suffixes=(".nc",), overwrite=args.overwrite)
-    check_output(out.with_suffix(".md"), option="--out (its table)", suffixes=(".md",), overwrite=args.overwrite)
-    models = ("dense", "lstm", "dense_noprior", "lstm_noprior", "dense_closed_loop", "dense_noprior_closed_loop")
-    ctrls = E.preset_controllers(args.preset, models, missing="skip")
-    if not [c for c in ctrls if registry.is_network(c)]:
-        raise FileNotFoundError(f"--preset {args.preset}: no trained network in {paths.data_dir(args.preset) / 'models'} "
-                                f"(aoc reproduce --preset {args.preset} --only 02_training installs or trains them)")
-    ctrls = with_plain_reconstructor(ctrls)
-    ds = run_points(ctrls, args.preset, args.n_sims, tuple(args.points), progress=not args.no_progress)
-    ds.attrs["cpu"] = cpu_model()
-    E.save(ds, out)
-    _write_table(ds, out, args.preset)
-    return 0
-
-
-def _write_table(ds: xr.Dataset, out: Path, preset: str) -> None:
+def write_table(ds: xr.Dataset, out: Path, preset: str) -> None:
     table, _ = gains_table(ds)
     out.with_suffix(".md").write_text(
         f"# Paired K-Strehl gains at the headline points, preset `{preset}`\n\n"

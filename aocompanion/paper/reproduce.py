@@ -18,7 +18,6 @@ what is wrong (:func:`check_shipped_set`); only ``--retrain`` recomputes it.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -520,26 +519,3 @@ def _closed_loop_rows(ds) -> list[str]:
                                                   gain(c, "integrator", magnitude=m, wind_multiplier=w))]
             lines.append(f"| {m:g} | {w:g} | " + " | ".join(cells) + " |")
     return lines + [""]
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="quick", choices=(*paths.PRESETS, "auto"),
-                   help="quick (default), medium, ... or auto: medium when its weights are shipped, else quick")
-    p.add_argument("--retrain", action="store_true",
-                   help="presets with shipped weights: regenerate the campaign and retrain every network instead")
-    p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="notebooks to run (e.g. 12_single_runs or single_runs)")
-    p.add_argument("--summary-only", action="store_true", help="rewrite results/summary.md from existing results")
-    p.add_argument("--jobs", type=int, default=1, metavar="N",
-                   help="figure notebooks run at once, each in its own kernel (default 1; e.g. one per core)")
-
-
-RESUME = "again"  # notebooks whose outputs exist continue where they stopped (02_training resumes)
-
-
-def run(args: argparse.Namespace) -> int:
-    if args.summary_only:
-        print(write_summary(headline_preset() if args.preset == "auto" else args.preset))
-        return 0
-    out = reproduce(args.preset, args.only, retrain=args.retrain, jobs=args.jobs)
-    print(out.read_text())
-    return 0

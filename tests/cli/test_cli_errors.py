@@ -55,9 +55,9 @@ CASES = [
     ("dataset-missing-dir", ["dataset", "--out", "{w}/a_file/new.zarr", "--sims", "2", "--workers", "0"], "a_file"),
     ("dataset-damaged", ["dataset", "--out", "{w}/damaged.zarr", "--sims", "20", "--workers", "0"], "damaged.zarr"),
     # dataset-info
-    ("dataset-info-missing", ["dataset-info", "{w}/nowhere.zarr"], "nowhere.zarr"),
-    ("dataset-info-damaged", ["dataset-info", "{w}/damaged.zarr"], "damaged.zarr"),
-    ("dataset-info-bad-value", ["dataset-info", "{w}/good.zarr", "--verify", "--bogus"], "--bogus"),
+    ("dataset-info-missing", ["dataset-info", "--data", "{w}/nowhere.zarr"], "nowhere.zarr"),
+    ("dataset-info-damaged", ["dataset-info", "--data", "{w}/damaged.zarr"], "damaged.zarr"),
+    ("dataset-info-bad-value", ["dataset-info", "--data", "{w}/good.zarr", "--verify", "--bogus"], "--bogus"),
     # fit-linear
     ("fit-linear-missing", ["fit-linear", "--data", "{w}/nowhere.zarr", "--out", "{w}/new.pt"], "nowhere.zarr"),
     ("fit-linear-damaged", ["fit-linear", "--data", "{w}/damaged.zarr", "--out", "{w}/new.pt"], "damaged.zarr"),
@@ -73,9 +73,9 @@ CASES = [
     ("train-out-under-a-file", [*TRAIN, "--data", "{w}/good.zarr", "--out", "{w}/a_file/new", "--paper-skip"], "a_file"),
     ("train-existing-out", [*TRAIN, "--data", "{w}/good.zarr", "--out", "{w}/run", "--skip-from", "{w}/linear.pt"], "--resume"),
     # export
-    ("export-missing", ["export", "{w}/nowhere"], "nowhere"),
-    ("export-damaged", ["export", "{w}/damaged.pt", "--out", "{w}/new.ts"], "damaged.pt"),
-    ("export-bad-value", ["export", "{w}/run", "--format", "tflite"], "--format"),
+    ("export-missing", ["export", "--checkpoint", "{w}/nowhere"], "nowhere"),
+    ("export-damaged", ["export", "--checkpoint", "{w}/damaged.pt", "--out", "{w}/new.pt2"], "damaged.pt"),
+    ("export-bad-value", ["export", "--checkpoint", "{w}/run", "--format", "tflite"], "--format"),
     # reproduce
     ("reproduce-bad-value", ["reproduce", "--preset", "smoke", "--only", "99_nothing"], "99_nothing"),
     ("reproduce-bad-preset", ["reproduce", "--preset", "huge"], "--preset"),

@@ -99,16 +99,16 @@ def one_line(err: str) -> str:
 
 @pytest.mark.parametrize("damage", sorted(DAMAGE))
 def test_verify_names_the_damaged_chunk(store, damage, capsys):
-    assert main(["dataset-info", str(store), "--verify"]) == 0
+    assert main(["dataset-info", "--data", str(store), "--verify"]) == 0
     out = capsys.readouterr().out
     assert "verify: 4/4 written chunks intact, 0 damaged" in out
     DAMAGE[damage](chunk_file(store, "pol_slopes", 2))
-    assert main(["dataset-info", str(store), "--verify"]) == 1
+    assert main(["dataset-info", "--data", str(store), "--verify"]) == 2
     cap = capsys.readouterr()
     assert "damaged: array 'pol_slopes', chunk 2 (simulations 6-8)" in cap.out
     line = one_line(cap.err)
     assert line.startswith("aoc dataset-info: ") and str(store) in line and "chunk 2" in line
-    assert main(["dataset-info", str(store), "--verify", "--json"]) == 1
+    assert main(["dataset-info", "--data", str(store), "--verify", "--json"]) == 2
     verify = json.loads(capsys.readouterr().out)["verify"]
     assert verify["ok"] is False and verify["damaged_chunks"] == [2] and verify["n_intact"] == 3
     assert [(p["array"], p["chunk"], p["sims"]) for p in verify["damaged"]] == [("pol_slopes", 2, [6, 8])]
@@ -117,7 +117,7 @@ def test_verify_names_the_damaged_chunk(store, damage, capsys):
 def test_verify_names_lost_records_and_static_arrays(store, capsys):
     (store / INTEGRITY / "chunk-1" / "zarr.json").unlink()
     flip(store / "valid_mask" / "c" / "0" / "0", n=2)
-    assert main(["dataset-info", str(store), "--verify", "--json"]) == 1
+    assert main(["dataset-info", "--data", str(store), "--verify", "--json"]) == 2
     verify = json.loads(capsys.readouterr().out)["verify"]
     assert verify["damaged_chunks"] == [1]
     reasons = {(p["array"], p["chunk"]): p["reason"] for p in verify["damaged"]}
@@ -127,7 +127,7 @@ def test_verify_names_lost_records_and_static_arrays(store, capsys):
 
 def test_dataset_info_survives_an_unreadable_chunk(store, capsys):
     truncate(chunk_file(store, "in_lock", 1))
-    assert main(["dataset-info", str(store), "--json"]) == 0
+    assert main(["dataset-info", "--data", str(store), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["unreadable_chunks"] == [1] and info["chunk_hashes"] is True
 
@@ -307,18 +307,18 @@ def test_dataset_arguments_are_checked_first(tmp_path, monkeypatch, capsys, args
 
 def test_old_store_is_unverifiable_then_hashed_on_resume(reference, store, capsys):
     shutil.rmtree(store / INTEGRITY)  # what a store written before this change looks like
-    assert main(["dataset-info", str(store), "--verify", "--json"]) == 0
+    assert main(["dataset-info", "--data", str(store), "--verify", "--json"]) == 0
     verify = json.loads(capsys.readouterr().out)["verify"]
     assert verify["hashed"] is False and verify["unverifiable"] == [0, 1, 2, 3] and verify["ok"]
     read_every_sample(store)  # still usable for training
     truncate(chunk_file(store, "pol_slopes", 1))
-    assert main(["dataset-info", str(store), "--verify", "--json"]) == 1
+    assert main(["dataset-info", "--data", str(store), "--verify", "--json"]) == 2
     verify = json.loads(capsys.readouterr().out)["verify"]
     assert verify["damaged_chunks"] == [1] and "cannot be decoded" in verify["damaged"][0]["reason"]
     capsys.readouterr()
     report = generate(store, CAMPAIGN, CFG, simulator=SIM, workers=0, progress=False)
     assert report.damaged_chunks == [1] and report.adopted_chunks == [0, 2, 3] and report.chunks_run == 1
-    assert main(["dataset-info", str(store), "--verify", "--json"]) == 0
+    assert main(["dataset-info", "--data", str(store), "--verify", "--json"]) == 0
     verify = json.loads(capsys.readouterr().out)["verify"]
     assert verify["hashed"] is True and verify["n_intact"] == 4
     # the data as an undamaged run wrote it (the root zarr.json gained the training normalisation)
@@ -375,6 +375,6 @@ def test_chunks_zarr_does_not_store_are_recorded_as_such(tmp_path, capsys):
     assert not chunk_file(path, "in_lock", 0).exists()
     rec = json.loads((path / INTEGRITY / "chunk-0" / "zarr.json").read_text())["attributes"]
     assert rec["arrays"]["in_lock"]["sha256"] is None
-    assert main(["dataset-info", str(path), "--verify", "--json"]) == 0
+    assert main(["dataset-info", "--data", str(path), "--verify", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["verify"]["n_intact"] == CAMPAIGN.n_chunks
     read_every_sample(path, in_lock_only=False)

@@ -258,7 +258,7 @@ def test_broken_stores_fail_clearly(reference, tmp_path):
 def test_dataset_info_json(reference, tmp_path, capsys):
     from aocompanion.cli import main
 
-    assert main(["dataset-info", str(reference), "--json"]) == 0
+    assert main(["dataset-info", "--data", str(reference), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["n_sims"] == 10 and info["n_windows"] == 30 and info["frames_per_window"] == 40
     assert info["complete"] is True and info["missing"] == [] and info["bytes"] > 0
@@ -269,10 +269,10 @@ def test_dataset_info_json(reference, tmp_path, capsys):
     part = tmp_path / "part.zarr"
     shutil.copytree(reference, part)
     zarr.open_group(str(part), mode="r+")[FLAG][3:6] = False
-    assert main(["dataset-info", str(part), "--json"]) == 0
+    assert main(["dataset-info", "--data", str(part), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["complete"] is False and info["missing"] == [3, 4, 5] and info["missing_chunks"] == [1]
-    assert main(["dataset-info", str(tmp_path / "nothing"), "--json"]) == 2
+    assert main(["dataset-info", "--data", str(tmp_path / "nothing"), "--json"]) == 2
 
 
 def test_bench_dataset_reports_rates():
