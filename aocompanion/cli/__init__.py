@@ -1,7 +1,9 @@
 """``aoc``: the command-line entry point. Thin: parse, call, print.
 
-Each subcommand lives in the module that owns its work and exposes
-``add_arguments(parser)`` and ``run(args) -> int``; benchmarks expose a function returning a
+Each subcommand is a module of this package exposing ``add_arguments(parser)`` and
+``run(args) -> int``, which calls the layer that owns the work; the options every command
+shares are spelled once, in :mod:`aocompanion.cli.types` (``--preset``, ``--system``,
+``--progress``, the help formatter); benchmarks expose a function returning a
 JSON-serialisable dict. Only the module of the command being run is imported (its parser
 included), so ``aoc --help`` lists the commands without importing torch or zarr.
 
