@@ -1,4 +1,5 @@
-"""Where files go. Every path is resolved from the repository root (or ``AOC_HOME``), so
+"""Where files go. Every path is resolved from one project directory, :func:`root`
+(``AOC_HOME``, else the checkout, else a user data directory for an installed package), so
 notebooks run the same whatever papermill's or Jupyter's working directory is.
 
 Results of the ``smoke`` preset (tests, nbval) go under ``results/smoke`` and
@@ -19,12 +20,28 @@ PRESETS = ("smoke", "quick", "medium", "paper")
 SUBDIR_PRESETS = ("smoke", "medium", "paper")
 
 
+def checkout() -> Path | None:
+    """The repository checkout this package is imported from (an editable install), or None
+    for an installed package (a wheel in site-packages)."""
+    # aocompanion/artefacts/paths.py -> the directory holding aocompanion/
+    here = Path(__file__).resolve().parents[2]
+    return here if (here / "pyproject.toml").is_file() and (here / "aocompanion" / "__init__.py").is_file() else None
+
+
+def user_home() -> Path:
+    """Where an installed package puts its outputs when ``AOC_HOME`` is not set:
+    ``$XDG_DATA_HOME/aocompanion``, by default ``~/.local/share/aocompanion``."""
+    base = os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share"
+    return Path(base).resolve() / "aocompanion"
+
+
 def root() -> Path:
+    """The project directory every other path is under: ``AOC_HOME`` when set (the user's
+    choice), else the checkout when run from one, else :func:`user_home`."""
     env = os.environ.get("AOC_HOME")
     if env:
         return Path(env).resolve()
-    # aocompanion/artefacts/paths.py -> the checkout holding aocompanion/
-    return Path(__file__).resolve().parents[2]
+    return checkout() or user_home()
 
 
 def check_preset(preset: str) -> str:

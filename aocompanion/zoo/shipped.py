@@ -48,6 +48,7 @@ from __future__ import annotations
 import copy
 import datetime
 import hashlib
+import importlib.util
 import json
 import logging
 import math
@@ -118,9 +119,23 @@ class UnknownWeightsError(KeyError):
 # --- paths and names --------------------------------------------------------------------
 
 
+def packaged_weights() -> Path | None:
+    """The shipped weights inside an installed package (the wheel carries ``weights/`` as
+    ``aocompanion/_weights``), or None where there are none."""
+    spec = importlib.util.find_spec("aocompanion._weights")
+    locations = list(spec.submodule_search_locations or []) if spec is not None else []
+    found = [Path(p) for p in locations if (Path(p) / "manifest.json").is_file()]
+    return found[0] if found else None
+
+
 def weights_dir() -> Path:
-    """``weights/`` of the repository (or of ``AOC_HOME``)."""
-    return paths.root() / "weights"
+    """``weights/`` of the project directory (``paths.root()``: the checkout or ``AOC_HOME``);
+    for an installed package whose project directory has none, the weights the package
+    carries. In a checkout it is always the checkout's (or ``AOC_HOME``'s) own."""
+    own = paths.root() / "weights"
+    if own.exists() or paths.checkout() is not None:
+        return own
+    return packaged_weights() or own
 
 
 def manifest_path() -> Path:
