@@ -1,4 +1,5 @@
-"""Where a figure notebook writes, and a check of the types of its parameters.
+"""Where a figure notebook writes, a check of the types of its parameters, and what an executed
+notebook must carry for a reader (:func:`executed_problems`).
 
 A notebook run with its preset's default parameters writes the preset's results and figures,
 the ones ``aoc reproduce``, the claims table and the README read. A run with any other value
@@ -19,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import re
 from numbers import Real
 from pathlib import Path
 from typing import Any, Mapping
@@ -87,3 +89,33 @@ def outputs(preset: str, name: str, values: Mapping[str, Any], defaults: Mapping
                                                         indent=1, sort_keys=True, default=str) + "\n")
     log.info("%s with %s: a variant, written to %s (the preset's results are left as they are)", name, text, results)
     return results, figures
+
+
+# an absolute path of the machine a notebook ran on, in an output (committed outputs name
+# paths inside the project, paths.in_project)
+_MACHINE_PATH = re.compile(r"(?<![\w.~])/(?:tmp|work|home|root|Users|private|var/folders)/[\w.\-/]+")
+
+
+def executed_problems(notebook: str | Path | Mapping[str, Any]) -> list[str]:
+    """What an executed notebook lacks for a reader, one line each: a figure cell (one that
+    calls ``plots.show``) without an image output, and any output naming an absolute path of
+    the machine it ran on. ``notebook``: the .ipynb path or its parsed JSON. [] when fine.
+    A figure cell is one that calls ``plots.show`` or ``plots.save`` (saving alone, under the Agg
+    backend, leaves the executed notebook without the figure)."""
+    nb = json.loads(Path(notebook).read_text()) if not isinstance(notebook, Mapping) else notebook
+    problems = []
+    for i, cell in enumerate(nb.get("cells", [])):
+        if cell.get("cell_type") != "code":
+            continue
+        source = "".join(cell.get("source", []))
+        outs = cell.get("outputs", [])
+        if ("plots.show(" in source or "plots.save(" in source) and not any("image/png" in o.get("data", {}) for o in outs):
+            problems.append(f"cell {i}: a figure cell without an image output")
+        for o in outs:
+            text = json.dumps({k: v for k, v in o.items() if k != "data"} | {
+                "data": {k: v for k, v in o.get("data", {}).items() if not k.startswith("image/")}})
+            found = _MACHINE_PATH.search(text)
+            if found:
+                problems.append(f"cell {i}: an output names the machine path {found.group(0)}")
+                break
+    return problems

@@ -133,6 +133,22 @@ def save(fig, path) -> Path:
     return path
 
 
+def show(fig, path, caption: str) -> Path:
+    """Save ``fig`` to ``path`` (:func:`save`) and show it inline in a notebook with its
+    caption: the saved PNG as an image output and the caption as Markdown below it, whatever
+    matplotlib backend the kernel runs (``make`` runs them under Agg, which shows nothing), so
+    an executed notebook carries every figure it made. Closes the figure."""
+    from IPython.display import Image, Markdown, display  # a notebook's dependency, not the package's
+
+    if not caption or not caption.strip():
+        raise ValueError("caption must say what the figure shows")
+    path = save(fig, path)
+    plt.close(fig)
+    display(Image(data=path.read_bytes(), format="png"))
+    display(Markdown(f"**Figure.** {caption.strip()}"))
+    return path
+
+
 TERM_COLORS = {"fitting": "#7f7f7f", "reconstruction": "#c7c7c7", "temporal": "#ff7f0e",
                "measurement": "#9467bd", "noise": "#d62728"}
 

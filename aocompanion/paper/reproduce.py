@@ -34,6 +34,7 @@ from aocompanion.paper import claims, controllers, model_cards
 from aocompanion.paper.error_budget import removable_share
 from aocompanion.paper.experiments import PAPER
 from aocompanion.paper.headline_points import gains_table
+from aocompanion.paper.notebook_run import executed_problems
 from aocompanion.paper.statistics import best_linear, percent_gain_interval, pm_text
 from aocompanion.zoo import shipped
 
@@ -178,6 +179,8 @@ def _reproduce(preset: str, only: list[str] | None, progress: bool, retrain: boo
             papermill.execute_notebook(str(nb), str(out_dir / nb.name), parameters=params,
                                        kernel_name="python3", cwd=str(paths.notebooks_dir()), progress_bar=False)
             relativize_outputs(out_dir / nb.name)
+            for problem in executed_problems(out_dir / nb.name):  # a reader would miss it in the executed copy
+                log.warning("%s: %s", nb.name, problem)
         except papermill.PapermillExecutionError as err:  # one line: the notebook, the error, where to look
             raise RuntimeError(f"notebook {nb.name} failed in cell {err.exec_count}: {err.ename}: "
                                f"{str(err.evalue).splitlines()[0] if err.evalue else ''} "

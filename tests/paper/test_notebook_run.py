@@ -68,3 +68,71 @@ def test_papermill_with_a_string_for_a_list_stops_in_the_set_up_cell(home, tmp_p
     assert err.value.ename == "TypeError" and "models = 'dense' is a string" in err.value.evalue
     assert err.value.exec_count <= 3  # the set-up cell
     assert sorted(p.name for p in paths.results_dir("smoke").iterdir()) == before
+
+
+# --- what an executed notebook carries -----------------------------------------------------
+
+def _cell(source, outputs=()):
+    return {"cell_type": "code", "source": [source], "outputs": list(outputs)}
+
+
+def test_executed_problems_flags_a_figure_without_its_image_and_a_machine_path():
+    from aocompanion.paper.notebook_run import executed_problems
+
+    image = {"output_type": "display_data", "data": {"image/png": "iVBOR", "text/plain": "<Image>"}}
+    good = {"cells": [_cell("plots.show(fig, figures / 'a.png', 'A caption.')", [image]),
+                      _cell("print(1)", [{"output_type": "stream", "text": "results/medium/a.nc\n"}])]}
+    assert executed_problems(good) == []
+    bad = {"cells": [_cell("plots.save(fig, figures / 'a.png')\nplt.show()"),
+                     _cell("print(p)", [{"output_type": "stream", "text": "wrote /work/main/results/a.nc\n"}])]}
+    problems = executed_problems(bad)
+    assert problems[0] == "cell 0: a figure cell without an image output"
+    assert problems[1].startswith("cell 1: an output names the machine path /work/main/results/a.nc")
+
+
+def test_every_figure_cell_of_the_notebooks_shows_its_figure_with_a_caption():
+    import json
+    import re
+
+    from tests.helpers import REPO
+
+    for f in sorted((REPO / "notebooks").glob("*.ipynb")):
+        for cell in json.loads(f.read_text())["cells"]:
+            src = "".join(cell["source"])
+            if cell["cell_type"] != "code":
+                continue
+            assert "plt.show()" not in src, f"{f.name}: plt.show() shows nothing under Agg; use plots.show"
+            for call in re.findall(r"plots\.show\((.*?)\)\s*$", src, flags=re.S | re.M):
+                assert re.search(r'"[^"]{40,}"', call), f"{f.name}: plots.show without a caption that says something"
+
+
+def test_committed_executed_notebooks_name_no_machine_path():
+    from aocompanion.paper.notebook_run import executed_problems
+    from tests.helpers import REPO
+
+    for f in sorted(REPO.glob("results/**/notebooks/*.ipynb")):
+        paths_named = [p for p in executed_problems(f) if "machine path" in p]
+        assert paths_named == [], (f.name, paths_named)
+
+
+def test_plots_show_saves_and_displays_the_figure_with_its_caption(tmp_path, monkeypatch):
+    import IPython.display
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from aocompanion.paper import plots
+
+    shown = []
+    monkeypatch.setattr(IPython.display, "display", lambda obj: shown.append(obj))
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [1, 0])
+    path = plots.show(fig, tmp_path / "f.png", "A line falling from 1 to 0.")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert isinstance(shown[0], IPython.display.Image) and shown[0].data == path.read_bytes()
+    assert isinstance(shown[1], IPython.display.Markdown) and "A line falling from 1 to 0." in shown[1].data
+    import pytest
+
+    with pytest.raises(ValueError, match="caption"):
+        plots.show(plt.subplots()[0], tmp_path / "g.png", " ")

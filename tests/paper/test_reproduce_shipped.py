@@ -19,6 +19,8 @@ def test_notebooks_install_the_shipped_weights_instead_of_training(tmp_path, mon
 
     from aocompanion.artefacts import paths
     from aocompanion.cli import main
+    from aocompanion.paper.notebook_run import executed_problems
+    from aocompanion.paper.reproduce import relativize_outputs
     from aocompanion.zoo import shipped
 
     monkeypatch.setenv("AOC_HOME", str(tmp_path))
@@ -37,6 +39,11 @@ def test_notebooks_install_the_shipped_weights_instead_of_training(tmp_path, mon
     # a retrain, then everything it made shipped
     run("01_campaign")
     run("02_training")
+    # every figure is in the executed copy, and once relativised (as aoc reproduce does before
+    # committing one) no path of this machine is in its outputs
+    for name in ("01_campaign", "02_training"):
+        relativize_outputs(tmp_path / f"{name}.out.ipynb")
+        assert executed_problems(tmp_path / f"{name}.out.ipynb") == [], name
     models = paths.data_dir("smoke") / "models"
     store = paths.campaign_store("smoke")
     for name in ("dense", "lstm", "lstm_noprior", "dense_noprior"):
