@@ -9,7 +9,7 @@ import subprocess
 
 from aocompanion.artefacts import paths
 
-VERSION = "0.1.0"  # the package's version (pyproject.toml reads it from here)
+VERSION = "0.2.0"  # the package's version (pyproject.toml reads it from here)
 
 COMMIT = re.compile(r"[0-9a-f]{40}")
 
