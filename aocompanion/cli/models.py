@@ -93,6 +93,32 @@ def _cards(preset: str | None) -> int:
     return 0
 
 
+def _curve(e: dict) -> dict[str, list] | None:
+    """A network's training curve, column -> values by evaluation (the shipped metrics.csv: per
+    epoch, or per evaluation for runs counted in samples), numbers as numbers and None where
+    nothing was measured; None when the file cannot be read (``--verify`` names it)."""
+    import csv
+
+    from aocompanion.zoo.shipped import weights_dir
+
+    try:
+        with open(weights_dir() / e["metrics_file"], newline="") as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, csv.Error, UnicodeDecodeError):
+        return None
+
+    def number(text: str):
+        try:
+            value = float(text)
+        except ValueError:
+            return text
+        if value != value or value in (float("inf"), float("-inf")):
+            return None  # not measured (no discriminator: its loss is NaN); JSON has no NaN
+        return int(value) if value.is_integer() and "." not in text and "e" not in text.lower() else value
+
+    return {k: [number(r[k]) if r.get(k) not in (None, "") else None for r in rows] for k in (rows[0] if rows else {})}
+
+
 def _models(args: argparse.Namespace) -> int:
     from aocompanion.zoo.shipped import ShippedWeightsError, audit, list_models, manifest_path
 
@@ -110,6 +136,9 @@ def _models(args: argparse.Namespace) -> int:
         for e in entries:
             e["verified"] = e.get("name") in ok
     if args.json:
+        for e in entries:
+            if e.get("metrics_file"):
+                e["curve"] = _curve(e)
         doc = {"manifest": str(manifest_path()), "models": entries}
         if report is not None:
             doc["verify"] = {k: report[k] for k in ("entries", "files", "problems")}

@@ -465,3 +465,19 @@ def test_load_controller_by_name_builds_the_network_and_the_pooled_linear(medium
         aocompanion.load_controller("medium/noise_aware")
     with pytest.raises(shipped.UnknownWeightsError, match="no shipped weights named 'medium/nothing'"):
         aocompanion.load_controller("medium/nothing")
+
+
+def test_models_json_carries_each_networks_curve_as_strict_json(medium_copy, capsys):
+    import csv
+
+    rc, out, _ = _aoc(capsys, "models", "--preset", "medium", "--json")
+    assert rc == 0
+    doc = json.loads(out, parse_constant=lambda c: pytest.fail(f"{c} is not JSON"))
+    nets = {e["name"]: e for e in doc["models"] if e["type"] == "network"}
+    assert nets and all(isinstance(e.get("curve"), dict) for e in nets.values())
+    with open(medium_copy / "medium" / "dense.metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    curve = nets["medium/dense"]["curve"]
+    assert curve["epoch"] == [int(r["epoch"]) for r in rows]
+    assert curve["val_l1"] == [float(r["val_l1"]) for r in rows]
+    assert all(v is None for v in nets["medium/dense_noprior"]["curve"]["disc_loss"])  # NaN: no discriminator
