@@ -238,7 +238,7 @@ def bench_infer(quick: bool = False, device: str | None = None, realtime: bool =
             raise ValueError(f"--checkpoint {checkpoint}: the parity is of the paper-width dense CNN "
                              f"({paper.blocks} blocks x {paper.layers} layers x {paper.width}); this checkpoint "
                              f"holds a {ck['kind']} model {ck['model_config']}")
-        ck_info = {"path": str(ck_path), "sha256": ck.get("sha256"), "model_config": ck["model_config"],
+        ck_info = {"path": str(paths.in_project(ck_path)), "sha256": ck.get("sha256"), "model_config": ck["model_config"],
                    "skip": ck.get("skip"), "epochs": ck.get("epoch"), "best_val_l1": ck.get("best_val"),
                    "precision": ck.get("precision"), "data": {k: (ck.get("data") or {}).get(k) for k in
                                                               ("store", "campaign_id", "n_sims", "preset")}}

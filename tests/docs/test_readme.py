@@ -22,3 +22,13 @@ def test_the_readme_names_no_issue_commit_or_machine_path():
 
 def test_the_changelog_and_the_licence_are_there():
     assert (REPO / "CHANGELOG.md").is_file() and (REPO / "LICENSE").is_file() and (REPO / "CITATION.cff").is_file()
+
+
+def test_no_committed_output_names_a_machine_path():
+    # results, weights and executed notebooks are read on other machines: a path of the one
+    # that made them (a scratch copy, a temporary directory) means nothing there
+    import subprocess
+
+    found = subprocess.run(["git", "-C", str(REPO), "grep", "-l", "-a", "-E", r"/(tmp|work|home/[a-z]+)/", "--",
+                            "results", "weights", "figures"], capture_output=True, text=True).stdout.split()
+    assert found == []
