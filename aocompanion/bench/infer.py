@@ -39,6 +39,7 @@ import time
 import numpy as np
 import torch
 
+from aocompanion.artefacts import paths
 from aocompanion.artefacts.machine import cpu_model, native_bf16
 from aocompanion.models.convlstm import ConvLSTMPredictor, LSTMConfig, lstm_step_flops
 from aocompanion.models.dense import DenseCNN, DenseConfig, dense_flops

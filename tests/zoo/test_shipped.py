@@ -122,7 +122,8 @@ def test_ship_lists_and_loads_a_network_bitwise(home, trained, capsys):
     listed = json.loads(out)
     assert listed["manifest"] == str(home / "weights" / "manifest.json")
     assert [m["name"] for m in listed["models"]] == ["smoke/dense"]
-    assert listed["models"][0] == e
+    assert {k: v for k, v in listed["models"][0].items() if k != "curve"} == e  # the listing adds the curve
+    assert listed["models"][0]["curve"]["epoch"] == [1]
     manifest = json.loads((home / "weights" / "manifest.json").read_text())
     assert manifest["format"] == "aocompanion-weights-manifest" and manifest["version"] == 1
     rc, out, _ = _aoc(capsys, "models", "--verify")
