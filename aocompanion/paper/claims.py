@@ -88,6 +88,7 @@ from aocompanion.paper import controllers
 from aocompanion.paper.error_budget import removable_share
 from aocompanion.paper.statistics import (
     CONFIDENCE,
+    LOCK_STREHL,
     NO_CI,
     Stat,
     best_linear,
@@ -112,7 +113,6 @@ def linear_controllers() -> tuple[str, ...]:
     """The linear predictors among which a point's best linear predictor is taken: the registry's."""
     return controllers.names("linear")
 
-LOCK_STREHL = 0.1  # below this mean K Strehl the POL integrator has lost lock
 
 FAINT_MAGNITUDE = 16.0
 BRIGHT_MAGNITUDE = 8.0

@@ -18,6 +18,7 @@ figures take hours (see the README), these two points minutes.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +29,7 @@ from aocompanion.artefacts.machine import cpu_model
 from aocompanion.artefacts.outputs import check_output
 from aocompanion.paper import controllers as registry, experiments as E
 from aocompanion.control.plain_reconstructor import PlainReconstructor
-from aocompanion.paper.statistics import best_linear, paired_gain
+from aocompanion.paper.statistics import LOCK_STREHL, Stat, best_linear, paired_gain
 
 log = logging.getLogger(__name__)
 
@@ -85,9 +86,6 @@ def run_points(controllers, preset: str = "medium", n_sims: int = 25, points=tup
 
 # below this K Strehl a loop has lost lock (as the claims' rule): a gain over it is a ratio to
 # almost nothing, and its interval says so
-LOCK_STREHL = 0.1
-
-
 def _lost(strehl: xr.DataArray) -> str:
     """`` (lost lock in k of n simulations: read the mean Strehls, not the ratios)`` or ""."""
     s = np.asarray(strehl.values, dtype=float)
@@ -95,33 +93,71 @@ def _lost(strehl: xr.DataArray) -> str:
     return f" (lost lock in {k} of {s.size} simulations: read the mean Strehls, not the ratios)" if k else ""
 
 
-def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
-    """Markdown table (one row per network and point) and the numbers as a dict."""
+@dataclass(frozen=True)
+class PointGain:
+    """One network at one headline point: its per-simulation K Strehl and its paired gains
+    (per simulation S/S_ref − 1, :class:`Stat`) against each reference, keyed by reference name:
+    the registry's gain references and the point's best linear predictor (which may be one of them)."""
+
+    point: str
+    network: str
+    strehl_k: np.ndarray  # (sim,) fraction
+    vs: dict[str, Stat]
+    best_linear: str | None
+    lost: dict[str, int]  # reference -> in how many simulations it lost lock (K Strehl < LOCK_STREHL), if any
+
+
+def references(ds: xr.Dataset) -> list[str]:
+    """The registry's gain references present in ``ds`` (integrator, optimised, linear, ...)."""
     ctrls = [str(c) for c in ds.controller.values]
-    refs = [r for r in registry.names(gain_reference=True) if r in ctrls]  # integrator, optimised, linear
+    return [r for r in registry.names(gain_reference=True) if r in ctrls]
+
+
+def point_gains(ds: xr.Dataset, networks=None) -> list[PointGain]:
+    """Paired K-Strehl gains of ``networks`` (default: every network in ``ds``) at each point of
+    ``ds`` against :func:`references` and the best linear predictor of the point (the highest
+    mean K Strehl among the linear predictors: what the networks' nonlinearity buys). The one
+    computation behind the headline table and the model cards."""
+    ctrls = [str(c) for c in ds.controller.values]
+    refs = references(ds)
     linear = [c for c in registry.names("linear") if c in ctrls]
-    nets = [c for c in ctrls if registry.is_network(c)]
-    # the best linear predictor of each point (highest mean K Strehl): what the networks'
-    # nonlinearity buys
-    heads = [f"vs {r}" for r in refs] + (["vs best linear"] if linear else [])
-    lines = ["| point | network | mean K Strehl | " + " | ".join(heads) + " |", "|---|---|---|" + "---|" * len(heads)]
-    values: dict = {}
+    nets = [c for c in ctrls if registry.is_network(c)] if networks is None else list(networks)
+    out = []
     for p in ds.point.values:
         sub = ds.strehl_k.sel(point=p)
         best = best_linear(linear, lambda c: float(sub.sel(controller=c).mean()))
-        cols = refs + ([best] if best else [])
+        for c in nets:
+            s = sub.sel(controller=c).values
+            vs = {r: paired_gain(s, sub.sel(controller=r).values) for r in refs + ([best] if best else [])}
+            lost = {r: int((sub.sel(controller=r).values < LOCK_STREHL).sum()) for r in vs}
+            out.append(PointGain(str(p), c, s, vs, best, {r: k for r, k in lost.items() if k}))
+    return out
+
+
+def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
+    """Markdown table (one row per network and point) and the numbers as a dict."""
+    refs = references(ds)
+    has_linear = any(c in registry.names("linear") for c in map(str, ds.controller.values))
+    heads = [f"vs {r}" for r in refs] + (["vs best linear"] if has_linear else [])
+    lines = ["| point | network | mean K Strehl | " + " | ".join(heads) + " |", "|---|---|---|" + "---|" * len(heads)]
+    values: dict = {}
+    gains = point_gains(ds)
+    for p in ds.point.values:
+        sub = ds.strehl_k.sel(point=p)
         ref_means = ", ".join(f"{r} {100 * float(sub.sel(controller=r).mean()):.1f} %{_lost(sub.sel(controller=r))}"
                               for r in refs)
+        here = [g for g in gains if g.point == str(p)]
+        best = here[0].best_linear if here else None
         if best:
             ref_means += f"; best linear: {best} {100 * float(sub.sel(controller=best).mean()):.1f} %"
         lines.append(f"| {p} | *references* | {ref_means} |" + " |" * len(heads))
-        for c in nets:
-            s = sub.sel(controller=c).values
-            g = {r: paired_gain(s, sub.sel(controller=r).values) for r in cols}
-            values.setdefault(str(p), {})[c] = {"mean_strehl_k": float(np.mean(s)),
-                                                **{f"gain_vs_{r}": v.as_dict() for r, v in g.items()},
-                                                **({"best_linear": best} if best else {})}
-            lines.append(f"| {p} | {c} | {100 * float(np.mean(s)):.1f} % | " + " | ".join(g[r].text() for r in cols) + " |")
+        for g in here:
+            values.setdefault(g.point, {})[g.network] = {
+                "mean_strehl_k": float(np.mean(g.strehl_k)),
+                **{f"gain_vs_{r}": v.as_dict() for r, v in g.vs.items()},
+                **({"best_linear": best} if best else {})}
+            lines.append(f"| {p} | {g.network} | {100 * float(np.mean(g.strehl_k)):.1f} % | "
+                         + " | ".join(g.vs[r].text() for r in refs + ([best] if best else [])) + " |")
     return "\n".join(lines), values
 
 

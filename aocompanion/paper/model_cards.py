@@ -8,8 +8,9 @@ normalisation ``scale_arcsec``, history and lead); the campaign it was trained o
 manifest's ``stopped_by``, epochs, samples seen and passes over the training split, the code
 commit); its open-loop mirror error per magnitude bin on the held-out split against
 persistence and the linear predictors (``02_training_open_loop``); its closed-loop paired
-K-Strehl gains at the headline points against the integrator, the optimised-gain integrator and
-the best linear predictor (``headline_points``); and its intended use and limitations, the
+K-Strehl gains at the headline points against the registry's gain references (the integrators
+and the linear predictor) and the best linear predictor, computed by
+``headline_points.point_gains`` as the headline table is; and its intended use and limitations, the
 data-driven ones computed (not converged; worse than persistence in a bin; losing to the
 integrator at a headline point).
 
@@ -27,8 +28,7 @@ import xarray as xr
 
 from aocompanion.artefacts import paths
 from aocompanion.models.weights import load_checkpoint
-from aocompanion.paper import controllers as registry
-from aocompanion.paper.statistics import best_linear, paired_gain
+from aocompanion.paper import controllers as registry, headline_points
 from aocompanion.zoo import shipped
 
 log = logging.getLogger(__name__)
@@ -119,24 +119,19 @@ def _closed_loop(name: str, hp: xr.Dataset | None) -> tuple[list[str], list[str]
     """(lines of the headline-points table, limitations found in it)."""
     if hp is None or name not in [str(c) for c in hp.controller.values]:
         return ["Not in the preset's headline points (`aoc headline-points`)."], []
-    ctrls = [str(c) for c in hp.controller.values]
-    refs = [r for r in ("integrator", "integrator_opt") if r in ctrls]
-    linear = [c for c in registry.names("linear") if c in ctrls]
+    refs = headline_points.references(hp)
     lines = [f"Paired K-Strehl gain, per simulation S/S_ref − 1, mean and 95 % CI over {hp.sizes['sim']} simulations "
              "(the network takes over from the integrator at the switch frame):", "",
              "| point | K Strehl | " + " | ".join(f"vs {r}" for r in refs) + " | vs best linear |",
              "|---|---|" + "---|" * (len(refs) + 1)]
     limits = []
-    for p in hp.point.values:
-        sub = hp.strehl_k.sel(point=p)
-        s = sub.sel(controller=name).values
-        best = best_linear(linear, lambda c: float(sub.sel(controller=c).mean()))
-        gains = {r: paired_gain(s, sub.sel(controller=r).values) for r in refs + ([best] if best else [])}
-        cells = [gains[r].text() for r in refs] + [f"{gains[best].text()} ({best})" if best else "—"]
-        lines.append(f"| {POINT_TEXT.get(str(p), str(p))} | {100 * float(np.mean(s)):.1f} % | " + " | ".join(cells) + " |")
-        if "integrator" in gains and gains["integrator"].hi < 0:
-            limits.append(f"loses to the POL integrator at {POINT_TEXT.get(str(p), str(p))} "
-                          f"({gains['integrator'].text()})")
+    for g in headline_points.point_gains(hp, [name]):
+        where = POINT_TEXT.get(g.point, g.point)
+        cells = [f"— ({r} lost lock in {g.lost[r]} of {g.strehl_k.size})" if r in g.lost else g.vs[r].text()
+                 for r in refs] + [f"{g.vs[g.best_linear].text()} ({g.best_linear})" if g.best_linear else "—"]
+        lines.append(f"| {where} | {100 * float(np.mean(g.strehl_k)):.1f} % | " + " | ".join(cells) + " |")
+        if "integrator" in g.vs and g.vs["integrator"].hi < 0:
+            limits.append(f"loses to the POL integrator at {where} ({g.vs['integrator'].text()})")
     return lines, limits
 
 

@@ -60,6 +60,32 @@ def test_a_card_quotes_the_results_and_says_what_is_wrong(home):
     assert "0.1953 arcsec" in dense  # the normalisation a user must apply
 
 
+def test_a_card_and_the_headline_table_quote_one_computation(home):
+    """Each card row holds the headline table's numbers for that network and point; a ratio over a
+    reference that lost lock in some simulation is not quoted as a gain."""
+    from aocompanion.paper.headline_points import gains_table
+
+    cards = _sections(model_cards.write_cards("medium").read_text())
+    hp = xr.load_dataset(paths.results_dir("medium") / "headline_points.nc", engine="h5netcdf")
+    _, values = gains_table(hp)
+    row = next(line for line in cards["medium/lstm"].splitlines() if line.startswith("| magnitude 8, winds × 5 |"))
+    v = values["mag8_winds5"]["lstm"]
+    for ref in ("integrator", "integrator_opt", "integrator_paper", "linear"):
+        assert paired_gain_text(v[f"gain_vs_{ref}"]) in row, ref
+    assert f"{paired_gain_text(v['gain_vs_' + v['best_linear']])} ({v['best_linear']})" in row
+    lost = int((hp.strehl_k.sel(point="mag16", controller="integrator_paper") < 0.1).sum())
+    assert lost > 0  # the committed results have the paper's gain losing lock at magnitude 16
+    mag16 = next(line for line in cards["medium/lstm"].splitlines() if line.startswith("| magnitude 16, Table-1 winds |"))
+    assert f"— (integrator_paper lost lock in {lost} of {hp.sizes['sim']})" in mag16
+
+
+def paired_gain_text(d: dict) -> str:
+    """A gain's text as the tables write it, from its ``Stat.as_dict``."""
+    from aocompanion.paper.statistics import Stat
+
+    return Stat(d["mean"], d["ci_low"], d["ci_high"], d["n"]).text()
+
+
 def test_the_cards_pass_the_audit(home):
     model_cards.write_cards("medium")
     assert shipped.audit("medium")["problems"] == []
