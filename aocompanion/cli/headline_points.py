@@ -8,7 +8,8 @@ from pathlib import Path
 
 from aocompanion.cli.types import add_preset, add_progress, positive_int
 
-POINTS = ("mag16", "mag8_winds5")  # paper.headline_points.POINTS, named here so that --help imports no torch
+# paper.headline_points.POINTS, named here so that --help imports no torch (a test keeps the two equal)
+POINTS = ("mag16", "mag8_winds5")
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
@@ -46,8 +47,7 @@ def run(args: argparse.Namespace) -> int:
 
     check_output(out, option="--out", suffixes=(".nc",), overwrite=args.overwrite)
     check_output(out.with_suffix(".md"), option="--out (its table)", suffixes=(".md",), overwrite=args.overwrite)
-    models = ("dense", "lstm", "dense_noprior", "lstm_noprior", "dense_closed_loop", "dense_noprior_closed_loop")
-    ctrls = E.preset_controllers(args.preset, models, missing="skip")
+    ctrls = E.preset_controllers(args.preset, registry.names("network"), missing="skip")
     if not [c for c in ctrls if registry.is_network(c)]:
         raise FileNotFoundError(f"--preset {args.preset}: no trained network in {paths.data_dir(args.preset) / 'models'} "
                                 f"(aoc reproduce --preset {args.preset} --only 02_training installs or trains them)")

@@ -96,27 +96,22 @@ def _cards(preset: str | None) -> int:
 def _curve(e: dict) -> dict[str, list] | None:
     """A network's training curve, column -> values by evaluation (the shipped metrics.csv: per
     epoch, or per evaluation for runs counted in samples), numbers as numbers and None where
-    nothing was measured; None when the file cannot be read (``--verify`` names it)."""
+    nothing was measured (JSON has no NaN); None when the file cannot be read (``--verify``
+    names it)."""
     import csv
+    import math
 
+    from aocompanion.train.run import read_metrics_csv
     from aocompanion.zoo.shipped import weights_dir
 
     try:
-        with open(weights_dir() / e["metrics_file"], newline="") as f:
-            rows = list(csv.DictReader(f))
+        rows = read_metrics_csv(weights_dir() / e["metrics_file"])
     except (OSError, csv.Error, UnicodeDecodeError):
         return None
+    def measured(v):
+        return None if isinstance(v, float) and not math.isfinite(v) else v
 
-    def number(text: str):
-        try:
-            value = float(text)
-        except ValueError:
-            return text
-        if value != value or value in (float("inf"), float("-inf")):
-            return None  # not measured (no discriminator: its loss is NaN); JSON has no NaN
-        return int(value) if value.is_integer() and "." not in text and "e" not in text.lower() else value
-
-    return {k: [number(r[k]) if r.get(k) not in (None, "") else None for r in rows] for k in (rows[0] if rows else {})}
+    return {k: [measured(r.get(k)) for r in rows] for k in (rows[0] if rows else {})}
 
 
 def _models(args: argparse.Namespace) -> int:

@@ -54,6 +54,25 @@ def write_metrics_csv(path: str | os.PathLike, rows: Iterable[Mapping[str, Any]]
     os.replace(tmp, path)
 
 
+def _cell(text: str) -> int | float | str | None:
+    if text == "":
+        return None  # a column this row's run did not have
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def read_metrics_csv(path: str | os.PathLike) -> list[dict[str, int | float | str | None]]:
+    """The rows :func:`write_metrics_csv` wrote, one dict per epoch (or evaluation): integers as
+    int, other numbers as float (NaN where nothing was measured, e.g. no discriminator), other
+    text as str, an empty cell as None. The one reader of a run's curve."""
+    with open(path, newline="") as f:
+        return [{k: _cell(v if v is not None else "") for k, v in row.items()} for row in csv.DictReader(f)]
+
+
 class TrainingRun:
     """The run directory, its start and its epoch commit (module docstring). Subclasses set
     ``out_dir`` and ``sittings`` (a list) in their constructor."""

@@ -74,6 +74,7 @@ from aocompanion.models.weights import (
     resolve_checkpoint,
     save_checkpoint,
 )
+from aocompanion.train.run import read_metrics_csv
 
 log = logging.getLogger(__name__)
 
@@ -522,10 +523,7 @@ def _training_end(metrics: Path | None, patience: int | None) -> dict:
     without a curve."""
     if metrics is None:
         return {"epochs_trained": None, "stopped_by": None}
-    import csv
-
-    with open(metrics) as f:
-        val = [float(r["val_l1"]) for r in csv.DictReader(f) if r.get("val_l1") not in (None, "")]
+    val = _val_l1(metrics)
     if not val:
         return {"epochs_trained": None, "stopped_by": None}
     since_best = len(val) - 1 - min(range(len(val)), key=val.__getitem__)
@@ -573,24 +571,23 @@ def _best_l1(metrics: Path | None) -> float | None:
     """The lowest validation L1 of a training curve (None without one)."""
     if metrics is None:
         return None
-    import csv
-
-    with open(metrics) as f:
-        val = [float(r["val_l1"]) for r in csv.DictReader(f) if r.get("val_l1") not in (None, "")]
+    val = _val_l1(metrics)
     return _finite_or_none(min(val)) if val else None
+
+
+def _val_l1(metrics: Path) -> list[float]:
+    """The validation L1 of each evaluation of a training curve."""
+    return [float(r["val_l1"]) for r in read_metrics_csv(metrics) if r.get("val_l1") is not None]
 
 
 def _fine_tune_fields(ck: dict, metrics: Path | None) -> dict:
     """Entry fields of a closed-loop fine-tune (``aoc train --closed-loop``): its curve is a
     validation K Strehl (higher is better), not an L1, and it runs a fixed number of epochs
     (no early stopping), keeping the best; ``best_val_l1`` is None for it."""
-    import csv
-
     state = ck["closed_loop"]
     rows = state.get("rows") or []
     if metrics is not None:  # best.pt holds the rows up to the best epoch; the curve has them all
-        with open(metrics) as f:
-            rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+        rows = read_metrics_csv(metrics)
     curve = [float(r["val_strehl_k"]) for r in rows]
     best = max(range(len(curve)), key=curve.__getitem__) if curve else None
     return {"best_val_l1": None, "epochs_trained": max(len(curve) - 1, 0) if curve else None,

@@ -34,8 +34,12 @@ def test_every_command_is_walked():
     assert set(PARSERS) == set(COMMANDS) | {"bench"}
 
 
-def test_presets_are_one_list_in_one_order():
+def test_presets_and_points_are_each_one_list_in_one_order():
     assert types.PRESETS == paths.PRESETS  # named twice so that a parser imports nothing
+    from aocompanion.cli import headline_points as cli_points
+    from aocompanion.paper import headline_points
+
+    assert cli_points.POINTS == tuple(headline_points.POINTS)  # likewise the headline points
     for name, p in PARSERS.items():
         opt = _options(p).get("--preset")
         if opt is None or opt.help == argparse.SUPPRESS:  # simulate's, kept only to refuse it

@@ -74,3 +74,18 @@ def test_metrics_are_written_whole_with_empty_cells_for_missing_columns(tmp_path
     with open(path, newline="") as f:
         assert list(csv.DictReader(f)) == [{"epoch": "1", "val": "0.5"}, {"epoch": "2", "val": ""}]
     assert not (tmp_path / "metrics.csv.tmp").exists()
+
+
+def test_the_reader_gives_back_what_the_writer_wrote(tmp_path):
+    import math
+
+    from aocompanion.train.run import read_metrics_csv
+
+    path = tmp_path / "metrics.csv"
+    rows = [{"epoch": 1, "val_l1": 0.5, "disc_loss": float("nan"), "ended_by": "plateau"}, {"epoch": 2, "val_l1": 1e-7}]
+    write_metrics_csv(path, rows, ("epoch", "val_l1", "disc_loss", "ended_by"))
+    back = read_metrics_csv(path)
+    assert back[0]["epoch"] == 1 and isinstance(back[0]["epoch"], int)
+    assert back[0]["val_l1"] == 0.5 and back[1]["val_l1"] == 1e-7
+    assert math.isnan(back[0]["disc_loss"]) and back[0]["ended_by"] == "plateau"
+    assert back[1]["disc_loss"] is None and back[1]["ended_by"] is None  # empty cells
