@@ -13,6 +13,10 @@ export MPLBACKEND := Agg
 # torch's two intra-op threads spin against each other when the machine is shared
 # (notebook kernels beside pytest); the suite's tensors are small enough for one.
 export OMP_NUM_THREADS ?= 1
+# The tests that do run two threads (batch invariance) sleep instead of spinning while they wait
+# for each other: beside another busy process, spinning ran one such test 56-80 s, sleeping 36 s.
+# Scheduling only: the work's split between threads, and so every bit, is the same.
+export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: test test-layers test-unit test-notebooks reproduce reproduce-quick lab bench clean-venv
 
@@ -35,7 +39,11 @@ test-layers: $(STAMP)
 # xdist would hand out the files with the most tests first and a one-test 8-minute file last.
 TEST_JOBS ?= 2
 XDIST = $(if $(filter-out 0,$(TEST_JOBS)),-n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder)
-NBVAL = AOC_PRESET=smoke $(BIN)/python -m pytest --nbval-lax -p no:cacheprovider
+# The notebooks run their simulator kernels eagerly (AOC_COMPILE=0): each notebook is a fresh
+# kernel that would spend ~25 s tracing and compiling for seconds of smoke-sized work (0*: 98 s
+# compiled, 33 s eager). The compiled kernels, and their agreement with the eager functions, are
+# the unit stage's subject.
+NBVAL = AOC_PRESET=smoke AOC_COMPILE=0 $(BIN)/python -m pytest --nbval-lax -p no:cacheprovider
 
 test-unit: $(STAMP)
 	$(BIN)/python -m pytest -p no:nbval $(XDIST) --durations=15 tests

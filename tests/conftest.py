@@ -10,6 +10,11 @@ import torch
 # Small tensors gain nothing from a second thread, and two threads contend badly when the
 # machine is shared (CI runs the notebooks' kernels beside pytest).
 torch.set_num_threads(int(os.environ.get("AOC_TEST_THREADS", "1")))
+# The processes the tests start (notebook kernels, Dask workers, subprocesses) read the thread
+# count from the environment: make sets it, a bare `pytest` would not, and two OpenMP teams of two
+# threads on two cores spin against each other (a smoke gain scan of seconds ran >10 min so).
+os.environ.setdefault("OMP_NUM_THREADS", os.environ.get("AOC_TEST_THREADS", "1"))
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as make sets it (Makefile: why)
 
 
 @pytest.fixture(scope="session")

@@ -106,6 +106,27 @@ def test_every_figure_cell_of_the_notebooks_shows_its_figure_with_a_caption():
                 assert re.search(r'"[^"]{40,}"', call), f"{f.name}: plots.show without a caption that says something"
 
 
+def test_no_parameter_is_derived_from_another_in_the_parameters_cell():
+    """papermill injects its values after the parameters cell: a default computed there from
+    another parameter keeps the default's value (02_training's gain-scan grid, computed from
+    the default preset, ran the quick grid, 144 simulations of 500 frames, on the smoke preset)."""
+    import ast
+    import json
+
+    from tests.helpers import REPO
+
+    for f in sorted((REPO / "notebooks").glob("*.ipynb")):
+        cells = [c for c in json.loads(f.read_text())["cells"] if "parameters" in c.get("metadata", {}).get("tags", [])]
+        assert len(cells) == 1, f.name
+        tree = ast.parse("".join(cells[0]["source"]))
+        names = {t.id for node in tree.body if isinstance(node, ast.Assign) for t in node.targets
+                 if isinstance(t, ast.Name)}
+        for node in tree.body:
+            if isinstance(node, ast.Assign):
+                used = {n.id for n in ast.walk(node.value) if isinstance(n, ast.Name)} & names
+                assert not used, f"{f.name}: line {node.lineno} computes a parameter from {sorted(used)}"
+
+
 def test_committed_executed_notebooks_name_no_machine_path():
     from aocompanion.paper.notebook_run import executed_problems
     from tests.helpers import REPO

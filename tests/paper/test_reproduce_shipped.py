@@ -25,6 +25,8 @@ def test_notebooks_install_the_shipped_weights_instead_of_training(tmp_path, mon
 
     monkeypatch.setenv("AOC_HOME", str(tmp_path))
     monkeypatch.setenv("MPLBACKEND", "Agg")
+    # the kernels run the simulator eagerly, as make test's notebook stage does (Makefile: why)
+    monkeypatch.setenv("AOC_COMPILE", "0")
     (tmp_path / "notebooks").mkdir()
     for name in ("01_campaign", "02_training"):
         shutil.copy(REPO / "notebooks" / f"{name}.ipynb", tmp_path / "notebooks")
