@@ -40,8 +40,8 @@ test-layers: $(STAMP)
 TEST_JOBS ?= 2
 XDIST = $(if $(filter-out 0,$(TEST_JOBS)),-n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder)
 # The notebooks run their simulator kernels eagerly (AOC_COMPILE=0): each notebook is a fresh
-# kernel that would spend ~25 s tracing and compiling for seconds of smoke-sized work (0*: 98 s
-# compiled, 33 s eager). The compiled kernels, and their agreement with the eager functions, are
+# kernel that would spend ~25 s tracing and compiling for seconds of smoke-sized work (0*: 103 s
+# compiled, 77 s eager). The compiled kernels, and their agreement with the eager functions, are
 # the unit stage's subject.
 NBVAL = AOC_PRESET=smoke AOC_COMPILE=0 $(BIN)/python -m pytest --nbval-lax -p no:cacheprovider
 
