@@ -108,6 +108,7 @@ def _curve(e: dict) -> dict[str, list] | None:
         rows = read_metrics_csv(weights_dir() / e["metrics_file"])
     except (OSError, csv.Error, UnicodeDecodeError):
         return None
+
     def measured(v):
         return None if isinstance(v, float) and not math.isfinite(v) else v
 

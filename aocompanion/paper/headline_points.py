@@ -84,8 +84,6 @@ def run_points(controllers, preset: str = "medium", n_sims: int = 25, points=tup
     return out
 
 
-# below this K Strehl a loop has lost lock (as the claims' rule): a gain over it is a ratio to
-# almost nothing, and its interval says so
 def _lost(strehl: xr.DataArray) -> str:
     """`` (lost lock in k of n simulations: read the mean Strehls, not the ratios)`` or ""."""
     s = np.asarray(strehl.values, dtype=float)
@@ -126,11 +124,13 @@ def point_gains(ds: xr.Dataset, networks=None) -> list[PointGain]:
     for p in ds.point.values:
         sub = ds.strehl_k.sel(point=p)
         best = best_linear(linear, lambda c: float(sub.sel(controller=c).mean()))
+        cols = refs + ([best] if best else [])
+        # a reference below LOCK_STREHL in a simulation: a gain over it is a ratio to almost nothing
+        lost = {r: k for r in cols if (k := int((sub.sel(controller=r).values < LOCK_STREHL).sum()))}
         for c in nets:
             s = sub.sel(controller=c).values
-            vs = {r: paired_gain(s, sub.sel(controller=r).values) for r in refs + ([best] if best else [])}
-            lost = {r: int((sub.sel(controller=r).values < LOCK_STREHL).sum()) for r in vs}
-            out.append(PointGain(str(p), c, s, vs, best, {r: k for r, k in lost.items() if k}))
+            out.append(PointGain(str(p), c, s, {r: paired_gain(s, sub.sel(controller=r).values) for r in cols},
+                                 best, lost))
     return out
 
 

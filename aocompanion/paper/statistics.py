@@ -28,7 +28,8 @@ from scipy import stats
 
 CONFIDENCE = 0.95  # the two-sided confidence level of every interval
 NO_CI = " (n=1, no CI)"  # what Stat.text says instead of an interval when n = 1
-# below this mean K Strehl a reference loop has lost lock: a ratio over it is not read as a gain
+# below this K Strehl (a simulation's, or the claims' mean) a loop has lost lock: a ratio over it is
+# not read as a gain
 LOCK_STREHL = 0.1
 
 
