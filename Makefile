@@ -20,10 +20,23 @@ export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: test test-layers test-unit test-notebooks reproduce reproduce-quick lab bench clean-venv
 
+# The lock pins every package the project needs, so they install without resolving (--no-deps),
+# in LOCK_JOBS pip processes at once, each a disjoint slice of the lock: one pip works serially
+# (index queries, downloads, unpacking, byte-compiling), 175-192 s on a 2-core EPYC where four
+# took 97 s. `pip check` then verifies that the set is complete and consistent.
+LOCK_JOBS ?= 4
+PIP = $(BIN)/python -m pip --disable-pip-version-check
 $(STAMP): environment.lock pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -r environment.lock
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps -e .
+	@rm -rf $(VENV)/lock-slices && mkdir $(VENV)/lock-slices && \
+	  grep '==' environment.lock | split -n r/$(LOCK_JOBS) - $(VENV)/lock-slices/slice-
+	@echo "pip install --no-deps -r environment.lock ($(LOCK_JOBS) slices at once)"
+	@pids=; for f in $(VENV)/lock-slices/slice-*; do \
+	  $(PIP) install --quiet --no-deps -r $$f & pids="$$pids $$!"; done; \
+	  rc=0; for p in $$pids; do wait $$p || rc=1; done; exit $$rc
+	$(PIP) check
+	$(PIP) install --quiet --no-deps -e .
+	@rm -rf $(VENV)/lock-slices
 	@touch $(STAMP)
 
 test: test-layers test-unit test-notebooks
