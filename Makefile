@@ -64,9 +64,13 @@ test-unit: $(STAMP)
 # the notebooks in aoc reproduce's stages: the set-up ones (0*) in order, as each feeds the next;
 # the figures (1*, 2*) TEST_JOBS at once, each notebook's cells in one kernel on one worker; the
 # claims (9*), which read every figure's results, last
+# The figures go out longest first (smoke, measured on an EPYC), so that the last one a worker
+# takes is short; a notebook not named here follows them.
+LONGEST_FIRST := $(wildcard $(foreach n,19 17 14 18 13 20 16 15 10,notebooks/$(n)_*.ipynb))
+FIGURE_NOTEBOOKS = $(LONGEST_FIRST) $(filter-out $(LONGEST_FIRST),$(sort $(wildcard notebooks/[1-8]*.ipynb)))
 test-notebooks: $(STAMP)
 	$(NBVAL) notebooks/0*.ipynb
-	$(NBVAL) $(XDIST) notebooks/[1-8]*.ipynb
+	$(NBVAL) $(XDIST) $(FIGURE_NOTEBOOKS)
 	$(NBVAL) notebooks/9*.ipynb
 
 reproduce: $(STAMP)

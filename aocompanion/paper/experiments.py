@@ -104,8 +104,9 @@ class ExperimentPreset:
 
 
 EXPERIMENT_PRESETS = {
-    # seconds per notebook: for tests and nbval only
-    "smoke": ExperimentPreset("smoke", n_sims=1, steps=130, sweep_sims=1, magnitudes=(8.0, 16.0),
+    # seconds per notebook: for tests and nbval only (100 frames of the integrator, shared, then
+    # 15 of each controller: most of a point's frames are the controllers')
+    "smoke": ExperimentPreset("smoke", n_sims=1, steps=115, sweep_sims=1, magnitudes=(8.0, 16.0),
                               wind_multipliers=(1.0, 5.0), r0_values_m=(0.1, 0.15), L0_values_m=(20.0, 30.0),
                               L0_sims=1, psd_length_factor=1, budget_magnitudes=(8.0, 16.0), budget_sims=1,
                               closed_loop_sims=1),
