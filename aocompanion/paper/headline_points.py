@@ -84,25 +84,44 @@ def run_points(controllers, preset: str = "medium", n_sims: int = 25, points=tup
     return out
 
 
-def _lost(strehl: xr.DataArray) -> str:
-    """`` (lost lock in k of n simulations: read the mean Strehls, not the ratios)`` or ""."""
-    s = np.asarray(strehl.values, dtype=float)
-    k = int((s < LOCK_STREHL).sum())
-    return f" (lost lock in {k} of {s.size} simulations: read the mean Strehls, not the ratios)" if k else ""
+@dataclass(frozen=True)
+class PointReferences:
+    """What a headline point's networks are measured against: the registry's gain references
+    present (:func:`references`), the point's best linear predictor (the highest mean K
+    Strehl among the linear predictors: what the networks' nonlinearity buys), and in how
+    many of the ``n_sims`` simulations each of them lost lock (K Strehl < LOCK_STREHL; only
+    those that did). Computed once per point, for the table, the gains and the cards."""
+
+    point: str
+    references: list[str]
+    best_linear: str | None
+    lost: dict[str, int]
+    n_sims: int
+
+    @property
+    def columns(self) -> list[str]:
+        """The references a gain is quoted against: the registry's, then the best linear."""
+        return self.references + ([self.best_linear] if self.best_linear else [])
 
 
 @dataclass(frozen=True)
 class PointGain:
     """One network at one headline point: its per-simulation K Strehl and its paired gains
-    (per simulation S/S_ref − 1, :class:`Stat`) against each reference, keyed by reference name:
-    the registry's gain references and the point's best linear predictor (which may be one of them)."""
+    (per simulation S/S_ref − 1, :class:`Stat`) against each of ``refs.columns``."""
 
     point: str
     network: str
     strehl_k: np.ndarray  # (sim,) fraction
     vs: dict[str, Stat]
-    best_linear: str | None
-    lost: dict[str, int]  # reference -> in how many simulations it lost lock (K Strehl < LOCK_STREHL), if any
+    refs: PointReferences
+
+    @property
+    def best_linear(self) -> str | None:
+        return self.refs.best_linear
+
+    @property
+    def lost(self) -> dict[str, int]:
+        return self.refs.lost
 
 
 def references(ds: xr.Dataset) -> list[str]:
@@ -111,26 +130,35 @@ def references(ds: xr.Dataset) -> list[str]:
     return [r for r in registry.names(gain_reference=True) if r in ctrls]
 
 
-def point_gains(ds: xr.Dataset, networks=None) -> list[PointGain]:
-    """Paired K-Strehl gains of ``networks`` (default: every network in ``ds``) at each point of
-    ``ds`` against :func:`references` and the best linear predictor of the point (the highest
-    mean K Strehl among the linear predictors: what the networks' nonlinearity buys). The one
-    computation behind the headline table and the model cards."""
+def point_references(ds: xr.Dataset) -> dict[str, PointReferences]:
+    """:class:`PointReferences` of every point of ``ds``, keyed by point."""
     ctrls = [str(c) for c in ds.controller.values]
     refs = references(ds)
     linear = [c for c in registry.names("linear") if c in ctrls]
-    nets = [c for c in ctrls if registry.is_network(c)] if networks is None else list(networks)
-    out = []
+    out = {}
     for p in ds.point.values:
         sub = ds.strehl_k.sel(point=p)
         best = best_linear(linear, lambda c: float(sub.sel(controller=c).mean()))
         cols = refs + ([best] if best else [])
         # a reference below LOCK_STREHL in a simulation: a gain over it is a ratio to almost nothing
         lost = {r: k for r in cols if (k := int((sub.sel(controller=r).values < LOCK_STREHL).sum()))}
+        out[str(p)] = PointReferences(str(p), refs, best, lost, int(sub.sizes["sim"]))
+    return out
+
+
+def point_gains(ds: xr.Dataset, networks=None) -> list[PointGain]:
+    """Paired K-Strehl gains of ``networks`` (default: every network in ``ds``) at each point of
+    ``ds`` against the point's references (:func:`point_references`). The one computation
+    behind the headline table and the model cards."""
+    ctrls = [str(c) for c in ds.controller.values]
+    nets = [c for c in ctrls if registry.is_network(c)] if networks is None else list(networks)
+    out = []
+    for p, refs in point_references(ds).items():
+        sub = ds.strehl_k.sel(point=p)
         for c in nets:
             s = sub.sel(controller=c).values
-            out.append(PointGain(str(p), c, s, {r: paired_gain(s, sub.sel(controller=r).values) for r in cols},
-                                 best, lost))
+            out.append(PointGain(p, c, s, {r: paired_gain(s, sub.sel(controller=r).values) for r in refs.columns},
+                                 refs))
     return out
 
 
@@ -142,22 +170,26 @@ def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
     lines = ["| point | network | mean K Strehl | " + " | ".join(heads) + " |", "|---|---|---|" + "---|" * len(heads)]
     values: dict = {}
     gains = point_gains(ds)
-    for p in ds.point.values:
+    for p, pr in point_references(ds).items():
         sub = ds.strehl_k.sel(point=p)
-        ref_means = ", ".join(f"{r} {100 * float(sub.sel(controller=r).mean()):.1f} %{_lost(sub.sel(controller=r))}"
-                              for r in refs)
-        here = [g for g in gains if g.point == str(p)]
-        best = here[0].best_linear if here else None
+
+        def mean(r: str) -> str:
+            lost = (f" (lost lock in {pr.lost[r]} of {pr.n_sims} simulations: read the mean Strehls, not the "
+                    f"ratios)") if r in pr.lost else ""
+            return f"{100 * float(sub.sel(controller=r).mean()):.1f} %{lost}"
+
+        ref_means = ", ".join(f"{r} {mean(r)}" for r in refs)
+        best = pr.best_linear
         if best:
             ref_means += f"; best linear: {best} {100 * float(sub.sel(controller=best).mean()):.1f} %"
         lines.append(f"| {p} | *references* | {ref_means} |" + " |" * len(heads))
-        for g in here:
+        for g in (g for g in gains if g.point == p):
             values.setdefault(g.point, {})[g.network] = {
                 "mean_strehl_k": float(np.mean(g.strehl_k)),
                 **{f"gain_vs_{r}": v.as_dict() for r, v in g.vs.items()},
                 **({"best_linear": best} if best else {})}
             lines.append(f"| {p} | {g.network} | {100 * float(np.mean(g.strehl_k)):.1f} % | "
-                         + " | ".join(g.vs[r].text() for r in refs + ([best] if best else [])) + " |")
+                         + " | ".join(g.vs[r].text() for r in pr.columns) + " |")
     return "\n".join(lines), values
 
 

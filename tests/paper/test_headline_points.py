@@ -76,3 +76,22 @@ def test_a_reference_that_lost_lock_is_named_in_the_table():
     table, _ = gains_table(ds)
     assert "integrator_paper 35.7 % (lost lock in 1 of 3 simulations" in table
     assert "integrator 62.0 %," in table  # in lock: no note
+
+
+def test_the_references_row_names_the_best_linear_of_its_point_even_without_a_network():
+    """The best linear predictor is the point's, not the first network's: a point where no
+    network ran still names it, and each point names its own."""
+    import xarray as xr
+
+    from aocompanion.paper.headline_points import point_gains, point_references
+
+    s = np.array([[[0.6, 0.61], [0.70, 0.71], [0.50, 0.52]],     # mag16: linear best
+                  [[0.6, 0.61], [0.40, 0.42], [0.80, 0.81]]])    # mag8_winds5: adaptive best
+    ds = xr.Dataset({"strehl_k": (("point", "controller", "sim"), s)},
+                    coords={"point": ["mag16", "mag8_winds5"], "controller": ["integrator", "linear", "adaptive"],
+                            "sim": np.arange(2)})
+    refs = point_references(ds)
+    assert (refs["mag16"].best_linear, refs["mag8_winds5"].best_linear) == ("linear", "adaptive")
+    assert point_gains(ds) == []  # no network
+    table, _ = gains_table(ds)
+    assert "; best linear: linear 70.5 %" in table and "; best linear: adaptive 80.5 %" in table
