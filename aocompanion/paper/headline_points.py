@@ -24,11 +24,8 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from aocompanion.artefacts import paths
-from aocompanion.artefacts.machine import cpu_model
-from aocompanion.artefacts.outputs import check_output
-from aocompanion.paper import controllers as registry, experiments as E
 from aocompanion.control.plain_reconstructor import PlainReconstructor
+from aocompanion.paper import controllers as registry, experiments as E
 from aocompanion.paper.statistics import LOCK_STREHL, Stat, best_linear, paired_gain
 
 log = logging.getLogger(__name__)
@@ -162,6 +159,12 @@ def point_gains(ds: xr.Dataset, networks=None) -> list[PointGain]:
     return out
 
 
+def _lost_note(refs: PointReferences, r: str) -> str:
+    """`` (lost lock in k of n simulations: read the mean Strehls, not the ratios)`` or ""."""
+    return (f" (lost lock in {refs.lost[r]} of {refs.n_sims} simulations: read the mean Strehls, not the ratios)"
+            if r in refs.lost else "")
+
+
 def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
     """Markdown table (one row per network and point) and the numbers as a dict."""
     refs = references(ds)
@@ -172,13 +175,8 @@ def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
     gains = point_gains(ds)
     for p, pr in point_references(ds).items():
         sub = ds.strehl_k.sel(point=p)
-
-        def mean(r: str) -> str:
-            lost = (f" (lost lock in {pr.lost[r]} of {pr.n_sims} simulations: read the mean Strehls, not the "
-                    f"ratios)") if r in pr.lost else ""
-            return f"{100 * float(sub.sel(controller=r).mean()):.1f} %{lost}"
-
-        ref_means = ", ".join(f"{r} {mean(r)}" for r in refs)
+        ref_means = ", ".join(f"{r} {100 * float(sub.sel(controller=r).mean()):.1f} %{_lost_note(pr, r)}"
+                              for r in refs)
         best = pr.best_linear
         if best:
             ref_means += f"; best linear: {best} {100 * float(sub.sel(controller=best).mean()):.1f} %"
