@@ -135,7 +135,7 @@ def point_references(ds: xr.Dataset) -> dict[str, PointReferences]:
     out = {}
     for p in ds.point.values:
         sub = ds.strehl_k.sel(point=p)
-        best = best_linear(linear, lambda c: float(sub.sel(controller=c).mean()))
+        best = best_linear(linear, {c: float(sub.sel(controller=c).mean()) for c in linear})
         cols = refs + ([best] if best else [])
         # a reference below LOCK_STREHL in a simulation: a gain over it is a ratio to almost nothing
         lost = {r: k for r in cols if (k := int((sub.sel(controller=r).values < LOCK_STREHL).sum()))}
@@ -143,14 +143,15 @@ def point_references(ds: xr.Dataset) -> dict[str, PointReferences]:
     return out
 
 
-def point_gains(ds: xr.Dataset, networks=None) -> list[PointGain]:
+def point_gains(ds: xr.Dataset, networks=None, point_refs: dict[str, PointReferences] | None = None
+                ) -> list[PointGain]:
     """Paired K-Strehl gains of ``networks`` (default: every network in ``ds``) at each point of
-    ``ds`` against the point's references (:func:`point_references`). The one computation
-    behind the headline table and the model cards."""
+    ``ds`` against the point's references (``point_refs``, by default :func:`point_references`
+    of ``ds``). The one computation behind the headline table and the model cards."""
     ctrls = [str(c) for c in ds.controller.values]
     nets = [c for c in ctrls if registry.is_network(c)] if networks is None else list(networks)
     out = []
-    for p, refs in point_references(ds).items():
+    for p, refs in (point_references(ds) if point_refs is None else point_refs).items():
         sub = ds.strehl_k.sel(point=p)
         for c in nets:
             s = sub.sel(controller=c).values
@@ -172,8 +173,9 @@ def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
     heads = [f"vs {r}" for r in refs] + (["vs best linear"] if has_linear else [])
     lines = ["| point | network | mean K Strehl | " + " | ".join(heads) + " |", "|---|---|---|" + "---|" * len(heads)]
     values: dict = {}
-    gains = point_gains(ds)
-    for p, pr in point_references(ds).items():
+    point_refs = point_references(ds)
+    gains = point_gains(ds, point_refs=point_refs)
+    for p, pr in point_refs.items():
         sub = ds.strehl_k.sel(point=p)
         ref_means = ", ".join(f"{r} {100 * float(sub.sel(controller=r).mean()):.1f} %{_lost_note(pr, r)}"
                               for r in refs)
