@@ -39,7 +39,12 @@ $(STAMP): environment.lock pyproject.toml
 	@rm -rf $(VENV)/lock-slices
 	@touch $(STAMP)
 
-test: test-layers test-unit test-notebooks
+# The unit stage and the notebooks' chain (set-up, figures, claims) run side by side: run one
+# after the other, a core idled while the set-up and claims notebooks ran (one kernel each, in
+# order) and while the unit stage's last worker finished. Each stage's output is printed whole
+# when it ends (--output-sync).
+test: test-layers
+	@$(MAKE) --no-print-directory --output-sync=target -j2 test-unit test-notebooks
 
 # the package's layering (pyproject.toml's [tool.importlinter] contracts; docs/design.md)
 test-layers: $(STAMP)

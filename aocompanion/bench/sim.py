@@ -1,7 +1,8 @@
 """``aoc bench sim``: closed-loop frames per second of the paper system, and where the time goes.
 
 ``frames_per_s`` per batch size is the rate of whole simulations as a campaign runs them: a
-run of ``steps`` frames (the paper's 500, burn-in 100; fewer with ``quick``) from the
+run of ``steps`` frames (the paper's 500, burn-in 100; with ``quick``, 12 frames and B = 1 and 8,
+a structure check rather than a measurement) from the
 atmosphere's initial screens to the returned record, divided into B × steps. Beside it:
 ``loop_frames_per_s`` (frame loop only, from the difference of a long and a 2-frame run),
 ``setup_s`` (initial screens and the rest of a run's set-up) and, at the largest batch, one
@@ -110,12 +111,13 @@ def _rates(system: AOSystem, B: int, magnitude: float, steps: int, burn_in: int,
             "first_run_s": round(first, 2), "steps": steps, "burn_in": burn_in, "magnitude": magnitude}
 
 
-def bench_sim(quick: bool = False, device: str | None = None, batches=(1, 64),
+def bench_sim(quick: bool = False, device: str | None = None, batches: tuple[int, ...] | None = None,
               magnitudes=(8.0, 12.0, 16.0)) -> dict:
     """Aggregate closed-loop frames/s (diffractive SH, POL integrator) per batch size and, at
     the largest batch, per guide-star magnitude (module docstring)."""
     devices = [device] if device else (["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
     cfg = preset("gemini")
+    batches = batches or ((1, 8) if quick else (1, 64))
     steps, burn_in = (12, 2) if quick else (cfg.loop.steps, cfg.loop.burn_in_frames)
     repeats = 1 if quick else 3
     threads = torch.get_num_threads()

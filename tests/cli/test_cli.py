@@ -51,9 +51,10 @@ def test_bench_sim_quick_structure():
     out = subprocess.run([sys.executable, "-m", "aocompanion.cli", "bench", "sim", "--quick", "--json"],
                          capture_output=True, text=True, check=True, preexec_fn=one_cpu)
     res = json.loads(out.stdout)
-    assert set(res["frames_per_s"]) == {"1", "64"} and all(v > 0 for v in res["frames_per_s"].values())
+    # quick: B = 1 and 8 (a full run: 1 and 64)
+    assert set(res["frames_per_s"]) == {"1", "8"} and all(v > 0 for v in res["frames_per_s"].values())
     assert res["device"] == "cpu"
-    assert "wfs_total_ms" in res["devices"]["cpu"]["parts_ms_per_frame"]["64"]
+    assert "wfs_total_ms" in res["devices"]["cpu"]["parts_ms_per_frame"]["8"]
     assert set(res["by_magnitude"]) == {"8", "12", "16"}
     assert all(r["frames_per_s"] > 0 and r["photons_per_subaperture"] > 0 for r in res["by_magnitude"].values())
     assert res["cpu_model"] and res["torch_threads"] == 1  # the cores it may use: one here

@@ -291,18 +291,30 @@ REAL = Campaign(n_sims=4, seed=3, sims_per_chunk=2, steps=40, burn_in=8, n_windo
 
 
 def test_real_simulator_one_vs_two_workers(client, tmp_path):
-    """The real simulator through the same path: a 1-worker and a 2-worker cluster agree bitwise,
-    the in-process run agrees to float32 rounding, and the stored slopes are the simulator's
-    own output for the drawn parameters."""
+    """The real simulator through the same path: the campaign run on one worker and run spread
+    over two agree bitwise, the in-process run agrees to float32 rounding, and the stored slopes
+    are the simulator's own output for the drawn parameters. The one-worker run pins every chunk
+    to one worker of the module's cluster (a cluster of its own would start, import and compile
+    in one more process, ~20 s); the two-worker run then hands one chunk to each worker, so a
+    chunk is also compared between two processes."""
     pytest.importorskip("aocompanion.sim.loop")
+    import dask
     import torch
 
     from aocompanion.control.integrator import POLIntegrator
     from aocompanion.sim.loop import AOSystem
 
     one, two, here = tmp_path / "one.zarr", tmp_path / "two.zarr", tmp_path / "here.zarr"
-    generate(one, REAL, CFG, workers=1, progress=False)
-    generate(two, REAL, CFG, client=client, progress=False)
+    from distributed import get_task_stream
+
+    first = sorted(client.scheduler_info()["workers"])[0]
+    with get_task_stream(client) as pinned, dask.annotate(workers=[first], allow_other_workers=False):
+        generate(one, REAL, CFG, client=client, progress=False)
+    with get_task_stream(client) as spread:
+        generate(two, REAL, CFG, client=client, progress=False)
+    chunk_workers = [{t["worker"] for t in ts.data if str(t["key"]).startswith("aoc-chunk-")} for ts in (pinned, spread)]
+    assert chunk_workers[0] == {first}, chunk_workers
+    assert len(chunk_workers[1]) == 2, chunk_workers
     generate(here, REAL, CFG, workers=0, progress=False)
     g1, g2, g0 = (zarr.open_group(str(p), mode="r") for p in (one, two, here))
     for name in CHUNK_ARRAYS + (FLAG, "valid_mask"):
