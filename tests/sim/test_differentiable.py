@@ -48,10 +48,14 @@ def test_gradient_matches_central_finite_differences_in_float64(tiny):
     torch.testing.assert_close(grad, fd, rtol=1e-3, atol=0.0)
 
 
-def test_forward_pass_is_the_simulators(tiny):
+def test_forward_pass_is_the_simulators(tiny, monkeypatch):
     """With photon noise on, the rollout's per-frame residual phase variance is the one
-    AOSystem.run reports for the same controller and seeds (eager against compiled kernels:
-    float32 rounding, and a photon count flipped by it, allow 1e-3 relative)."""
+    AOSystem.run reports for the same controller and seeds, to the rounding of the run's record
+    (an RMS in nm, squared and converted back here: a few float32 ulps, so 1e-6). Both run the kernels
+    eagerly (AOC_COMPILE=0): the frame function is the subject here, and compiling the kernels
+    for this system's shapes would cost most of the file's time; the compiled kernels' agreement
+    with the eager ones is tests/sim/test_kernels.py's."""
+    monkeypatch.setenv("AOC_COMPILE", "0")
     cfg = tiny.cfg
     params = SimParams.from_config(cfg, batch=2, seed=11, magnitude=12.0)
     from aocompanion.control.integrator import POLIntegrator
@@ -63,7 +67,7 @@ def test_forward_pass_is_the_simulators(tiny):
     with torch.no_grad():
         r = DL.rollout(tiny, params, TappedPOLController(history=3), frames=steps - switch, switch_frame=switch,
                        warmup=POLIntegrator(0.35))
-    np.testing.assert_allclose(r.phase_var_rad2.numpy(), var_run[:, switch:], rtol=1e-3)
+    np.testing.assert_allclose(r.phase_var_rad2.numpy(), var_run[:, switch:], rtol=1e-6)
 
 
 def test_gradients_reach_the_controller_with_photon_noise(tiny):

@@ -19,6 +19,14 @@ from aocompanion.train.closed_loop import ClosedLoopConfig, ClosedLoopTrainer
 TINY = {"telescope.diameter_m": 2.0, "wfs.n_subapertures": 4, "dm.n_actuators": 5}
 
 
+@pytest.fixture(autouse=True)
+def eager_kernels(monkeypatch):
+    """The validation loops run the simulator's kernels eagerly: compiling them for the tiny
+    system's shapes cost most of this file's time, and fine-tuning and its resume, not the
+    kernels, are the subject here (the compiled kernels have tests of their own)."""
+    monkeypatch.setenv("AOC_COMPILE", "0")
+
+
 @pytest.fixture(scope="module")
 def tiny():
     return AOSystem(preset("gemini", TINY))
