@@ -39,12 +39,14 @@ $(STAMP): environment.lock pyproject.toml
 	@rm -rf $(VENV)/lock-slices
 	@touch $(STAMP)
 
-# The unit stage and the notebooks' chain (set-up, figures, claims) run side by side: run one
-# after the other, a core idled while the set-up and claims notebooks ran (one kernel each, in
-# order) and while the unit stage's last worker finished. Each stage's output is printed whole
-# when it ends (--output-sync).
+# The unit stage (TEST_JOBS workers) and the notebooks' chain (set-up, figures, claims; one
+# kernel at a time) run side by side: one after the other, a core idled while the set-up and
+# claims notebooks ran (one kernel each, in order) and while the unit stage's last worker
+# finished. On a 2-core EPYC 25/1, side by side in one sitting: 10 min 26 s one after the other,
+# 9 min 45 s beside it with the figures on two workers (four busy processes), 9 min 11 s with
+# them on one (CHANGELOG). Each stage's output is printed whole when it ends (--output-sync).
 test: test-layers
-	@$(MAKE) --no-print-directory --output-sync=target -j2 test-unit test-notebooks
+	@$(MAKE) --no-print-directory --output-sync=target -j2 test-unit test-notebooks NB_JOBS=1
 
 # the package's layering (pyproject.toml's [tool.importlinter] contracts; docs/design.md)
 test-layers: $(STAMP)
@@ -57,6 +59,9 @@ test-layers: $(STAMP)
 # xdist would hand out the files with the most tests first and a one-test 8-minute file last.
 TEST_JOBS ?= 2
 XDIST = $(if $(filter-out 0,$(TEST_JOBS)),-n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder)
+# the figure notebooks' workers (make test-notebooks alone: TEST_JOBS; make test: one, beside the unit stage)
+NB_JOBS ?= $(TEST_JOBS)
+NB_XDIST = $(if $(filter-out 0 1,$(NB_JOBS)),-n $(NB_JOBS) --dist loadfile --no-loadscope-reorder)
 # The notebooks run their simulator kernels eagerly (AOC_COMPILE=0): each notebook is a fresh
 # kernel that would spend ~25 s tracing and compiling for seconds of smoke-sized work (0*: 103 s
 # compiled, 77 s eager). The compiled kernels, and their agreement with the eager functions, are
@@ -75,7 +80,7 @@ LONGEST_FIRST := $(wildcard $(foreach n,19 17 14 18 13 20 16 15 10,notebooks/$(n
 FIGURE_NOTEBOOKS = $(LONGEST_FIRST) $(filter-out $(LONGEST_FIRST),$(sort $(wildcard notebooks/[1-8]*.ipynb)))
 test-notebooks: $(STAMP)
 	$(NBVAL) notebooks/0*.ipynb
-	$(NBVAL) $(XDIST) $(FIGURE_NOTEBOOKS)
+	$(NBVAL) $(NB_XDIST) $(FIGURE_NOTEBOOKS)
 	$(NBVAL) notebooks/9*.ipynb
 
 reproduce: $(STAMP)
