@@ -43,8 +43,9 @@ $(STAMP): environment.lock pyproject.toml
 # kernel at a time) run side by side: one after the other, a core idled while the set-up and
 # claims notebooks ran (one kernel each, in order) and while the unit stage's last worker
 # finished. On a 2-core EPYC 25/1, side by side in one sitting: 10 min 26 s one after the other,
-# 9 min 45 s beside it with the figures on two workers (four busy processes), 9 min 11 s with
-# them on one (CHANGELOG). Each stage's output is printed whole when it ends (--output-sync).
+# 9 min 45 s beside it with the figures on two workers (four busy processes), 9 min 11 s and
+# 9 min 52 s (two runs) with them on one (CHANGELOG). Each stage's output is printed whole
+# when it ends (--output-sync).
 test: test-layers
 	@$(MAKE) --no-print-directory --output-sync=target -j2 test-unit test-notebooks NB_JOBS=1
 
