@@ -9,8 +9,9 @@
 #
 # Environment: STORE (the medium campaign, default data/medium/campaign.zarr; make it with
 # `aoc dataset --preset medium --out data/medium/campaign.zarr`), RUNS (default
-# training/medium, tracked: commit its checkpoints at the end of a sitting, docs/training.md), JOBS (default 2), AOC (the command, default `aoc`), LINEAR (the linear
-# predictor the *_linskip networks start from, default data/medium/models/linear/linear.pt),
+# training/medium, tracked: commit its checkpoints at the end of a sitting, docs/training.md),
+# JOBS (default 2), AOC (the command, default `aoc`), LINEAR (the linear predictor the
+# *_linskip networks start from, default data/medium/models/linear/linear.pt),
 # PRESET (default medium) and EXTRA (more aoc train arguments), e.g. to try the script in
 # seconds: PRESET=smoke EXTRA="--paper-skip --epochs 2" on a smoke campaign.
 set -euo pipefail

@@ -300,13 +300,12 @@ def test_real_simulator_one_vs_two_workers(client, tmp_path):
     pytest.importorskip("aocompanion.sim.loop")
     import dask
     import torch
+    from distributed import get_task_stream
 
     from aocompanion.control.integrator import POLIntegrator
     from aocompanion.sim.loop import AOSystem
 
     one, two, here = tmp_path / "one.zarr", tmp_path / "two.zarr", tmp_path / "here.zarr"
-    from distributed import get_task_stream
-
     first = sorted(client.scheduler_info()["workers"])[0]
     with get_task_stream(client) as pinned, dask.annotate(workers=[first], allow_other_workers=False):
         generate(one, REAL, CFG, client=client, progress=False)
