@@ -39,6 +39,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("aocompanion.cli.simulate", "run closed-loop simulations of the AO system"),
     "dataset": ("aocompanion.cli.dataset", "generate a training campaign (zarr store)"),
     "dataset-info": ("aocompanion.cli.dataset_info", "describe a campaign store"),
+    "telemetry": ("aocompanion.cli.telemetry", "write campaign simulations as AOT telemetry files (FITS)"),
+    "evaluate": ("aocompanion.cli.evaluate", "open-loop accuracy of the shipped predictors on AOT telemetry"),
     "fit-linear": ("aocompanion.cli.fit_linear", "fit the linear MMSE predictor on a campaign"),
     "train": ("aocompanion.cli.train", "train a predictor with the adversarial prior"),
     "export": ("aocompanion.cli.export", "export a trained predictor"),
@@ -58,6 +60,11 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
                 "aoc dataset --preset medium --out data/medium/campaign.zarr --workers 2"),
     "dataset-info": ("aoc dataset-info --data data/quick/campaign.zarr",
                      "aoc dataset-info --data data/quick/campaign.zarr --verify --json"),
+    "telemetry": ("aoc telemetry --data data/medium/campaign.zarr --out telemetry/val",
+                  "aoc telemetry --data data/quick/campaign.zarr --sims 0 1 2 --out telemetry/quick"),
+    "evaluate": ("aoc evaluate --telemetry telemetry/val/sim00004.fits",
+                 "aoc evaluate --telemetry telemetry/val/sim00004.fits telemetry/val/sim00006.fits --models linear dense "
+                 "--json"),
     "fit-linear": ("aoc fit-linear --data data/quick/campaign.zarr --out data/quick/models/linear/linear.pt",
                    "aoc fit-linear --data data/quick/campaign.zarr --out noise_aware.pt --noise-aware 8 11 14 16"),
     "train": ("aoc train --model dense --preset quick --data data/quick/campaign.zarr --out data/quick/models/dense "

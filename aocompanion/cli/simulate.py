@@ -12,7 +12,7 @@ import torch
 from aocompanion.cli.types import add_progress, add_system, finite_float, non_negative_int, positive_int, seed
 from aocompanion.sim.config import preset
 
-OUT_SUFFIXES = (".nc", ".zarr")
+OUT_SUFFIXES = (".nc", ".zarr", ".fits")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -40,7 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wfs-mode", choices=("diffractive", "geometric"), default=None,
                    help="wavefront-sensor model: diffractive (the spots imaged, default) or geometric (mean gradients)")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
-    p.add_argument("--out", default=None, help="write the run: netCDF (h5netcdf) for .nc, zarr for .zarr")
+    p.add_argument("--out", default=None, help="write the run: netCDF (h5netcdf) for .nc, zarr for .zarr, AOT telemetry for .fits (the "
+                        "slopes of every frame, one file a simulation: NAME-I.fits with --batch > 1)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     add_progress(p, default=False)
@@ -85,6 +86,11 @@ def run(args: argparse.Namespace) -> int:
         device = resolve_device(args.device)
         out = None if args.out is None else check_output(args.out, option="--out", suffixes=OUT_SUFFIXES,
                                                          overwrite=args.overwrite)
+        if out is not None and out.suffix.lower() == ".fits" and args.batch > 1:
+            out_files = [check_output(out.with_name(f"{out.stem}-{i}.fits"), option="--out", suffixes=(".fits",),
+                                      overwrite=args.overwrite) for i in range(args.batch)]
+        else:
+            out_files = [out]
     except ValueError as err:
         print(f"aoc simulate: {err}", file=sys.stderr)
         return 2
@@ -101,7 +107,12 @@ def run(args: argparse.Namespace) -> int:
         raise RuntimeError(f"the simulation produced non-finite {', '.join(bad)} (seeds {params.seed.tolist()}); "
                            f"nothing was written")
     if out is not None:
-        if out.suffix.lower() == ".zarr":
+        if out.suffix.lower() == ".fits":
+            from aocompanion.data.telemetry import run_recordings, write_aot
+
+            for f, rec in zip(out_files, run_recordings(ds)):
+                write_aot(f, system, rec, overwrite=args.overwrite)
+        elif out.suffix.lower() == ".zarr":
             import warnings
 
             with warnings.catch_warnings():  # zarr v3's notes on string dtypes and consolidation
@@ -132,5 +143,5 @@ def run(args: argparse.Namespace) -> int:
         for k, v in result.items():
             print(f"{k:18s} {v}")
         if out is not None:
-            print(f"wrote {out}")
+            print(f"wrote {', '.join(map(str, out_files))}")
     return 0

@@ -24,6 +24,8 @@ from torch import nn
 
 from aocompanion.artefacts import paths
 from aocompanion.artefacts.progress import tqdm
+from aocompanion.control.linear import system_phase_metric
+from aocompanion.data.telemetry import TelemetrySamples
 from aocompanion.models import ConvLSTMPredictor
 
 log = logging.getLogger(__name__)
@@ -144,3 +146,37 @@ def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Ma
         attrs={"split": getattr(samples, "split", ""), "store": str(paths.in_project(samples.path)) if getattr(samples, "path", "") else "",
                "n_samples_total": int(len(idx)), "seed": int(seed), "lead_frames": int(getattr(samples, "lead", 2))},
     )
+
+
+def telemetry_open_loop_error(recordings, system, predictors: Mapping[str, object], *, scale_arcsec: float,
+                              magnitude_edges: Sequence[float] = DEFAULT_MAGNITUDE_EDGES,
+                              n_samples: int | None = None, seed: int = 0, batch_size: int = 200,
+                              progress: bool = False):
+    """:func:`open_loop_error` on telemetry (``data.telemetry.Recording`` s, e.g. read from AOT
+    files): the same samples (20 POL frames, the target two frames after the last), the same
+    mirror-error metric through ``system``'s command matrix and DM, binned by each recording's
+    guide-star magnitude. ``scale_arcsec`` is the networks' normalisation (they take slopes
+    divided by it). Scored against the best-fit slopes where the recordings carry them, else
+    against the POL slopes ``lead`` frames ahead (which hold the measurement noise too): the
+    result's ``target`` attribute says which.
+
+    With the recordings of all of a campaign's validation simulations in order, the samples are
+    the campaign's validation samples in the same order, so the same ``n_samples`` and ``seed``
+    give :func:`open_loop_error`'s subset and numbers.
+    """
+    mask = system.wfs.valid.cpu().numpy()
+    for rec in recordings:
+        if not np.array_equal(rec.mask, mask):
+            raise ValueError(f"{rec.source}: its valid subapertures ({int(rec.mask.sum())}) are not the system's "
+                             f"({int(mask.sum())}); the predictors were trained on that system")
+        if abs(rec.frame_rate_hz - system.cfg.loop.frame_rate_hz) > 1e-6 * system.cfg.loop.frame_rate_hz:
+            raise ValueError(f"{rec.source}: frame rate {rec.frame_rate_hz:g} Hz, the system's is "
+                             f"{system.cfg.loop.frame_rate_hz:g} Hz")
+        if rec.magnitude is None:
+            raise ValueError(f"{rec.source}: the file gives no guide-star magnitude (NGSRMAG) to bin by")
+    samples = TelemetrySamples(recordings, scale_arcsec, lead=int(round(recordings[0].delay_frames)))
+    ds = open_loop_error(samples, system.context, system_phase_metric(system), predictors,
+                         magnitudes=samples.magnitudes(), magnitude_edges=magnitude_edges, n_samples=n_samples,
+                         seed=seed, batch_size=batch_size, progress=progress)
+    ds.attrs.update({"split": "telemetry", "store": "", "target": samples.target, "n_recordings": len(recordings)})
+    return ds

@@ -58,6 +58,15 @@ CASES = [
     ("dataset-info-missing", ["dataset-info", "--data", "{w}/nowhere.zarr"], "nowhere.zarr"),
     ("dataset-info-damaged", ["dataset-info", "--data", "{w}/damaged.zarr"], "damaged.zarr"),
     ("dataset-info-bad-value", ["dataset-info", "--data", "{w}/good.zarr", "--verify", "--bogus"], "--bogus"),
+    # telemetry, evaluate (AOT files)
+    ("telemetry-missing", ["telemetry", "--data", "{w}/nowhere.zarr", "--out", "{w}/new"], "nowhere.zarr"),
+    ("telemetry-damaged", ["telemetry", "--data", "{w}/damaged.zarr", "--out", "{w}/new"], "damaged.zarr"),
+    ("telemetry-bad-value", ["telemetry", "--data", "{w}/good.zarr", "--out", "{w}/new", "--split", "all"], "--split"),
+    ("telemetry-out-under-a-file", ["telemetry", "--data", "{w}/good.zarr", "--out", "{w}/a_file/new"], "a_file"),
+    ("evaluate-missing", ["evaluate", "--telemetry", "{w}/nowhere.fits", "--no-progress"], "nowhere.fits"),
+    ("evaluate-not-fits", ["evaluate", "--telemetry", "{w}/a_file", "--no-progress"], "not a FITS file"),
+    ("evaluate-bad-model", ["evaluate", "--telemetry", "{w}/nowhere.fits", "--models", "warp"], "--models warp"),
+    ("evaluate-existing-out", ["evaluate", "--telemetry", "{w}/nowhere.fits", "--out", "{w}/exists.nc"], "--overwrite"),
     # fit-linear
     ("fit-linear-missing", ["fit-linear", "--data", "{w}/nowhere.zarr", "--out", "{w}/new.pt"], "nowhere.zarr"),
     ("fit-linear-damaged", ["fit-linear", "--data", "{w}/damaged.zarr", "--out", "{w}/new.pt"], "damaged.zarr"),

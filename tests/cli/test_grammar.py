@@ -12,7 +12,7 @@ from aocompanion.artefacts import paths
 from aocompanion.cli import COMMANDS, EXAMPLES, build_parser, types
 
 # commands that do long work, and so take --progress/--no-progress
-LONG = ("simulate", "dataset", "train", "reproduce", "headline-points")
+LONG = ("simulate", "dataset", "train", "reproduce", "headline-points", "telemetry", "evaluate")
 # what a user-facing help must not show: issue numbers, module paths, source files
 INTERNAL = re.compile(r"\bissue\b|#\d+|\baocompanion\.\w|\w+\.py\b", re.I)
 
