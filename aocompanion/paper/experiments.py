@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Callable, Mapping
 
 import numpy as np
+import pandas as pd
 import torch
 import xarray as xr
 
@@ -607,3 +608,41 @@ def save(ds: xr.Dataset, path, title: str | None = None) -> None:
     path = Path(path)
     label_results(ds, title or f"aocompanion results: {path.stem}", f"{path.name} written").to_netcdf(
         path, engine="h5netcdf")
+
+
+# the open-loop trainer's metrics.csv columns a training-curves file keeps: name -> (units, long name)
+TRAINING_CURVE_VARIABLES = {
+    "train_l1": ("1", "training L1 per sample of the slope maps normalised by the campaign scale"),
+    "val_l1": ("1", "validation L1 per sample of the slope maps normalised by the campaign scale"),
+    "val_mirror_nm": ("nm", "validation mirror error: RMS wavefront error the prediction error leaves on the mirror"),
+    "lr": ("1", "learning rate"),
+    "samples_seen": ("1", "training samples seen at the end of the epoch"),
+}
+
+
+def training_curves(metrics: Mapping[str, object]) -> xr.Dataset:
+    """The training curves of several networks as one Dataset, dims ``(model, epoch)``.
+
+    metrics : model name -> its trainer's ``metrics.csv`` (a path or a pandas DataFrame).
+    Keeps the columns of :data:`TRAINING_CURVE_VARIABLES` that any run has; a run without a
+    column (older runs logged no mirror error) or with fewer epochs is NaN there.
+    """
+    if not metrics:
+        raise ValueError("metrics is empty: give at least one model's metrics.csv")
+    frames = {m: (v if isinstance(v, pd.DataFrame) else pd.read_csv(v)) for m, v in metrics.items()}
+    for m, df in frames.items():
+        if "epoch" not in df or df["epoch"].duplicated().any():
+            raise ValueError(f"{m}: metrics need one row per epoch (an 'epoch' column without repeats)")
+    epochs = np.unique(np.concatenate([df["epoch"].to_numpy(int) for df in frames.values()]))
+    names = list(frames)
+    data = {}
+    for var, (units, long_name) in TRAINING_CURVE_VARIABLES.items():
+        if not any(var in df for df in frames.values()):
+            continue
+        a = np.full((len(names), len(epochs)), np.nan)
+        for i, df in enumerate(frames.values()):
+            if var in df:
+                a[i, np.searchsorted(epochs, df["epoch"].to_numpy(int))] = df[var].to_numpy(float)
+        data[var] = (("model", "epoch"), a, {"units": units, "long_name": long_name})
+    return xr.Dataset(data, coords={"model": ("model", names, {"long_name": "network"}),
+                                    "epoch": ("epoch", epochs, {"units": "1", "long_name": "training epoch"})})

@@ -188,3 +188,36 @@ def error_budget_bars(terms: xr.Dataset, magnitude_at: float = 8.0, wind_at: flo
         ax.legend(fontsize=6)
     fig.tight_layout()
     return fig
+
+
+def training_curves(ds: xr.Dataset, title: str = ""):
+    """One panel per quantity of :func:`aocompanion.paper.experiments.training_curves`: the L1
+    loss (training solid, validation dashed) and, where the runs logged it, the validation
+    mirror error in nm; one colour per network (the registry's), linear axes, lower is better.
+    Returns the figure."""
+    panels = [("L1 (normalised slope units)", ("train_l1", "val_l1"))]
+    if "val_mirror_nm" in ds and bool(np.isfinite(ds.val_mirror_nm.values).any()):
+        panels.append(("validation mirror error [nm RMS]", ("val_mirror_nm",)))
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.2 * len(panels), 3.8), squeeze=False)
+    for ax, (ylabel, variables) in zip(axes[0], panels):
+        for name in ds.model.values:
+            st = _style(str(name))
+            for var in variables:
+                y = ds[var].sel(model=name)
+                ok = np.isfinite(y.values)
+                if not ok.any():
+                    continue
+                ls = "--" if var.startswith("val") and len(variables) > 1 else "-"
+                ax.plot(ds.epoch.values[ok], y.values[ok], color=st["color"], ls=ls, marker="o", ms=3, lw=1.2,
+                        label=st["label"] if var == variables[0] else None)
+        ax.set(xlabel="epoch", ylabel=ylabel)
+        ax.grid(alpha=0.3)
+    if len(panels[0][1]) > 1:  # say which line style is which split
+        axes[0][0].plot([], [], color="0.4", ls="-", label="training")
+        axes[0][0].plot([], [], color="0.4", ls="--", label="validation")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8, frameon=False)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
