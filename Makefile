@@ -18,7 +18,7 @@ export OMP_NUM_THREADS ?= 1
 # Scheduling only: the work's split between threads, and so every bit, is the same.
 export OMP_WAIT_POLICY ?= PASSIVE
 
-.PHONY: test test-layers test-unit test-notebooks reproduce reproduce-quick lab bench clean-venv
+.PHONY: test test-layers test-unit test-notebooks reproduce reproduce-quick lab bench docs clean-venv
 
 # The lock pins every package the project needs, so they install without resolving (--no-deps),
 # in LOCK_JOBS pip processes at once, each a disjoint slice of the lock: one pip works serially
@@ -70,7 +70,7 @@ NB_XDIST = $(if $(filter-out 0 1,$(NB_JOBS)),-n $(NB_JOBS) --dist loadfile --no-
 NBVAL = AOC_PRESET=smoke AOC_COMPILE=0 $(BIN)/python -m pytest --nbval-lax -p no:cacheprovider
 
 test-unit: $(STAMP)
-	$(BIN)/python -m pytest -p no:nbval $(XDIST) --durations=15 tests
+	$(BIN)/python -m pytest -p no:nbval $(XDIST) --durations=15 --ignore=tests/site tests
 
 # the notebooks in aoc reproduce's stages: the set-up ones (0*) in order, as each feeds the next;
 # the figures (1*, 2*) TEST_JOBS at once, each notebook's cells in one kernel on one worker; the
@@ -96,6 +96,23 @@ lab: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/aoc bench sim --json
+
+# The companion site: MkDocs with mkdocs-jupyter over the README, docs/, the results and the
+# executed notebooks (tools/build_site.py), into build/site; then a real headless browser
+# (Debian's Chromium, through Selenium and Debian's ChromeDriver) opens every page, checks its
+# figures load and its links resolve, and saves the landing page's screenshot as
+# docs/site_landing.png. The site's tools are pinned in docs.lock, apart from the test environment.
+DOCS_STAMP := $(VENV)/.aoc-docs-installed
+$(DOCS_STAMP): docs.lock $(STAMP)
+	$(PIP) install --quiet --no-deps -r docs.lock
+	$(PIP) check
+	@touch $@
+
+docs: $(DOCS_STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/python tools/build_site.py
+	@command -v chromium >/dev/null && command -v chromedriver >/dev/null || { echo "make docs: the browser test \
+	  needs Debian's chromium and chromium-driver (apt-get install chromium chromium-driver)" >&2; exit 2; }
+	$(BIN)/python -m pytest -p no:cacheprovider -p no:nbval -q tests/site
 
 clean-venv:
 	rm -rf $(VENV)
