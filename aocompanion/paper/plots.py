@@ -92,35 +92,55 @@ def strehl_vs(ds: xr.Dataset, x: str, ax=None, title: str = "", shade=None, xlab
 
 def psd_maps(ds: xr.Dataset, magnitude: float, controllers=("integrator", "dense", "lstm")):
     """Per wind direction: log10 PSD maps of each controller, then the ratio maps
-    classical/dense, classical/LSTM, dense/LSTM, cropped to the control radius 1/(2d)."""
+    classical/dense, classical/LSTM, dense/LSTM, cropped to the control radius 1/(2d).
+
+    Each map marks the wind direction (the arrow: where the screens move, every layer's wind
+    along it) and the control radius (dashed circle, |f| = 1/(2d)). The colour bars state the
+    PSD's normalisation (``ds.psd``'s units) and which side is better: on a PSD map, darker is
+    less residual; on a ratio map a/b, red is where b leaves less residual than a."""
     ctrls = [c for c in controllers if c in ds.controller.values]
     pairs = [(a, b) for a, b in (("integrator", "dense"), ("integrator", "lstm"), ("dense", "lstm"))
              if a in ctrls and b in ctrls]
     dirs = ds.direction_deg.values
     ncol = len(ctrls) + len(pairs)
-    fig, axes = plt.subplots(len(dirs), ncol, figsize=(2.6 * ncol, 2.5 * len(dirs)), squeeze=False)
+    fig, axes = plt.subplots(len(dirs), ncol, figsize=(2.7 * ncol, 2.6 * len(dirs)), squeeze=False)
     p = ds["psd"].sel(magnitude=magnitude)
     fx, fy = ds.fx.values, ds.fy.values
     ext = [fx[0], fx[-1], fy[0], fy[-1]]
+    radius = float(min(np.abs(fx).max(), np.abs(fy).max()))  # the maps are cropped to 1/(2d)
+    units = ds["psd"].attrs.get("units", "arbitrary units")
     lo = float(np.log10(p.where(p > 0).quantile(0.01)))
     hi = float(np.log10(p.max()))
+
+    def mark(ax, direction_deg):
+        th = np.deg2rad(direction_deg)
+        ax.annotate("", xy=(0.75 * radius * np.cos(th), 0.75 * radius * np.sin(th)), xytext=(0, 0),
+                    arrowprops=dict(arrowstyle="->", color="cyan", lw=1.2))
+        ax.add_patch(plt.Circle((0, 0), radius, fill=False, ls="--", lw=0.7, color="0.85"))
+
     for i, d in enumerate(dirs):
         for j, c in enumerate(ctrls):
             im = axes[i, j].imshow(np.log10(p.sel(direction_deg=d, controller=c).values + 1e-30), origin="lower",
                                    extent=ext, vmin=lo, vmax=hi, cmap="magma")
             axes[i, j].set_title(f"{registry.label(c)}\nwind {d:g}°", fontsize=7)
-        fig.colorbar(im, ax=axes[i, len(ctrls) - 1], fraction=0.046, label="log10 PSD")
+            mark(axes[i, j], d)
+        cb = fig.colorbar(im, ax=axes[i, len(ctrls) - 1], fraction=0.046)
+        cb.set_label(f"log10 PSD [{units}]\ndarker: less residual", fontsize=6)
         for k, (a, b) in enumerate(pairs):
             r = p.sel(direction_deg=d, controller=a).values / p.sel(direction_deg=d, controller=b).values
-            im2 = axes[i, len(ctrls) + k].imshow(np.log10(r), origin="lower", extent=ext, cmap="RdBu_r", vmin=-1, vmax=1)
-            axes[i, len(ctrls) + k].set_title(f"{a} / {b}\nwind {d:g}°", fontsize=7)
+            ax = axes[i, len(ctrls) + k]
+            im2 = ax.imshow(np.log10(r), origin="lower", extent=ext, cmap="RdBu_r", vmin=-1, vmax=1)
+            ax.set_title(f"{registry.label(a)} / {registry.label(b)}\nwind {d:g}°", fontsize=7)
+            mark(ax, d)
         if pairs:
-            fig.colorbar(im2, ax=axes[i, -1], fraction=0.046, label="log10 ratio")
+            cb2 = fig.colorbar(im2, ax=axes[i, -1], fraction=0.046)
+            cb2.set_label("log10 ratio a / b\nred: b leaves less", fontsize=6)
     for ax in axes.flat:
         ax.set_xlabel("fx [1/m]", fontsize=7)
         ax.set_ylabel("fy [1/m]", fontsize=7)
         ax.tick_params(labelsize=6)
-    fig.suptitle(f"Residual phase PSD at K, NGS magnitude {magnitude:g}", fontsize=9)
+    fig.suptitle(f"Residual phase PSD at K, NGS magnitude {magnitude:g}; arrow: wind direction, dashed: control "
+                 f"radius 1/(2d)", fontsize=9)
     fig.tight_layout()
     return fig
 
