@@ -63,30 +63,68 @@ def rms_by_magnitude(ds: xr.Dataset, title: str = "magnitude {magnitude:g}", vli
     return fig
 
 
+# markers cycle within a family, so that series of one colour family stay apart in greyscale too
+MARKERS = ("o", "s", "D", "^", "v", "P", "X", "<", ">")
+
+
+def grouped_legend(ax, names, fontsize: int = 7) -> None:
+    """The legend outside the axes (right), its entries grouped by family (classical, linear,
+    networks, references) under a heading each, in the registry's order."""
+    handles, labels = ax.get_legend_handles_labels()
+    by_label = dict(zip(labels, handles))
+    out_h, out_l = [], []
+    for fam in registry.FAMILIES:
+        members = [n for n in names
+                   if registry.REGISTRY.get(str(n)) is not None and registry.REGISTRY[str(n)].family == fam]
+        members = [registry.label(str(n)) for n in members if registry.label(str(n)) in by_label]
+        if not members:
+            continue
+        out_h.append(plt.Line2D([], [], ls="none"))
+        out_l.append({"classical": "classical", "linear": "linear predictors", "network": "networks",
+                      "reference": "references"}[fam])
+        out_h += [by_label.pop(m) for m in members]
+        out_l += members
+    out_h += list(by_label.values())  # unregistered names, and the shading / lines
+    out_l += list(by_label)
+    leg = ax.legend(out_h, out_l, fontsize=fontsize, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    for text, h in zip(leg.get_texts(), out_h):
+        if isinstance(h, plt.Line2D) and h.get_linestyle() == "None" and not h.get_label().strip("_"):
+            text.set_fontweight("bold")
+
+
 def strehl_vs(ds: xr.Dataset, x: str, ax=None, title: str = "", shade=None, xlabel: str | None = None,
-              vline=None, percent: bool = True):
-    """Mean K Strehl ± standard deviation over ``sim`` vs coordinate ``x`` per controller.
-    ``shade`` = (lo, hi) marks a range (the training range) in grey."""
-    ax = ax or plt.subplots(figsize=(6, 3.8))[1]
+              vline=None, percent: bool = True, legend: bool = True):
+    """Mean K Strehl ± standard deviation over ``sim`` vs coordinate ``x`` per controller, the
+    number of simulations a point in the title, the legend outside the data grouped by family
+    (:func:`grouped_legend`; ``legend=False`` leaves it to the caller). ``shade`` = (lo, hi)
+    marks a range (the training range) in grey."""
+    ax = ax or plt.subplots(figsize=(7.5, 3.8))[1]
     s = ds["strehl_k"] * (100 if percent else 1)
     xs = ds[x].values
+    seen: dict[str, int] = {}
     for name in ds.controller.values:
         v = s.sel(controller=name)
         m = v.mean("sim").values if "sim" in v.dims else v.values
         e = v.std("sim").values if "sim" in v.dims and v.sizes["sim"] > 1 else None
         st = _style(str(name))
-        ax.plot(xs, m, marker="o", ms=3, **st)
+        entry = registry.REGISTRY.get(str(name))
+        fam = entry.family if entry is not None else "other"
+        marker = MARKERS[seen.get(fam, 0) % len(MARKERS)]
+        seen[fam] = seen.get(fam, 0) + 1
+        ax.plot(xs, m, marker=marker, ms=3.5, **st)
         if e is not None:
-            ax.fill_between(xs, m - e, m + e, color=st["color"], alpha=0.12, lw=0)
+            ax.fill_between(xs, m - e, m + e, color=st["color"], alpha=0.10, lw=0)
     if shade is not None:
         ax.axvspan(*shade, color="0.85", zorder=0, label="training range")
     if vline is not None:
         ax.axvline(vline, color="0.5", ls="--", lw=1, label="training value")
     ax.set_xlabel(xlabel or x)
     ax.set_ylabel("K-band Strehl [%]" if percent else "K-band Strehl")
-    ax.set_title(title)
+    n = ds.sizes.get("sim")
+    ax.set_title(f"{title} ({n} simulation{'s' if n != 1 else ''} a point)" if title and n else title, fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    if legend:
+        grouped_legend(ax, ds.controller.values)
     return ax
 
 
