@@ -420,11 +420,12 @@ def closed_loop_comparison(controllers, preset="quick", cfg=None, **kw):
     p = experiment_preset(preset) if isinstance(preset, str) else preset
     q = dataclasses.replace(p, sweep_magnitudes=(8.0, 14.0, 16.0), wind_multipliers=(1.0, 5.0),
                             sweep_sims=p.closed_loop_sims, seed=p.seed + 3)
-    return wind_speed(controllers, q, cfg, **kw)
+    return wind_speed(controllers, q, cfg, desc="closed- vs open-loop training", **kw)
 
 
-def wind_speed(controllers, preset="quick", cfg=None, **kw):
-    """Base winds [5, 10, 25] m/s × multipliers, r0 and directions at Table-1 values, mags 8/16."""
+def wind_speed(controllers, preset="quick", cfg=None, desc: str = "wind speed", **kw):
+    """Base winds [5, 10, 25] m/s × multipliers, r0 and directions at Table-1 values, mags 8/16;
+    ``desc`` labels the progress bar."""
     p = experiment_preset(preset) if isinstance(preset, str) else preset
     cfg = cfg or system_preset()
     base_w = torch.tensor(cfg.atmosphere.wind_speed_mps, dtype=torch.float64)
@@ -434,7 +435,7 @@ def wind_speed(controllers, preset="quick", cfg=None, **kw):
             parts.append(SimParams.from_config(cfg, batch=p.sweep_sims, seed=p.seed + 3, magnitude=m,
                                                wind_speed_mps=(base_w * f).expand(p.sweep_sims, -1)))
     ds = run_paired(cfg, SimParams.concat(parts), controllers, steps=p.steps, switch_frame=p.switch_frame,
-                    batch=p.batch, desc="wind speed", **kw)
+                    batch=p.batch, desc=desc, **kw)
     keys = [(m, f) for m in p.sweep_magnitudes for f in p.wind_multipliers]
     ds = _points_to_dims(ds, keys, ["magnitude", "wind_multiplier"], p.sweep_sims)
     ds["wind_multiplier"].attrs.update({"long_name": "factor on the base winds [5, 10, 25] m/s"})
