@@ -17,10 +17,11 @@ def _style(name: str) -> dict:
 
 
 def rms_timeseries(ds: xr.Dataset, ax=None, title: str = "", switch_frame: int | None = None,
-                   vlines=None, log: bool = False):
-    """Residual RMS (nm) vs frame per controller, K Strehl in the legend; mean over ``sim``
-    if present."""
-    ax = ax or plt.subplots(figsize=(7, 3.6))[1]
+                   vlines=None, log: bool = False, vline_label: str = "wind change"):
+    """Residual RMS (nm) vs frame per controller, K Strehl in the legend, which sits outside
+    the data (right); mean over ``sim`` if present. The switch to the predictors is a labelled
+    dotted line, ``vlines`` dashed ones labelled ``vline_label``."""
+    ax = ax or plt.subplots(figsize=(9.5, 3.6))[1]
     rms = ds["rms_nm"]
     if "sim" in rms.dims:
         rms = rms.mean("sim")
@@ -32,9 +33,9 @@ def rms_timeseries(ds: xr.Dataset, ax=None, title: str = "", switch_frame: int |
         ax.plot(ds["frame"].values, rms.sel(controller=name).values, lw=1.1, **st)
     sf = switch_frame if switch_frame is not None else ds.attrs.get("switch_frame")
     if sf is not None:
-        ax.axvline(int(sf), color="k", ls=":", lw=1)
-    for v in vlines or []:
-        ax.axvline(v, color="0.6", ls="--", lw=0.8)
+        ax.axvline(int(sf), color="k", ls=":", lw=1, label=f"predictors take over (frame {int(sf)})")
+    for i, v in enumerate(vlines or []):
+        ax.axvline(v, color="0.6", ls="--", lw=0.8, label=vline_label if i == 0 else None)
     ax.set_xlabel("frame (1.25 ms)")
     ax.set_ylabel("residual RMS wavefront error [nm]")
     if log:
@@ -43,7 +44,7 @@ def rms_timeseries(ds: xr.Dataset, ax=None, title: str = "", switch_frame: int |
         top = float(rms.isel(frame=slice(int(sf or 0), None)).max()) if sf is not None else float(rms.max())
         ax.set_ylim(0, 1.3 * top)
     ax.set_title(title)
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     ax.grid(alpha=0.3)
     return ax
 
@@ -51,12 +52,13 @@ def rms_timeseries(ds: xr.Dataset, ax=None, title: str = "", switch_frame: int |
 def rms_by_magnitude(ds: xr.Dataset, title: str = "magnitude {magnitude:g}", vlines=None,
                      side_by_side: bool = False):
     """One ``rms_timeseries`` panel per value of ``ds.magnitude``, stacked (sharing the frame
-    axis) or side by side; ``title`` is formatted with ``magnitude``. Returns the figure."""
+    axis) or side by side, each with its legend (its K Strehl values) to its right; ``title``
+    is formatted with ``magnitude``. Returns the figure."""
     n = ds.sizes["magnitude"]
     if side_by_side:
-        fig, axes = plt.subplots(1, n, figsize=(6.5 * n, 3.9), squeeze=False)
+        fig, axes = plt.subplots(1, n, figsize=(9.5 * n, 3.9), squeeze=False)
     else:
-        fig, axes = plt.subplots(n, 1, figsize=(7, 3.25 * n), sharex=True, squeeze=False)
+        fig, axes = plt.subplots(n, 1, figsize=(9.5, 3.25 * n), sharex=True, squeeze=False)
     for ax, mag in zip(axes.ravel(), ds.magnitude.values):
         rms_timeseries(ds.sel(magnitude=mag), ax=ax, title=title.format(magnitude=float(mag)), vlines=vlines)
     fig.tight_layout()

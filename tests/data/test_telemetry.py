@@ -173,3 +173,24 @@ def test_a_fits_file_that_is_not_aot_is_named(tmp_path):
     (tmp_path / "text.fits").write_text("not FITS")
     with pytest.raises(ValueError, match="not a FITS file"):
         read_aot(tmp_path / "text.fits")
+
+
+def test_a_file_numbering_its_subapertures_otherwise_is_read_in_this_projects_order(campaign, gemini, tmp_path):
+    (rec,) = campaign_recordings(campaign["store"], [0])
+    s = to_aot(gemini, rec)
+    nv, T = gemini.wfs.n_valid, len(rec.frame_numbers)
+    perm = np.random.default_rng(1).permutation(nv)  # file index of this project's k-th subaperture
+    grid = np.full(gemini.wfs.valid.numel(), -1, dtype=np.int32)
+    grid[gemini.wfs.valid.numpy().reshape(-1)] = perm
+    mask_image = aotpy.Image("SUBAPERTURE_MASK", grid.reshape(gemini.wfs.valid.shape))
+    for w, flat in zip(s.wavefront_sensors, (rec.pol_slopes, rec.best_fit_slopes)):
+        data = np.empty((T, 2, nv), dtype=np.float32)
+        data[:, :, perm] = flat.reshape(T, 2, nv)
+        w.subaperture_mask = mask_image
+        w.measurements = aotpy.Image(w.measurements.name, data, unit="arcsec", time=w.measurements.time,
+                                     metadata=w.measurements.metadata)
+    path = tmp_path / "permuted.fits"
+    s.write_to_file(path)
+    back = read_aot(path)
+    np.testing.assert_array_equal(back.pol_slopes, rec.pol_slopes)
+    np.testing.assert_array_equal(back.best_fit_slopes, rec.best_fit_slopes)

@@ -46,3 +46,16 @@ def test_a_panel_can_leave_the_legend_to_another():
     for ax in axes:
         plots.strehl_vs(_ds(), "magnitude", ax=ax, legend=ax is axes[-1])
     assert axes[0].get_legend() is None and axes[1].get_legend() is not None
+
+
+def test_time_series_label_the_switch_and_keep_the_legend_off_the_data():
+    frames = np.arange(50)
+    ds = xr.Dataset({"rms_nm": (("controller", "sim", "frame"), np.ones((2, 3, 50))),
+                     "strehl_k": (("controller", "sim"), np.full((2, 3), 0.5))},
+                    coords={"controller": ["integrator", "dense"], "sim": np.arange(3), "frame": frames})
+    fig, ax = plt.subplots()
+    plots.rms_timeseries(ds, ax=ax, switch_frame=20, vlines=[30, 40])
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "predictors take over (frame 20)" in labels and labels.count("wind change") == 1
+    x0, _ = ax.get_legend().get_bbox_to_anchor().transformed(ax.transAxes.inverted()).p0
+    assert x0 > 1.0
