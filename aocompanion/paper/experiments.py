@@ -259,7 +259,13 @@ def run_paired(cfg: SystemConfig, params: SimParams, controllers: Mapping[str, C
     system = AOSystem.cached(cfg, device)
     B = params.batch
     parts: dict[str, list[xr.Dataset]] = {name: [] for name in controllers}
-    bar = tqdm(total=len(controllers) * B, desc=desc or "paired runs", unit="sim", disable=not progress)
+    # the bar counts loop frames (one frame of one simulation under one controller) as they run,
+    # a frame the forks share before the switch once: it moves every frame and its remaining
+    # time is the work's (counting whole runs, it moved once a batch, at the batch's end). With
+    # shared warm-up its total is known once the first batch's controllers are sorted into
+    # forks and references.
+    bar = tqdm(total=None if shared_warmup else B * steps * len(controllers), desc=desc or "paired runs",
+               unit=" loop frames", unit_scale=True, disable=not progress)
     keep = ["strehl_k", "strehl_marechal", "rms_nm", "open_loop_rms_nm", "command_max_nm"] + (["psd"] if psd else [])
 
     def kept(ds, ctrl, start, n):
@@ -268,7 +274,6 @@ def run_paired(cfg: SystemConfig, params: SimParams, controllers: Mapping[str, C
         g = getattr(ctrl, "gains", getattr(ctrl, "gain", np.nan))
         g = np.broadcast_to(np.asarray(torch.as_tensor(g, dtype=torch.float64).reshape(-1).cpu()), (n,))
         part["integrator_gain"] = ("sim", g.copy(), {"units": "1", "long_name": "POL integrator gain (NaN: not an integrator)"})
-        bar.update(n)
         return part.assign_coords(sim=np.arange(start, start + n))
 
     for start in range(0, B, batch):
@@ -288,11 +293,20 @@ def run_paired(cfg: SystemConfig, params: SimParams, controllers: Mapping[str, C
                 ds = system.run(sel, ctrl, **run_kw) if is_ref else \
                     system.run(sel, ctrl, warmup=POLIntegrator(gain), switch_frame=switch_frame, **run_kw)
                 parts[name].append(kept(ds, ctrl, start, sel.batch))
+                bar.update(sel.batch * steps)
             else:
                 (refs if is_ref else switched).append((name, ctrl))
         if switched or refs:
+            n_s, n_r = len(switched), len(refs)
+            if bar.total is None:
+                bar.total = B * (switch_frame * ((1 if n_s else 0) + n_r) + (steps - switch_frame) * (n_s + n_r))
+                bar.refresh()
+
+            def advance(t, n=sel.batch):  # the frame t of every run of this batch is done
+                bar.update(n * ((1 if n_s else 0) + n_r if t < switch_frame else n_s + n_r))
+
             runs = system.run_forked(sel, POLIntegrator(gain), [c for _, c in switched], switch_frame=switch_frame,
-                                     references=[c for _, c in refs], **run_kw)
+                                     references=[c for _, c in refs], on_frame=advance, **run_kw)
             for (name, ctrl), ds in zip(switched + refs, runs):
                 parts[name].append(kept(ds, ctrl, start, sel.batch))
     bar.close()

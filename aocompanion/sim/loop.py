@@ -182,7 +182,8 @@ class AOSystem:
 
     def run_forked(self, params: SimParams, warmup: Controller, controllers, steps: int | None = None, *,
                    switch_frame: int, burn_in: int | None = None, record_frames=None, psd: bool = False,
-                   wind_changes: list[WindChange] | None = None, noise: bool = True, references=()):
+                   wind_changes: list[WindChange] | None = None, noise: bool = True, references=(),
+                   on_frame=None):
         """``run(params, c, warmup=<a fresh copy of warmup>, switch_frame=...)`` for each ``c`` of
         ``controllers``, and ``run(params, r)`` for each ``r`` of ``references``, bit for bit,
         with the atmosphere simulated once and the warm-up frames once.
@@ -198,6 +199,7 @@ class AOSystem:
 
         controllers : the controllers (each is reset at the switch).
         references : controllers run on their own from frame 0 (reset at the start).
+        on_frame : called with ``t`` after frame ``t`` of every run (progress reporting).
         Yields one Dataset per controller, then one per reference, in order (a generator; the
         runs advance together, so every Dataset is made at the end).
         """
@@ -239,6 +241,8 @@ class AOSystem:
                         fork.frame(t, ctrl, phi)
                 for state, ref in zip(refs, references):
                     state.frame(t, ref, phi)
+                if on_frame is not None:
+                    on_frame(t)
         # the shared frames (the atmosphere; the warm-up for the forks) count for every run
         for fork, ctrl in zip(forks, controllers):
             fork.seconds += trunk.seconds
