@@ -11,6 +11,7 @@ its own POL slopes two frames ahead, which include the measurement noise.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from aocompanion.cli.types import add_preset, add_progress, non_negative_int, positive_int
 
@@ -21,6 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_preset(parser, "medium", "whose shipped predictors are evaluated")
     parser.add_argument("--models", nargs="+", default=None, metavar="MODEL",
                         help="these shipped predictors of the preset (default: linear and every open-loop network)")
+    parser.add_argument("--checkpoint", nargs="+", default=(), metavar="PATH",
+                        help="also these trained networks (training directories or checkpoints), named by their "
+                             "directory")
     parser.add_argument("--n-samples", type=positive_int, default=None, metavar="N",
                         help="a random subset of N samples, the same for every predictor (default: all)")
     parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of the subset (default 0)")
@@ -30,8 +34,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_progress(parser)
 
 
-def _predictors(preset: str, models: list[str] | None) -> tuple[dict, float | None]:
-    """(name -> predictor, the networks' common normalisation in arcsec, None without networks)."""
+def _predictors(preset: str, models: list[str] | None, checkpoints=()) -> tuple[dict, float | None]:
+    """(name -> predictor, the networks' common normalisation in arcsec, None without networks):
+    persistence, the shipped ``models`` of ``preset`` and the networks of ``checkpoints``."""
+    # imported when the command runs, not when aoc builds its parsers (start-up time)
+    from aocompanion.models.weights import predictor_from_checkpoint
     from aocompanion.zoo import shipped
 
     entries = {e["name"].split("/", 1)[1]: e for e in shipped.list_models(preset)}
@@ -48,8 +55,6 @@ def _predictors(preset: str, models: list[str] | None) -> tuple[dict, float | No
     for m in models:
         e = entries[m]
         if e["type"] == "network":
-            from aocompanion.models.weights import predictor_from_checkpoint
-
             net, ck = predictor_from_checkpoint(shipped.verify(f"{preset}/{m}"))
             predictors[m] = net
             scales[m] = float(ck["scale_arcsec"])
@@ -57,9 +62,24 @@ def _predictors(preset: str, models: list[str] | None) -> tuple[dict, float | No
             predictors[m] = shipped.load_predictor(f"{preset}/{m}")
         else:
             raise ValueError(f"--models {m}: a {e['type']}, not a predictor")
-    if len(set(scales.values())) > 1:
+    for path in checkpoints:
+        p = Path(path)
+        name = p.name if p.is_dir() else p.parent.name
+        if name in predictors:
+            raise ValueError(f"--checkpoint {path}: the name {name!r} is taken (by a shipped predictor or another "
+                             f"checkpoint)")
+        net, ck = predictor_from_checkpoint(p)
+        predictors[name] = net
+        scales[name] = float(ck["scale_arcsec"])
+    if not scales:
+        return predictors, None
+    # one normalisation feeds every network: campaigns regenerated on another CPU model differ
+    # in their last bits (0.1953261 against 0.1953247 arcsec for medium, 7e-6 apart), which moves
+    # no score; a real difference would
+    lo, hi = min(scales.values()), max(scales.values())
+    if hi / lo - 1 > 1e-4:
         raise ValueError(f"the networks were trained with different normalisations ({scales}); evaluate them apart")
-    return predictors, (next(iter(scales.values())) if scales else None)
+    return predictors, next(iter(scales.values()))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -74,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
 
     out = None if args.out is None else check_output(args.out, option="--out", suffixes=(".nc",),
                                                      overwrite=args.overwrite)
-    predictors, scale = _predictors(args.preset, args.models)  # before reading: the cheaper check
+    predictors, scale = _predictors(args.preset, args.models, args.checkpoint)  # before reading: the cheaper check
     recordings = [read_aot(f) for f in args.telemetry]
     configs = {r.extra.get("config_json") or "" for r in recordings}
     if len(configs) > 1:

@@ -194,3 +194,14 @@ def test_a_file_numbering_its_subapertures_otherwise_is_read_in_this_projects_or
     back = read_aot(path)
     np.testing.assert_array_equal(back.pol_slopes, rec.pol_slopes)
     np.testing.assert_array_equal(back.best_fit_slopes, rec.best_fit_slopes)
+
+
+def test_aoc_evaluate_scores_a_training_directory_beside_the_shipped_predictors(campaign, val_files, capsys):
+    argv = ["evaluate", "--telemetry", *map(str, val_files), "--models", "linear", "--checkpoint",
+            str(campaign["dense"]), "--no-progress", "--json"]
+    assert main(argv) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert set(got["wfe_rms_nm"]) == {"persistence", "linear", campaign["dense"].name}
+    assert main(["evaluate", "--telemetry", str(val_files[0]), "--checkpoint", str(campaign["dense"]),
+                 str(campaign["dense"]), "--no-progress"]) == 2  # one name, twice
+    assert "taken" in capsys.readouterr().err
