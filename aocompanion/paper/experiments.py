@@ -66,6 +66,13 @@ class ExperimentPreset:
     sweep_magnitudes: tuple[float, ...] = (8.0, 16.0)
     wind_multipliers: tuple[float, ...] = (1.0, 2.5, 5.0, 10.0)
     r0_values_m: tuple[float, ...] = (0.05, 0.075, 0.10, 0.125, 0.15, 0.175, 0.20)
+    # the Shack-Hartmann field of the r0 sweep, in Nyquist pixels: 16 (2.11 arcsec, the widest
+    # that 8 pupil pixels a subaperture represent) holds the ~1.7 arcsec seeing spot of
+    # r0 = 0.05 m, which the system's 8 (1.06 arcsec) cut (tests/sim/test_sh_field.py). The
+    # interaction and command matrices stay those measured with the system's own field
+    # (calibration.wfs_detector_pixels), so every predictor fitted on them runs unchanged
+    # (**decision**; the networks were trained on slopes of the 8-pixel field)
+    r0_sweep_wfs_pixels: int = 16
     L0_values_m: tuple[float, ...] = (10.0, 20.0, 30.0, 50.0, 100.0)
     L0_sims: int = 5
     psd_length_factor: int = 20
@@ -87,6 +94,8 @@ class ExperimentPreset:
             raise ValueError(f"switch_frame = {self.switch_frame} must be in [0, steps = {self.steps})")
         if self.psd_length_factor < 1:
             raise ValueError(f"psd_length_factor = {self.psd_length_factor} must be >= 1")
+        if not 2 <= self.r0_sweep_wfs_pixels <= 64:
+            raise ValueError(f"r0_sweep_wfs_pixels = {self.r0_sweep_wfs_pixels} must be in [2, 64]")
         self.dense_runtime_spec()  # validates the pair, naming both
 
     def dense_runtime_spec(self):
@@ -499,9 +508,17 @@ def error_budget(controllers=None, preset="quick", cfg=None, progress: bool = Tr
 
 
 def r0_sweep(controllers, preset="quick", cfg=None, **kw):
-    """Strehl vs r0 (0.05–0.20 m), other parameters at Table-1 values, mags 8 and 16. Training
-    r0 range: N(0.15, 0.02) m, i.e. ~0.11–0.19 m (±2 sigma)."""
-    return _sweep(controllers, preset, cfg, "r0_m", "r0_values_m", "r0", seed_offset=4, n_attr="sweep_sims", **kw)
+    """Strehl vs r0 (0.05–0.20 m), other parameters at Table-1 values, mags 8 and 16, the
+    Shack-Hartmann field widened to ``r0_sweep_wfs_pixels`` Nyquist pixels with the matrices of
+    the system's own field (recorded as ``wfs_pixels`` and ``wfs_field_arcsec``). Training r0
+    range: N(0.15, 0.02) m, i.e. ~0.11–0.19 m (±2 sigma)."""
+    p = experiment_preset(preset) if isinstance(preset, str) else preset
+    base = cfg or system_preset()
+    calib = base.calibration.wfs_detector_pixels or base.wfs.detector_pixels
+    cfg = base.with_overrides({"wfs.detector_pixels": p.r0_sweep_wfs_pixels, "calibration.wfs_detector_pixels": calib})
+    ds = _sweep(controllers, p, cfg, "r0_m", "r0_values_m", "r0", seed_offset=4, n_attr="sweep_sims", **kw)
+    field = p.r0_sweep_wfs_pixels * cfg.wfs.wavelength_m / (2 * cfg.subaperture_m) * 180 / np.pi * 3600
+    return ds.assign_attrs(wfs_pixels=int(p.r0_sweep_wfs_pixels), wfs_field_arcsec=round(float(field), 4))
 
 
 def outer_scale(controllers, preset="quick", cfg=None, **kw):

@@ -95,6 +95,9 @@ def calibrate(cfg: SystemConfig, wfs: ShackHartmann, dm: DeformableMirror,
 
 def _calibrate(cfg, wfs, dm, pupil) -> Calibration:
     c = cfg.calibration
+    if c.wfs_detector_pixels is not None and c.wfs_detector_pixels != cfg.wfs.detector_pixels:
+        # D measured with another field than the sensor's (CalibrationConfig.wfs_detector_pixels)
+        wfs = ShackHartmann(cfg.with_overrides({"wfs.detector_pixels": c.wfs_detector_pixels}), pupil, wfs.device)
     D = interaction_matrix(wfs, dm, c.poke_nm)
     norms = D.norm(dim=0)
     if cfg.dm.weak_actuators == "slave":

@@ -184,15 +184,22 @@ class CalibrationConfig:
     ``poke_nm``: push–pull amplitude (noise-free); ``max_condition``: singular values of D
     below sigma_max/max_condition are filtered from the pseudo-inverse (waffle and badly seen
     modes are the smallest); ``filter_waffle`` removes the Fried waffle mode explicitly.
+    ``wfs_detector_pixels``: the Shack–Hartmann field (Nyquist pixels) the interaction matrix
+    is measured with; None, the sensor's own. Set to the system's 8 with a wider sensor field,
+    it keeps D and M, and so every predictor fitted on them, while the sensor sees more of
+    the spot (the r0 sweep; **decision**).
     """
 
     poke_nm: float = 20.0
     max_condition: float = 30.0
     filter_waffle: bool = True
+    wfs_detector_pixels: int | None = None
 
     def __post_init__(self) -> None:
         _check("calibration.poke_nm", self.poke_nm, 0, 500, lo_open=True)
         _check("calibration.max_condition", self.max_condition, 1, 1e8)
+        if self.wfs_detector_pixels is not None:
+            _check_int("calibration.wfs_detector_pixels", self.wfs_detector_pixels, 2, 64)
 
 
 @dataclass(frozen=True)
@@ -252,10 +259,11 @@ class SystemConfig:
                 f"dm.n_actuators = {self.dm.n_actuators} does not fit Fried geometry with "
                 f"wfs.n_subapertures = {self.wfs.n_subapertures}: it must be n_subapertures + 1 "
                 f"= {self.wfs.n_subapertures + 1}")
-        if self.wfs.mode == "diffractive" and self.wfs.detector_pixels > 2 * self.pixels_per_subaperture:
-            raise ValueError(
-                f"wfs.detector_pixels = {self.wfs.detector_pixels} exceeds the Nyquist field of "
-                f"2 * pixels_per_subaperture = {2 * self.pixels_per_subaperture}")
+        for name, px in (("wfs.detector_pixels", self.wfs.detector_pixels),
+                         ("calibration.wfs_detector_pixels", self.calibration.wfs_detector_pixels)):
+            if self.wfs.mode == "diffractive" and px is not None and px > 2 * self.pixels_per_subaperture:
+                raise ValueError(f"{name} = {px} exceeds the Nyquist field of 2 * pixels_per_subaperture = "
+                                 f"{2 * self.pixels_per_subaperture}")
 
     # --- derived quantities -------------------------------------------------------------
     @property

@@ -62,3 +62,21 @@ def test_the_seeing_spot_at_r0_5cm_overfills_the_8_pixel_field_and_fits_the_16()
     assert fwhm == pytest.approx(theory, rel=0.15)
     assert field[8] < fwhm  # today's field cuts the spot: the loop cannot lock there (CHANGELOG)
     assert field[16] > 1.2 * fwhm  # the wider field holds it with a margin
+
+
+def test_a_wider_sensor_field_can_keep_the_matrices_of_the_systems_own(gemini):
+    """calibration.wfs_detector_pixels: D and M measured with the 8-pixel field, bit for bit,
+    while the sensor reads 16 pixels (the r0 sweep), so predictors fitted on them still apply."""
+    from aocompanion.sim.config import SystemConfig
+    from aocompanion.sim.loop import AOSystem
+
+    wide = preset("gemini", {"wfs.detector_pixels": 16, "calibration.wfs_detector_pixels": 8})
+    assert SystemConfig.from_json(wide.to_json()) == wide
+    system = AOSystem.cached(wide)
+    assert system.wfs.det == 16
+    assert torch.equal(system.calibration.interaction_matrix, gemini.calibration.interaction_matrix)
+    assert torch.equal(system.calibration.command_matrix, gemini.calibration.command_matrix)
+    with pytest.raises(ValueError, match="calibration.wfs_detector_pixels = 32 exceeds the Nyquist field"):
+        preset("gemini", {"calibration.wfs_detector_pixels": 32})
+    with pytest.raises(ValueError, match="calibration.wfs_detector_pixels"):
+        preset("gemini", {"calibration.wfs_detector_pixels": 1})
