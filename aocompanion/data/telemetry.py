@@ -56,10 +56,10 @@ from aocompanion.data.store import _quiet_zarr, open_store
 from aocompanion.sim.config import SystemConfig
 from aocompanion.sim.loop import AOSystem
 from aocompanion.sim.protocol import slopes_to_maps
+from aocompanion.sim.wfs import ARCSEC_PER_RAD
 
 log = logging.getLogger(__name__)
 
-ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
 KIND_KEY = "AOCKIND"
 POL, BEST_FIT, RESIDUAL = "pseudo-open-loop", "best-fit", "residual"
 WFS_UID, TRUTH_UID = "wfs", "best-fit"

@@ -39,7 +39,7 @@ from aocompanion.sim.config import SystemConfig, preset as system_preset
 from aocompanion.sim.loop import AOSystem, WindChange
 from aocompanion.sim.params import SimParams
 from aocompanion.sim.protocol import Controller
-from aocompanion.sim.wfs import photons_per_subaperture
+from aocompanion.sim.wfs import ARCSEC_PER_RAD, photons_per_subaperture
 
 log = logging.getLogger(__name__)
 
@@ -307,12 +307,16 @@ def run_paired(cfg: SystemConfig, params: SimParams, controllers: Mapping[str, C
                 (refs if is_ref else switched).append((name, ctrl))
         if switched or refs:
             n_s, n_r = len(switched), len(refs)
+
+            def loops_at(t):  # loops stepped at frame t: the shared trunk (before the switch) or the forks
+                return ((1 if n_s else 0) if t < switch_frame else n_s) + n_r
+
             if bar.total is None:
-                bar.total = B * (switch_frame * ((1 if n_s else 0) + n_r) + (steps - switch_frame) * (n_s + n_r))
+                bar.total = B * sum(loops_at(t) for t in range(steps))
                 bar.refresh()
 
             def advance(t, n=sel.batch):  # the frame t of every run of this batch is done
-                bar.update(n * ((1 if n_s else 0) + n_r if t < switch_frame else n_s + n_r))
+                bar.update(n * loops_at(t))
 
             runs = system.run_forked(sel, POLIntegrator(gain), [c for _, c in switched], switch_frame=switch_frame,
                                      references=[c for _, c in refs], on_frame=advance, **run_kw)
@@ -517,7 +521,7 @@ def r0_sweep(controllers, preset="quick", cfg=None, **kw):
     calib = base.calibration.wfs_detector_pixels or base.wfs.detector_pixels
     cfg = base.with_overrides({"wfs.detector_pixels": p.r0_sweep_wfs_pixels, "calibration.wfs_detector_pixels": calib})
     ds = _sweep(controllers, p, cfg, "r0_m", "r0_values_m", "r0", seed_offset=4, n_attr="sweep_sims", **kw)
-    field = p.r0_sweep_wfs_pixels * cfg.wfs.wavelength_m / (2 * cfg.subaperture_m) * 180 / np.pi * 3600
+    field = p.r0_sweep_wfs_pixels * cfg.wfs.wavelength_m / (2 * cfg.subaperture_m) * ARCSEC_PER_RAD
     return ds.assign_attrs(wfs_pixels=int(p.r0_sweep_wfs_pixels), wfs_field_arcsec=round(float(field), 4))
 
 
