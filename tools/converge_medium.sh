@@ -11,7 +11,7 @@
 # `aoc dataset --preset medium --out data/medium/campaign.zarr`), RUNS (default
 # training/medium, tracked: commit its checkpoints at the end of a sitting, docs/training.md),
 # JOBS (default 2), AOC (the command, default `aoc`), LINEAR (the linear predictor the
-# *_linskip networks start from, default data/medium/models/linear/linear.pt),
+# *_linskip networks start from, default the shipped weights/medium/linear.pt),
 # PRESET (default medium) and EXTRA (more aoc train arguments), e.g. to try the script in
 # seconds: PRESET=smoke EXTRA="--paper-skip --epochs 2" on a smoke campaign.
 set -euo pipefail
@@ -19,7 +19,7 @@ STORE=${STORE:-data/medium/campaign.zarr}
 RUNS=${RUNS:-training/medium}
 JOBS=${JOBS:-2}
 AOC=${AOC:-aoc}
-LINEAR=${LINEAR:-data/medium/models/linear/linear.pt}
+LINEAR=${LINEAR:-weights/medium/linear.pt}
 CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-100}
 PRESET=${PRESET:-medium}
 EXTRA=${EXTRA:-}
