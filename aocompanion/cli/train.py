@@ -63,6 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="training arithmetic: bf16 autocast with float32 master weights, fp32, or "
                              "auto (default): bf16 where the CPU/GPU has native bf16 (AMX-BF16, "
                              "AVX512-BF16), else fp32; a resumed run must use its checkpoint's")
+    parser.add_argument("--compile", action="store_true",
+                        help="compile the training step with torch.compile (a minute or two at the start; "
+                             "pays for the ConvLSTM, see docs/training.md); a resumed run must use its checkpoint's")
     parser.add_argument("--seed", type=seed, default=0, help="initialisation and sample-order seed")
     parser.add_argument("--checkpoint-every", type=non_negative_int, default=200,
                         help="also write last.pt every N steps inside an epoch (0: epoch ends only)")
@@ -135,7 +138,7 @@ def _mirror(store: str, train):
 # the options of one mode only: given to the other mode, they are refused by name
 OPEN_LOOP_ONLY = ("model", "data", "preset", "gamma", "no_prior", "prior_real", "skip_from", "paper_skip", "batch_size",
                   "max_steps_per_epoch", "loss", "patience", "lr_decays", "min_improvement", "max_passes",
-                  "val_samples", "precision", "checkpoint_every", "workers", "force")
+                  "val_samples", "precision", "compile", "checkpoint_every", "workers", "force")
 CLOSED_LOOP_ONLY = ("init", "frames", "settle_frames", "updates_per_epoch", "sims", "command_penalty", "val_sims",
                     "switch_frame", "val_steps")
 
@@ -217,6 +220,7 @@ def run(args: argparse.Namespace) -> int:
         lr_decays=args.lr_decays if args.lr_decays is not None else preset.lr_decays,
         min_improvement=args.min_improvement if args.min_improvement is not None else preset.min_improvement,
         max_passes=args.max_passes if args.max_passes is not None else preset.max_passes_for(args.model),
+        compile=args.compile,
     )
     info = train.describe() if hasattr(train, "describe") else {"store": str(args.data)}
     info["preset"] = args.preset

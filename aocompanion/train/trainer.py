@@ -147,6 +147,13 @@ class TrainConfig:
     min_improvement : relative improvement of the score that counts, in [0, 1) (0.005: 0.5 %).
     max_passes : stop once this many passes over the training split were seen (ended by
         ``"passes"``; counted in samples, > 0); ``None``: no such budget.
+    compile : run the training step's forward passes (predictor and discriminator; their
+        backward follows) through ``torch.compile`` (inductor), one static graph per batch
+        shape, so a resumed run meets the kernels the uninterrupted one met. It pays where the
+        step is many small operations (the ConvLSTM's 20 unrolled cells) and costs a minute or
+        two of compilation at the start of every sitting; ``docs/training.md`` gives the
+        measured speed-ups. The validation stays eager. Compiled and eager runs differ in the
+        last bits, so a run resumes only with the setting it started with.
     """
 
     kind: str = "dense"
@@ -174,6 +181,7 @@ class TrainConfig:
     lr_decay_factor: float = 0.2
     min_improvement: float = 0.0
     max_passes: float | None = None
+    compile: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
@@ -219,6 +227,8 @@ class TrainConfig:
         if self.max_passes is not None and not (isinstance(self.max_passes, (int, float))
                                                 and 0 < self.max_passes and math.isfinite(self.max_passes)):
             raise ValueError(f"TrainConfig.max_passes must be None or a finite number > 0, got {self.max_passes!r}")
+        if not isinstance(self.compile, bool):
+            raise ValueError(f"TrainConfig.compile must be True or False, got {self.compile!r}")
         DiscriminatorConfig(channels=self.discriminator)  # validates the filters
 
     def to_dict(self) -> dict:
@@ -425,6 +435,18 @@ class Trainer(TrainingRun):
                              if self.disc is not None else None)
         else:
             self.model_ddp, self.disc_ddp = self.model, self.disc
+        # what the training step calls: the modules themselves, or their compiled forms (same
+        # parameters). dynamic=False: each batch shape gets its own static graph, so the kernels
+        # that run do not depend on the order in which shapes arrive (automatic dynamic shapes
+        # would switch to one symbolic graph after the second shape, and a resumed process,
+        # meeting the shapes in another order, could run other kernels than the uninterrupted one)
+        self.step_model, self.step_disc, self.step_disc_ddp = self.model_ddp, self.disc, self.disc_ddp
+        if config.compile:
+            self.step_model = torch.compile(self.model_ddp, dynamic=False)
+            if self.disc is not None:
+                self.step_disc = torch.compile(self.disc, dynamic=False)
+                self.step_disc_ddp = (self.step_disc if self.disc_ddp is self.disc
+                                      else torch.compile(self.disc_ddp, dynamic=False))
 
         self.sampler = EpochSampler(len(train_data), shuffle=True, seed=config.seed, rank=self.rank,
                                     world=self.world,
@@ -519,7 +541,7 @@ class Trainer(TrainingRun):
         # Forward passes under autocast (bf16: convolutions and matmuls in bf16 on float32
         # master weights); every loss is computed outside it, in float32.
         with self._autocast():
-            pred = self._predict(self.model_ddp, x)
+            pred = self._predict(self.step_model, x)
         pred = pred.float()
         data_loss = self._data_loss(pred, y)
         l1 = data_loss if cfg.loss == "l1" else self._l1(pred.detach(), y)
@@ -533,7 +555,7 @@ class Trainer(TrainingRun):
             # synchronised across ranks).
             self.disc.requires_grad_(False)
             with self._autocast():
-                logits_p = self.disc(pred)
+                logits_p = self.step_disc(pred)
             adv = F.binary_cross_entropy_with_logits(logits_p.float(), torch.ones(len(x), device=x.device))
             self.disc.requires_grad_(True)
             loss = data_loss + cfg.gamma * adv
@@ -548,7 +570,7 @@ class Trainer(TrainingRun):
             # One call on [real; fake]: DDP wants one forward per backward, and without
             # batch normalisation this equals two separate calls.
             with self._autocast():
-                logits = self.disc_ddp(torch.cat([real, fake], dim=0))
+                logits = self.step_disc_ddp(torch.cat([real, fake], dim=0))
             logits = logits.float()
             labels = torch.cat([torch.ones(len(x), device=x.device), torch.zeros(len(x), device=x.device)])
             per = F.binary_cross_entropy_with_logits(logits, labels, reduction="none")
@@ -666,6 +688,7 @@ class Trainer(TrainingRun):
             "data": self.data_info,
             "world_size": self.world,
             "precision": self.precision,
+            "compiled": self.config.compile,
             "skip": dict(self.skip_info),
             # the code of the run's first sitting, and of every sitting (a run resumed after a
             # code change shows it); aoc ship records the first in the manifest
@@ -718,6 +741,12 @@ class Trainer(TrainingRun):
                                   f"trains in {self.precision!r} (precision={self.config.precision!r}); a run "
                                   f"resumes only in its own precision: pass --precision {saved_precision}, or "
                                   f"train into another output directory")
+        saved_compiled = bool(ck.get("compiled", False))  # checkpoints before the option: eager
+        if saved_compiled != self.config.compile:
+            flag = "--compile" if saved_compiled else "no --compile"
+            raise CheckpointError(f"checkpoint {path} was trained {'compiled' if saved_compiled else 'eagerly'}, "
+                                  f"this run {'compiles' if self.config.compile else 'runs eagerly'}; a run resumes "
+                                  f"only the way it started: pass {flag}, or train into another output directory")
         if int(ck.get("world_size", 1)) != self.world and int(ck.get("position", 0)) != 0:
             raise CheckpointError(f"checkpoint {path} stopped inside an epoch with world size "
                                   f"{ck.get('world_size')}; resume it with the same number of processes")

@@ -536,7 +536,7 @@ ENDED_BY = {"plateau": "plateau", "passes": "passes budget", "epochs": "epoch ca
 # the training recipe the manifest repeats from the checkpoint's train_config
 RECIPE_KEYS = ("loss", "lr", "batch_size", "gamma", "prior", "prior_real", "l1_reduction", "seed", "precision",
                "max_steps_per_epoch", "patience", "lr_decays", "lr_decay_factor", "min_improvement", "max_passes",
-               "val_samples")
+               "val_samples", "compile")
 
 
 def _training_record(best: Path, ck: dict) -> dict | None:

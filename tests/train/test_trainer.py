@@ -321,6 +321,41 @@ def test_resume_after_kill_is_bit_identical(tmp_path, precision):
     assert all(v.dtype == torch.float32 for v in ck["model"].values() if v.is_floating_point())
 
 
+@pytest.mark.slow
+def test_a_compiled_run_resumes_bit_identically_and_stays_near_the_eager_one(tmp_path):
+    """compile=True: the training step runs through torch.compile. Killed inside epoch 2 and
+    resumed, the compiled run reaches the weights of the uninterrupted compiled run bit for bit
+    (the 72-sample epochs end on a batch of 8, so the resumed process meets the two batch shapes
+    in another order); it stays near the eager run (same arithmetic, other fusion: last bits,
+    carried through 15 Adam steps), and a checkpoint of one setting does not resume under the
+    other."""
+    torch.set_num_threads(1)  # the fixture restores the count; one thread: bitwise the same runs
+    straight = _small_trainer(tmp_path / "straight", compile=True)
+    assert straight.step_model is not straight.model and straight.step_disc is not straight.disc
+    straight.fit()
+    first = _small_trainer(tmp_path / "killed", checkpoint_every=2, compile=True)
+    assert first.fit(stop_after_steps=7).stopped_early
+    resumed = _small_trainer(tmp_path / "killed", compile=True)
+    resumed.fit(resume=True)
+    assert resumed.step == straight.step == 15
+    _assert_same_state(straight.model.state_dict(), resumed.model.state_dict())
+    _assert_same_state(straight.disc.state_dict(), resumed.disc.state_dict())
+    assert load_checkpoint(tmp_path / "killed" / "last.pt")["compiled"] is True
+
+    eager = _small_trainer(tmp_path / "eager")
+    assert eager.step_model is eager.model
+    eager.fit()
+    w_c = torch.cat([p.detach().flatten() for p in straight.model.parameters()])
+    w_e = torch.cat([p.detach().flatten() for p in eager.model.parameters()])
+    assert float((w_c - w_e).norm() / w_e.norm()) < 1e-5  # measured 4e-8 on an EPYC 25/1: last bits, not another training
+    with pytest.raises(CheckpointError, match="trained compiled.*pass --compile"):
+        _small_trainer(tmp_path / "killed").fit(resume=True)
+    with pytest.raises(CheckpointError, match="trained eagerly.*pass no --compile"):
+        _small_trainer(tmp_path / "eager", compile=True).fit(resume=True)
+    with pytest.raises(ValueError, match="TrainConfig.compile must be True or False"):
+        TrainConfig(compile=1)
+
+
 def test_a_kill_while_best_pt_is_written_loses_no_best_weights(tmp_path):
     """last.pt commits an epoch, so it is written after best.pt: killed between the two, the
     run redoes the epoch's end on resume. Written first, such a kill left a best_val in last.pt
