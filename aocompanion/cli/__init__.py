@@ -155,6 +155,10 @@ def _bench(args: argparse.Namespace) -> int:
         if args.name != "infer":
             raise ValueError(f"--checkpoint is an option of aoc bench infer, not of aoc bench {args.name}")
         extra["checkpoint"] = args.checkpoint
+    if args.compile:
+        if args.name != "train":
+            raise ValueError(f"--compile is an option of aoc bench train, not of aoc bench {args.name}")
+        extra["compile"] = True
     result = fn(quick=args.quick, device=args.device, **extra)
     print(json.dumps(result, indent=None if args.json else 2))
     return 0
@@ -220,6 +224,9 @@ def build_parser(only: str | None = "*") -> argparse.ArgumentParser:
     b.add_argument("--device", default=None, help="cpu or cuda (default: all available)")
     b.add_argument("--checkpoint", default=None,
                    help="infer: a trained paper-width dense CNN; adds the closed-loop parity of the winning runtime")
+    b.add_argument("--compile", action="store_true",
+                   help="train: also time the step compiled with torch.compile, at one thread, for the medium and "
+                        "quick networks (adds their compilation, minutes)")
     b.set_defaults(_run=_bench)
     return parser
 

@@ -56,3 +56,24 @@ def test_bench_train_quick_structure():
         assert m["gflop_s"] == pytest.approx(entry["gflop_per_sample"] * m["samples_per_s"], rel=0.02)
         if meta["peak"]["ghz"]:
             assert 0 < m["peak_fraction"] < 1.5, (kind, m)
+
+
+@pytest.mark.slow
+def test_bench_train_times_the_compiled_step_beside_eager_fp32():
+    """--compile: the compiled step (Trainer(compile=True)) is timed beside eager fp32 in turns,
+    its compilation reported apart; a preset whose step equals an earlier one's is not timed
+    twice (medium's dense CNN is the paper's)."""
+    import torch
+
+    from aocompanion.bench.train import COMPILED, _measure, _step_config
+
+    before = torch.get_num_threads()
+    out = _measure("dense", "quick", torch.device("cpu"), warmup=2, min_reps=2, max_reps=2, budget_s=0.5,
+                   threads=1, compiled=True)
+    assert torch.get_num_threads() == before
+    assert {"fp32", COMPILED, "compiled_speedup"} <= set(out)
+    assert out[COMPILED]["compile_s"] > 0 and out[COMPILED]["reps"] == out["fp32"]["reps"] >= 2
+    ratio = out[COMPILED]["samples_per_s"] / out["fp32"]["samples_per_s"]
+    assert out["compiled_speedup"] == pytest.approx(ratio, rel=1e-2)
+    assert _step_config("dense", "medium") == _step_config("dense", "paper")
+    assert _step_config("lstm", "medium") != _step_config("lstm", "paper")

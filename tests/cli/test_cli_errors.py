@@ -112,6 +112,7 @@ CASES = [
     # bench
     ("bench-bad-value", ["bench", "warp"], "warp"),
     ("bench-bad-device", ["bench", "sim", "--quick", "--device", "tpu"], "--device"),
+    ("bench-compile-elsewhere", ["bench", "sim", "--quick", "--compile"], "--compile is an option of aoc bench train"),
 ]
 
 
