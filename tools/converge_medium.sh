@@ -5,15 +5,21 @@
 # passes budget) returns at once, so after an interruption rerun the same command. Rerun it with
 # the same JOBS on the same CPU model for bit-identical weights: each run always uses one thread.
 #
-#   tools/converge_medium.sh [STAGE ...]      stages: open-loop (default), prior, lstm, linskip
+#   tools/converge_medium.sh [STAGE ...]      stages: open-loop (default), prior, lstm, linskip,
+#                                             closed-loop
 #
 # Environment: STORE (the medium campaign, default data/medium/campaign.zarr; make it with
 # `aoc dataset --preset medium --out data/medium/campaign.zarr`), RUNS (default
 # training/medium, tracked: commit its checkpoints at the end of a sitting, docs/training.md),
 # JOBS (default 2), AOC (the command, default `aoc`), LINEAR (the linear predictor the
 # *_linskip networks start from, default the shipped weights/medium/linear.pt),
-# PRESET (default medium) and EXTRA (more aoc train arguments), e.g. to try the script in
-# seconds: PRESET=smoke EXTRA="--paper-skip --epochs 2" on a smoke campaign.
+# PRESET (default medium) and EXTRA (more aoc open-loop train arguments), e.g. to try the script
+# in seconds: PRESET=smoke EXTRA="--paper-skip --epochs 2" on a smoke campaign.
+# The closed-loop stage fine-tunes, in the loop, the open-loop runs named in CLOSED_LOOP_FROM
+# (default "dense_noprior_l1 dense_l1"; name the arms that won in open loop) into
+# RUNS/NAME_closed_loop, each only once its open-loop run has ended by a plateau or its passes
+# budget (PY, default python, reads that from the run's last.pt): 50 epochs of 20 updates,
+# validated on 32 held-out closed loops after each (docs/training.md).
 set -euo pipefail
 STORE=${STORE:-data/medium/campaign.zarr}
 RUNS=${RUNS:-training/medium}
@@ -21,13 +27,18 @@ JOBS=${JOBS:-2}
 AOC=${AOC:-aoc}
 LINEAR=${LINEAR:-weights/medium/linear.pt}
 CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-100}
+CLOSED_LOOP_FROM=${CLOSED_LOOP_FROM:-dense_noprior_l1 dense_l1}
+PY=${PY:-python}
 PRESET=${PRESET:-medium}
 EXTRA=${EXTRA:-}
 
 [ -d "$STORE" ] || { echo "converge_medium: no campaign at STORE=$STORE (aoc dataset --preset medium --out $STORE)" >&2; exit 2; }
 mkdir -p "$RUNS"
 
-# name | arguments, one run a line, in the order of the training plan
+# name | arguments, one run a line, in the order of the training plan. The ConvLSTM runs train
+# compiled (--compile: its step is many small operations), the dense CNN's eagerly (its step
+# with the prior was no faster compiled); docs/training.md gives the measurements. A run keeps
+# the setting it started with: its checkpoint refuses the other.
 stage() {
   case "$1" in
     open-loop) cat <<EOF
@@ -41,31 +52,50 @@ dense_mse|--model dense --loss modal-mse
 EOF
     ;;
     lstm) cat <<EOF
-lstm_l1|--model lstm --loss l1
-lstm_noprior_l1|--model lstm --no-prior --loss l1
+lstm_l1|--model lstm --loss l1 --compile
+lstm_noprior_l1|--model lstm --no-prior --loss l1 --compile
 EOF
     ;;
     linskip) cat <<EOF
 dense_linskip_l1|--model dense --loss l1 --skip-from $LINEAR
-lstm_linskip_l1|--model lstm --loss l1 --skip-from $LINEAR
+lstm_linskip_l1|--model lstm --loss l1 --skip-from $LINEAR --compile
 EOF
     ;;
-    *) echo "converge_medium: unknown stage '$1' (open-loop, prior, lstm, linskip)" >&2; exit 2 ;;
+    closed-loop)
+      for init in $CLOSED_LOOP_FROM; do
+        echo "${init}_closed_loop|--closed-loop --init $RUNS/$init --epochs 50 --updates-per-epoch 20 --val-sims 32 --lr 3e-5"
+      done
+    ;;
+    *) echo "converge_medium: unknown stage '$1' (open-loop, prior, lstm, linskip, closed-loop)" >&2; exit 2 ;;
   esac
 }
 
+converged() {  # whether the open-loop run in directory $1 ended by a plateau or its passes budget
+  [ -f "$1/last.pt" ] && "$PY" -c 'import sys, torch
+ck = torch.load(sys.argv[1], map_location="cpu", weights_only=False)
+sys.exit(0 if ck.get("ended_by") in ("plateau", "passes") else 1)' "$1/last.pt"
+}
+
 one() {  # one run, its output appended to RUNS/NAME.log with a header naming the sitting's CPU
-  local name=${1%%|*} args=${1#*|}
+  local name=${1%%|*} args=${1#*|} init
+  if [[ $args == --closed-loop* ]]; then
+    init=$(sed -n 's/.*--init \([^ ]*\).*/\1/p' <<< "$args")
+    converged "$init" || { echo "$name: not started: $init has not converged yet (rerun this stage once it has)"; return; }
+  fi
   {
     echo "=== $(date -u +%FT%TZ) $(lscpu | sed -n 's/^Model name: *//p' | head -1) ($(nproc) cores): $name $args"
     # shellcheck disable=SC2086
-    OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $AOC --verbose train --preset "$PRESET" --data "$STORE" --out "$RUNS/$name" \
-      --resume-if-present --no-progress --checkpoint-every "$CHECKPOINT_EVERY" $args $EXTRA
+    if [[ $args == --closed-loop* ]]; then
+      OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $AOC --verbose train --out "$RUNS/$name" --resume-if-present --no-progress $args
+    else
+      OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $AOC --verbose train --preset "$PRESET" --data "$STORE" --out "$RUNS/$name" \
+        --resume-if-present --no-progress --checkpoint-every "$CHECKPOINT_EVERY" $args $EXTRA
+    fi
   } >> "$RUNS/$name.log" 2>&1 && echo "$name: done ($(tail -1 "$RUNS/$name.log"))" \
     || echo "$name: stopped, rc $? (see $RUNS/$name.log)"
 }
-export -f one
-export STORE RUNS AOC CHECKPOINT_EVERY PRESET EXTRA
+export -f one converged
+export STORE RUNS AOC CHECKPOINT_EVERY PRESET EXTRA PY
 
 stages=("$@")
 [ ${#stages[@]} -gt 0 ] || stages=(open-loop)
