@@ -53,6 +53,7 @@ import numpy as np
 from aocompanion.artefacts.provenance import VERSION
 from aocompanion.data.campaign import Campaign
 from aocompanion.data.integrity import StoreIntegrity
+from aocompanion.sim.config import SystemConfig
 from aocompanion.data.layout import (  # noqa: F401 - the store's names, read from here too
     CHUNK_ARRAYS,
     FLAG,
@@ -83,6 +84,18 @@ def _differences(a: dict, b: dict) -> list[str]:
     keys = sorted(set(fa) | set(fb))
     return [f"{k}: store has {fa.get(k, '<absent>')!r}, asked for {fb.get(k, '<absent>')!r}"
             for k in keys if fa.get(k, "<absent>") != fb.get(k, "<absent>")]
+
+
+def _system_fields(config_json: str) -> dict:
+    """A system configuration's fields with the defaults of fields it does not name filled in,
+    so that a store written before an optional field existed (whose default keeps the old
+    behaviour, e.g. ``calibration.wfs_detector_pixels``) matches the same configuration written
+    after; a configuration this code cannot read (a section it no longer has) is compared as
+    written, and the difference is listed."""
+    try:
+        return json.loads(SystemConfig.from_json(config_json).to_json())
+    except (TypeError, ValueError):
+        return json.loads(config_json)
 
 
 def _cf(units: str | None, long_name: str, **extra: Any) -> dict[str, Any]:
@@ -304,8 +317,8 @@ def create_or_resume(path: str | os.PathLike, campaign: Campaign, system_config_
         store = open_store(path)
         want, have = json.loads(campaign.to_json()), json.loads(store.campaign.to_json())
         diffs = _differences(have, want)
-        diffs += [f"system.{d}" for d in _differences(json.loads(store.system_config_json),
-                                                          json.loads(system_config_json))]
+        diffs += [f"system.{d}" for d in _differences(_system_fields(store.system_config_json),
+                                                          _system_fields(system_config_json))]
         if diffs:
             raise StoreMismatchError(
                 f"{path} holds a campaign made with another configuration; remove it or choose "

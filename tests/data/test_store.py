@@ -231,6 +231,17 @@ def test_other_configuration_is_refused(reference, tmp_path):
         create_or_resume(path, CAMPAIGN, CFG.with_overrides({"guide_star.throughput": 0.5}).to_json(), mask)
     # the same configuration resumes
     assert create_or_resume(path, CAMPAIGN, CFG.to_json(), mask).complete
+    # a store written before an optional field existed means its default, the old behaviour:
+    # it resumes under the configuration that has the field at its default, and only there
+    import zarr
+
+    old = json.loads(CFG.to_json())
+    assert old["calibration"].pop("wfs_detector_pixels") is None
+    zarr.open_group(str(path), mode="r+").attrs["aoc_system_config"] = json.dumps(old, sort_keys=True)
+    assert "wfs_detector_pixels" not in open_store(path).system_config_json
+    assert create_or_resume(path, CAMPAIGN, CFG.to_json(), mask).complete
+    with pytest.raises(StoreMismatchError, match="system.calibration.wfs_detector_pixels: store has None, asked for 16"):
+        create_or_resume(path, CAMPAIGN, CFG.with_overrides({"calibration.wfs_detector_pixels": 16}).to_json(), mask)
 
 
 def test_broken_stores_fail_clearly(reference, tmp_path):
