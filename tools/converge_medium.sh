@@ -6,7 +6,7 @@
 # the same JOBS on the same CPU model for bit-identical weights: each run always uses one thread.
 #
 #   tools/converge_medium.sh [STAGE ...]      stages: open-loop (default), prior, lstm, linskip,
-#                                             closed-loop
+#                                             seeds, closed-loop
 #
 # Environment: STORE (the medium campaign, default data/medium/campaign.zarr; make it with
 # `aoc dataset --preset medium --out data/medium/campaign.zarr`), RUNS (default
@@ -15,6 +15,9 @@
 # *_linskip networks start from, default the shipped weights/medium/linear.pt),
 # PRESET (default medium) and EXTRA (more aoc open-loop train arguments), e.g. to try the script
 # in seconds: PRESET=smoke EXTRA="--paper-skip --epochs 2" on a smoke campaign.
+# The seeds stage trains the run named in SEED_ARM (default dense_noprior_mse; name the arm
+# that won in open loop) again with training seeds 1 and 2, as NAME_seed1 and NAME_seed2, for
+# the spread that training itself adds.
 # The closed-loop stage fine-tunes, in the loop, the open-loop runs named in CLOSED_LOOP_FROM
 # (default "dense_noprior_l1 dense_l1"; name the arms that won in open loop) into
 # RUNS/NAME_closed_loop, each only once its open-loop run has ended by a plateau or its passes
@@ -28,6 +31,7 @@ AOC=${AOC:-aoc}
 LINEAR=${LINEAR:-weights/medium/linear.pt}
 CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-100}
 CLOSED_LOOP_FROM=${CLOSED_LOOP_FROM:-dense_noprior_l1 dense_l1}
+SEED_ARM=${SEED_ARM:-dense_noprior_mse}
 PY=${PY:-python}
 PRESET=${PRESET:-medium}
 EXTRA=${EXTRA:-}
@@ -61,12 +65,18 @@ dense_linskip_l1|--model dense --loss l1 --skip-from $LINEAR
 lstm_linskip_l1|--model lstm --loss l1 --skip-from $LINEAR --compile
 EOF
     ;;
+    seeds)
+      local line
+      line=$(for s in open-loop prior lstm linskip; do stage "$s"; done | grep "^$SEED_ARM|") \
+        || { echo "converge_medium: SEED_ARM=$SEED_ARM is no run of the other stages" >&2; exit 2; }
+      for k in 1 2; do echo "${SEED_ARM}_seed$k|${line#*|} --seed $k"; done
+    ;;
     closed-loop)
       for init in $CLOSED_LOOP_FROM; do
         echo "${init}_closed_loop|--closed-loop --init $RUNS/$init --epochs 50 --updates-per-epoch 20 --val-sims 32 --lr 3e-5"
       done
     ;;
-    *) echo "converge_medium: unknown stage '$1' (open-loop, prior, lstm, linskip, closed-loop)" >&2; exit 2 ;;
+    *) echo "converge_medium: unknown stage '$1' (open-loop, prior, lstm, linskip, seeds, closed-loop)" >&2; exit 2 ;;
   esac
 }
 
