@@ -35,6 +35,7 @@ from aocompanion.control.reference import Oracle
 from aocompanion.data.campaign import ParameterDistributions, draw_parameters
 from aocompanion.models.weights import load_checkpoint, resolve_checkpoint
 from aocompanion.paper import controllers as controllers_registry, error_budget as EB
+from aocompanion.paper.statistics import CONFIDENCE, paired_difference
 from aocompanion.sim.config import SystemConfig, preset as system_preset
 from aocompanion.sim.loop import AOSystem, WindChange
 from aocompanion.sim.params import SimParams
@@ -654,6 +655,56 @@ TRAINING_CURVE_VARIABLES = {
     "lr": ("1", "learning rate"),
     "samples_seen": ("1", "training samples seen at the end of the epoch"),
 }
+
+
+def open_loop_comparison(ol: xr.Dataset, reference: str) -> xr.Dataset:
+    """Each predictor's open-loop mirror error against ``reference``'s, per magnitude bin, paired
+    per simulation (``train.open_loop.open_loop_error``'s ``sigma2_nm2``).
+
+    For the simulations of a bin (by ``sim_magnitude``, the bins' own rule: lo <= mag < hi, the
+    last also mag == hi): d_i = σ²_p,i − σ²_ref,i, the difference of the mean phase variances
+    the two predictions leave on the mirror over simulation i's sampled windows (nm²); its mean
+    over the bin's simulations and the Student-t interval at :data:`statistics.CONFIDENCE`
+    (``paired_difference``). ``better`` / ``worse``: the interval wholly below / above 0.
+    ``rms_ratio``: ``wfe_rms_nm`` over the reference's (the pooled RMS of the table).
+
+    Returns dims (predictor, magnitude_bin): ``d_sigma2_nm2``, ``d_sigma2_lo_nm2``,
+    ``d_sigma2_hi_nm2``, ``better``, ``worse``, ``rms_ratio`` and ``n_sims`` (magnitude_bin).
+    """
+    if "sigma2_nm2" not in ol:
+        raise ValueError("the open-loop results have no per-simulation errors (sigma2_nm2): "
+                         "they were measured before open_loop_error recorded them; remeasure")
+    names = [str(p) for p in ol.predictor.values]
+    if reference not in names:
+        raise ValueError(f"reference = {reference!r} is not among the predictors {names}")
+    mag = ol.sim_magnitude.values
+    lo, hi = ol.magnitude_lo.values, ol.magnitude_hi.values
+    shape = (len(names), len(lo))
+    mean, low, high = np.full(shape, np.nan), np.full(shape, np.nan), np.full(shape, np.nan)
+    n_sims = np.zeros(len(lo), dtype=int)
+    ref = ol.sigma2_nm2.sel(predictor=reference).values
+    for j, (a, b) in enumerate(zip(lo, hi)):
+        sel = (mag >= a) & ((mag < b) | ((mag == b) & (j == len(lo) - 1)))
+        n_sims[j] = int(sel.sum())
+        if not sel.any():
+            continue
+        for i, name in enumerate(names):
+            st = paired_difference(ol.sigma2_nm2.sel(predictor=name).values[sel], ref[sel])
+            mean[i, j], low[i, j], high[i, j] = st.mean, st.lo, st.hi
+    dims = ("predictor", "magnitude_bin")
+    level = f"{CONFIDENCE:.0%} Student-t interval over the bin's simulations"
+    return xr.Dataset(
+        {"d_sigma2_nm2": (dims, mean, {"units": "nm2", "long_name": f"mean paired difference of the mirror phase "
+                                                                    f"variance against {reference}"}),
+         "d_sigma2_lo_nm2": (dims, low, {"units": "nm2", "long_name": f"lower bound, {level}"}),
+         "d_sigma2_hi_nm2": (dims, high, {"units": "nm2", "long_name": f"upper bound, {level}"}),
+         "better": (dims, high < 0, {"long_name": f"below {reference}: the interval wholly under 0"}),
+         "worse": (dims, low > 0, {"long_name": f"above {reference}: the interval wholly over 0"}),
+         "rms_ratio": (dims, (ol.wfe_rms_nm / ol.wfe_rms_nm.sel(predictor=reference)).values,
+                       {"units": "1", "long_name": f"pooled RMS mirror error over {reference}'s"}),
+         "n_sims": ("magnitude_bin", n_sims, {"long_name": "simulations in the bin"})},
+        coords={"predictor": names, "magnitude_bin": ol.magnitude_bin.values},
+        attrs={"reference": reference, "confidence": CONFIDENCE})
 
 
 def training_curves(metrics: Mapping[str, object]) -> xr.Dataset:

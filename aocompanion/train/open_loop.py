@@ -77,7 +77,12 @@ def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Ma
     n_samples : a random subset of that many samples (``None``: all), the same for every predictor.
 
     Returns dims (predictor, magnitude_bin) with ``wfe_rms_nm`` (root of the bin's mean σ²),
-    ``l1`` (mean summed L1 in normalised units), ``n_samples``, ``magnitude_lo`` / ``_hi``.
+    ``l1`` (mean summed L1 in normalised units), ``n_samples``, ``magnitude_lo`` / ``_hi``; and,
+    per simulation that holds sampled windows (dim ``sim``, the split's simulation index),
+    ``sigma2_nm2`` (predictor, sim), the mean σ² of its samples, with ``sim_samples`` and
+    ``sim_magnitude``: the samples of one simulation share its atmosphere and are correlated,
+    so comparisons between predictors are paired per simulation
+    (:func:`aocompanion.paper.experiments.open_loop_comparison`).
     """
     import xarray as xr
 
@@ -106,7 +111,8 @@ def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Ma
             p.eval()
     sq = {k: [] for k in names}
     l1 = {k: [] for k in names}
-    sample_mag = mags[[samples.sample_index(int(i))[0] for i in idx]]
+    sample_sim = np.array([samples.sample_index(int(i))[0] for i in idx], dtype=int)
+    sample_mag = mags[sample_sim]
     for b in tqdm(range(0, len(idx), batch_size), desc="open-loop error", disable=not progress):
         pairs = [samples[int(i)] for i in idx[b:b + batch_size]]
         mag = sample_mag[b:b + batch_size]
@@ -133,6 +139,10 @@ def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Ma
             if sel.any():
                 wfe[i, j] = float(np.sqrt(e2[sel].mean()))
                 l1m[i, j] = float(a1[sel].mean())
+    sims, sim_of_sample = np.unique(sample_sim, return_inverse=True)
+    sim_n = np.bincount(sim_of_sample, minlength=len(sims))
+    sim_s2 = np.stack([np.bincount(sim_of_sample, weights=torch.cat(sq[name]).numpy(), minlength=len(sims)) / sim_n
+                       for name in names])
     if (counts == 0).any():
         log.warning("magnitude bins without samples: %s", [f"{a:g}-{b:g}" for a, b, n in zip(lo, hi, counts) if n == 0])
     return xr.Dataset(
@@ -140,9 +150,15 @@ def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Ma
                         {"units": "nm", "long_name": "RMS wavefront error the prediction error leaves on the mirror"}),
          "l1": (("predictor", "magnitude_bin"), l1m,
                 {"units": "normalised slope units", "long_name": "mean summed L1 error (the training loss)"}),
-         "n_samples": ("magnitude_bin", counts)},
+         "n_samples": ("magnitude_bin", counts),
+         "sigma2_nm2": (("predictor", "sim"), sim_s2,
+                        {"units": "nm2", "long_name": "mean phase variance the prediction error leaves on the mirror, "
+                                                      "over the simulation's sampled windows"}),
+         "sim_samples": ("sim", sim_n, {"long_name": "sampled windows of the simulation"}),
+         "sim_magnitude": ("sim", mags[sims], {"long_name": "guide-star R magnitude of the simulation"})},
         coords={"predictor": names, "magnitude_bin": [f"{a:g}-{b:g}" for a, b in zip(lo, hi)],
-                "magnitude_lo": ("magnitude_bin", lo), "magnitude_hi": ("magnitude_bin", hi)},
+                "magnitude_lo": ("magnitude_bin", lo), "magnitude_hi": ("magnitude_bin", hi),
+                "sim": ("sim", sims, {"long_name": "simulation index (the campaign's; a recording's for telemetry)"})},
         attrs={"split": getattr(samples, "split", ""), "store": str(paths.in_project(samples.path)) if getattr(samples, "path", "") else "",
                "n_samples_total": int(len(idx)), "seed": int(seed), "lead_frames": int(getattr(samples, "lead", 2))},
     )

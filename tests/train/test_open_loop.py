@@ -92,3 +92,21 @@ def test_the_noise_aware_predictor_scores_each_sample_with_its_magnitudes_filter
                                wfe.sel(predictor="faint", magnitude_bin="12-16"), rtol=1e-6)
     assert float(wfe.sel(predictor="bright", magnitude_bin="12-16")) != float(wfe.sel(predictor="faint",
                                                                                      magnitude_bin="12-16"))
+
+
+def test_per_simulation_errors_pool_back_to_the_binned_rms(gemini, samples):
+    """sigma2_nm2 is each simulation's mean σ² over its sampled windows: weighted by the windows
+    each holds, a bin's simulations give back the bin's mean σ² (wfe_rms_nm²)."""
+    ctx, Q = gemini.context, system_phase_metric(gemini)
+    mags = np.linspace(8.0, 16.0, samples.campaign.n_sims)
+    ds = open_loop_error(samples, ctx, Q, {"persistence": "persistence"}, magnitudes=mags,
+                         magnitude_edges=(8.0, 12.0, 16.0), n_samples=60, seed=1)
+    assert int(ds.sim_samples.sum()) == ds.attrs["n_samples_total"] == 60
+    assert np.array_equal(ds.sim_magnitude.values, mags[ds.sim.values])
+    for j, (lo, hi) in enumerate(zip(ds.magnitude_lo.values, ds.magnitude_hi.values)):
+        m = ds.sim_magnitude.values
+        sel = (m >= lo) & ((m < hi) | ((m == hi) & (j == 1)))
+        w = ds.sim_samples.values[sel]
+        pooled = (ds.sigma2_nm2.sel(predictor="persistence").values[sel] * w).sum() / w.sum()
+        assert int(w.sum()) == int(ds.n_samples[j])
+        assert pooled == pytest.approx(float(ds.wfe_rms_nm[0, j]) ** 2, rel=1e-9)
