@@ -154,8 +154,8 @@ def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Ma
          "sigma2_nm2": (("predictor", "sim"), sim_s2,
                         {"units": "nm2", "long_name": "mean phase variance the prediction error leaves on the mirror, "
                                                       "over the simulation's sampled windows"}),
-         "sim_samples": ("sim", sim_n, {"long_name": "sampled windows of the simulation"}),
-         "sim_magnitude": ("sim", mags[sims], {"long_name": "guide-star R magnitude of the simulation"})},
+         "sim_samples": ("sim", sim_n, {"units": "1", "long_name": "sampled windows of the simulation"}),
+         "sim_magnitude": ("sim", mags[sims], {"units": "mag", "long_name": "guide-star R magnitude of the simulation"})},
         coords={"predictor": names, "magnitude_bin": [f"{a:g}-{b:g}" for a, b in zip(lo, hi)],
                 "magnitude_lo": ("magnitude_bin", lo), "magnitude_hi": ("magnitude_bin", hi),
                 "sim": ("sim", sims, {"long_name": "simulation index (the campaign's; a recording's for telemetry)"})},
