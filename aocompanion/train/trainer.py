@@ -743,10 +743,10 @@ class Trainer(TrainingRun):
                                   f"train into another output directory")
         saved_compiled = bool(ck.get("compiled", False))  # checkpoints before the option: eager
         if saved_compiled != self.config.compile:
-            flag = "--compile" if saved_compiled else "no --compile"
+            fix = "pass --compile" if saved_compiled else "leave out --compile"
             raise CheckpointError(f"checkpoint {path} was trained {'compiled' if saved_compiled else 'eagerly'}, "
                                   f"this run {'compiles' if self.config.compile else 'runs eagerly'}; a run resumes "
-                                  f"only the way it started: pass {flag}, or train into another output directory")
+                                  f"only the way it started: {fix}, or train into another output directory")
         if int(ck.get("world_size", 1)) != self.world and int(ck.get("position", 0)) != 0:
             raise CheckpointError(f"checkpoint {path} stopped inside an epoch with world size "
                                   f"{ck.get('world_size')}; resume it with the same number of processes")

@@ -350,7 +350,7 @@ def test_a_compiled_run_resumes_bit_identically_and_stays_near_the_eager_one(tmp
     assert float((w_c - w_e).norm() / w_e.norm()) < 1e-5  # measured 4e-8 on an EPYC 25/1: last bits, not another training
     with pytest.raises(CheckpointError, match="trained compiled.*pass --compile"):
         _small_trainer(tmp_path / "killed").fit(resume=True)
-    with pytest.raises(CheckpointError, match="trained eagerly.*pass no --compile"):
+    with pytest.raises(CheckpointError, match="trained eagerly.*leave out --compile"):
         _small_trainer(tmp_path / "eager", compile=True).fit(resume=True)
     with pytest.raises(ValueError, match="TrainConfig.compile must be True or False"):
         TrainConfig(compile=1)
