@@ -18,6 +18,7 @@ figures take hours (see the README), these two points minutes.
 from __future__ import annotations
 
 import logging
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -160,6 +161,63 @@ def point_gains(ds: xr.Dataset, networks=None, point_refs: dict[str, PointRefere
     return out
 
 
+# a network trained again with another training seed: "<name>_seed<k>" beside "<name>" (seed 0)
+SEED_NAME = re.compile(r"^(?P<base>.+)_seed(?P<seed>[1-9][0-9]*)$")
+
+
+def seed_groups(networks) -> dict[str, list[str]]:
+    """The networks trained more than once, with other training seeds: ``{name: [name,
+    name_seed1, ...]}`` for each ``name`` present with at least one ``name_seed<k>`` (seed
+    order); a replica without its seed-0 run forms no group."""
+    nets = list(networks)
+    groups: dict[str, list[tuple[int, str]]] = {}
+    for n in nets:
+        m = SEED_NAME.match(n)
+        if m and m["base"] in nets:
+            groups.setdefault(m["base"], [(0, m["base"])]).append((int(m["seed"]), n))
+    return {base: [n for _, n in sorted(members)] for base, members in groups.items()}
+
+
+@dataclass(frozen=True)
+class SeedSpread:
+    """The spread that training itself adds: one network trained with several seeds, at one
+    point, against one reference. ``mean_gains``: each seed's paired gain (mean over the point's
+    simulations, fractions), in ``members`` order."""
+
+    point: str
+    network: str
+    members: tuple[str, ...]
+    reference: str
+    mean_gains: tuple[float, ...]
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.mean_gains))
+
+    @property
+    def lo(self) -> float:
+        return float(np.min(self.mean_gains))
+
+    @property
+    def hi(self) -> float:
+        return float(np.max(self.mean_gains))
+
+    def text(self) -> str:
+        return f"{100 * self.mean:+.1f} % [{100 * self.lo:+.1f}, {100 * self.hi:+.1f}]"
+
+
+def seed_spread(gains: list[PointGain]) -> list[SeedSpread]:
+    """:class:`SeedSpread` of every seed group (:func:`seed_groups`) among ``gains``, per point
+    and reference column."""
+    out = []
+    for p in dict.fromkeys(g.point for g in gains):
+        at = {g.network: g for g in gains if g.point == p}
+        for base, members in seed_groups(at).items():
+            for r in at[base].refs.columns:
+                out.append(SeedSpread(p, base, tuple(members), r, tuple(at[m].vs[r].mean for m in members)))
+    return out
+
+
 def _lost_note(refs: PointReferences, r: str) -> str:
     """`` (lost lock in k of n simulations: read the mean Strehls, not the ratios)`` or ""."""
     return (f" (lost lock in {refs.lost[r]} of {refs.n_sims} simulations: read the mean Strehls, not the ratios)"
@@ -190,6 +248,20 @@ def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
                 **({"best_linear": best} if best else {})}
             lines.append(f"| {p} | {g.network} | {100 * float(np.mean(g.strehl_k)):.1f} % | "
                          + " | ".join(g.vs[r].text() for r in pr.columns) + " |")
+    spreads = seed_spread(gains)
+    if spreads:
+        lines += ["", "Training-seed spread: each network trained with several seeds, the mean of the seeds' mean "
+                      "gains [the lowest, the highest]:", "",
+                  "| point | network | seeds | " + " | ".join(heads) + " |", "|---|---|---|" + "---|" * len(heads)]
+        for p, pr in point_refs.items():
+            for base in dict.fromkeys(sp.network for sp in spreads if sp.point == p):
+                row = {sp.reference: sp for sp in spreads if sp.point == p and sp.network == base}
+                members = next(iter(row.values())).members
+                lines.append(f"| {p} | {base} | {len(members)} | " + " | ".join(row[r].text() for r in pr.columns) + " |")
+                values[p][base]["seed_spread"] = {
+                    "members": list(members),
+                    **{f"gain_vs_{r}": {"mean": sp.mean, "lo": sp.lo, "hi": sp.hi, "per_seed": list(sp.mean_gains)}
+                       for r, sp in row.items()}}
     return "\n".join(lines), values
 
 

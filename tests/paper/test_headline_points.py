@@ -95,3 +95,28 @@ def test_the_references_row_names_the_best_linear_of_its_point_even_without_a_ne
     assert point_gains(ds) == []  # no network
     table, _ = gains_table(ds)
     assert "; best linear: linear 70.5 %" in table and "; best linear: adaptive 80.5 %" in table
+
+
+def test_networks_trained_with_several_seeds_get_their_spread():
+    """<name>_seed<k> beside <name>: a seed group; the table gives the seeds' mean gains, their
+    mean and range, per point and reference; a replica without its seed-0 run is no group."""
+    import xarray as xr
+
+    from aocompanion.paper.headline_points import point_gains, seed_groups, seed_spread
+
+    assert seed_groups(["net", "net_seed2", "net_seed1", "other_seed1", "x"]) == {"net": ["net", "net_seed1", "net_seed2"]}
+    assert seed_groups(["net_seed0", "net"]) == {}  # seed 0 is the plain name
+    rng = np.random.default_rng(0)
+    base = rng.uniform(0.4, 0.6, 6)
+    ctrls = {"integrator": base, "net": base * 1.10, "net_seed1": base * 1.02, "net_seed2": base * 1.06}
+    ds = xr.Dataset({"strehl_k": (("point", "controller", "sim"), np.stack([np.stack(list(ctrls.values()))] * 2))},
+                    coords={"point": ["mag16", "mag8_winds5"], "controller": list(ctrls), "sim": np.arange(6)},
+                    attrs={"n_sims": 6, "cpu": "test"})
+    spreads = seed_spread(point_gains(ds))
+    sp = next(s for s in spreads if s.point == "mag16" and s.reference == "integrator")
+    assert sp.members == ("net", "net_seed1", "net_seed2")
+    assert sp.mean_gains == pytest.approx((0.10, 0.02, 0.06)) and sp.mean == pytest.approx(0.06)
+    assert (sp.lo, sp.hi) == pytest.approx((0.02, 0.10))
+    table, values = gains_table(ds)
+    assert "| mag16 | net | 3 | +6.0 % [+2.0, +10.0] |" in table
+    assert values["mag8_winds5"]["net"]["seed_spread"]["gain_vs_integrator"]["per_seed"] == pytest.approx([0.1, 0.02, 0.06])
