@@ -106,6 +106,23 @@ def test_every_figure_cell_of_the_notebooks_shows_its_figure_with_a_caption():
                 assert re.search(r'"[^"]{40,}"', call), f"{f.name}: plots.show without a caption that says something"
 
 
+def test_every_notebook_validates_with_a_unique_id_on_every_cell():
+    """nbformat 4.5 wants an id on every cell: a cell added without one makes nbformat warn
+    (MissingIDFieldWarning) in every executed copy, and later versions refuse the file."""
+    import json
+
+    import nbformat
+
+    from tests.helpers import REPO
+
+    for f in sorted([*(REPO / "notebooks").glob("*.ipynb"), *(REPO / "docs" / "tutorials").glob("*.ipynb")]):
+        raw = json.loads(f.read_text())
+        ids = [c.get("id") for c in raw["cells"]]
+        assert None not in ids, f"{f.name}: cell {ids.index(None)} has no id"
+        assert len(set(ids)) == len(ids), f"{f.name}: repeated cell ids"
+        nbformat.validate(nbformat.reads(f.read_text(), as_version=4))
+
+
 def test_no_parameter_is_derived_from_another_in_the_parameters_cell():
     """papermill injects its values after the parameters cell: a default computed there from
     another parameter keeps the default's value (02_training's gain-scan grid, computed from
