@@ -2,8 +2,9 @@
 telemetry, as ``02_training`` reports it on a campaign: per guide-star magnitude bin, the RMS
 wavefront error each predictor's error two frames ahead would leave on the mirror (nm).
 
-Predictors: ``persistence`` (the newest frame), the preset's shipped linear predictor and its
-shipped open-loop networks (or those ``--models`` names). Files written by ``aoc telemetry``
+Predictors: ``persistence`` (the newest frame), the preset's shipped linear predictors (pooled,
+noise-aware: each file through its guide star's magnitude bin, spatio-temporal) and its shipped
+open-loop networks (or those ``--models`` names). Files written by ``aoc telemetry``
 carry the best-fit slopes and are scored against them; a file without them is scored against
 its own POL slopes two frames ahead, which include the measurement noise.
 """
@@ -21,7 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="AOT files (.fits), e.g. written by aoc telemetry")
     add_preset(parser, "medium", "whose shipped predictors are evaluated")
     parser.add_argument("--models", nargs="+", default=None, metavar="MODEL",
-                        help="these shipped predictors of the preset (default: linear and every open-loop network)")
+                        help="these shipped predictors of the preset (default: the linear predictors and every "
+                             "open-loop network)")
     parser.add_argument("--checkpoint", nargs="+", default=(), metavar="PATH",
                         help="also these trained networks (training directories or checkpoints), named by their "
                              "directory")
@@ -44,8 +46,8 @@ def _predictors(preset: str, models: list[str] | None, checkpoints=()) -> tuple[
     entries = {e["name"].split("/", 1)[1]: e for e in shipped.list_models(preset)}
     if models is None:
         models = [m for m, e in entries.items()
-                  if (e["type"] == "network" and "fine_tune" not in e) or (e["type"] == "linear" and m == "linear")]
-        models.sort(key=lambda m: m != "linear")
+                  if (e["type"] == "network" and "fine_tune" not in e) or e["type"] == "linear"]
+        models.sort(key=lambda m: (entries[m]["type"] != "linear", m != "linear"))  # the linear ones first
     unknown = [m for m in models if m not in entries]
     if unknown:
         raise ValueError(f"--models {' '.join(unknown)}: not shipped for preset {preset} "

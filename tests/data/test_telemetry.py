@@ -205,3 +205,18 @@ def test_aoc_evaluate_scores_a_training_directory_beside_the_shipped_predictors(
     assert main(["evaluate", "--telemetry", str(val_files[0]), "--checkpoint", str(campaign["dense"]),
                  str(campaign["dense"]), "--no-progress"]) == 2  # one name, twice
     assert "taken" in capsys.readouterr().err
+
+
+def test_aoc_evaluate_scores_every_shipped_linear_predictor_by_default():
+    """As 02_training does: persistence, the pooled, noise-aware and spatio-temporal linear
+    predictors, then the open-loop networks (no closed-loop fine-tune: it is judged in the loop)."""
+    from aocompanion.cli.evaluate import _predictors
+    from aocompanion.control.noise_aware_linear import NoiseAwareLinearPredictor
+    from aocompanion.zoo import shipped
+
+    predictors, scale = _predictors("medium", None)
+    names = list(predictors)
+    assert names[:4] == ["persistence", "linear", "noise_aware", "spatiotemporal"]
+    nets = [e["name"].split("/")[1] for e in shipped.list_models("medium") if e["type"] == "network" and "fine_tune" not in e]
+    assert sorted(names[4:]) == sorted(nets) and "dense_closed_loop" not in names
+    assert isinstance(predictors["noise_aware"], NoiseAwareLinearPredictor) and scale > 0
