@@ -3,8 +3,9 @@ telemetry, as ``02_training`` reports it on a campaign: per guide-star magnitude
 wavefront error each predictor's error two frames ahead would leave on the mirror (nm).
 
 Predictors: ``persistence`` (the newest frame), the preset's shipped linear predictors (pooled,
-noise-aware: each file through its guide star's magnitude bin, spatio-temporal) and its shipped
-open-loop networks (or those ``--models`` names). Files written by ``aoc telemetry``
+noise-aware: each file through its guide star's magnitude bin, spatio-temporal; named as in the
+figures, ``linear``, ``linear_noise_aware``, ``linear_spatiotemporal``) and its shipped open-loop
+networks (or those ``--models`` names). Files written by ``aoc telemetry``
 carry the best-fit slopes and are scored against them; a file without them is scored against
 its own POL slopes two frames ahead, which include the measurement noise.
 """
@@ -36,6 +37,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_progress(parser)
 
 
+def _linear_name(model: str, e: dict) -> str:
+    """The controller registry's name of a shipped linear predictor (``noise_aware`` ->
+    ``linear_noise_aware``): the first linear entry whose artefact the file installs as."""
+    from aocompanion.paper import controllers as registry
+
+    return next((n for n in registry.names("linear") if registry.entry(n).artefact == e.get("install_as")), model)
+
+
 def _predictors(preset: str, models: list[str] | None, checkpoints=()) -> tuple[dict, float | None]:
     """(name -> predictor, the networks' common normalisation in arcsec, None without networks):
     persistence, the shipped ``models`` of ``preset`` and the networks of ``checkpoints``."""
@@ -60,8 +69,8 @@ def _predictors(preset: str, models: list[str] | None, checkpoints=()) -> tuple[
             net, ck = predictor_from_checkpoint(shipped.verify(f"{preset}/{m}"))
             predictors[m] = net
             scales[m] = float(ck["scale_arcsec"])
-        elif e["type"] == "linear":
-            predictors[m] = shipped.load_predictor(f"{preset}/{m}")
+        elif e["type"] == "linear":  # under the name the figures and 02_training give it
+            predictors[_linear_name(m, e)] = shipped.load_predictor(f"{preset}/{m}")
         else:
             raise ValueError(f"--models {m}: a {e['type']}, not a predictor")
     for path in checkpoints:

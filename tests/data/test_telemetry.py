@@ -216,7 +216,7 @@ def test_aoc_evaluate_scores_every_shipped_linear_predictor_by_default():
 
     predictors, scale = _predictors("medium", None)
     names = list(predictors)
-    assert names[:4] == ["persistence", "linear", "noise_aware", "spatiotemporal"]
+    assert names[:4] == ["persistence", "linear", "linear_noise_aware", "linear_spatiotemporal"]  # 02_training's names
     nets = [e["name"].split("/")[1] for e in shipped.list_models("medium") if e["type"] == "network" and "fine_tune" not in e]
     assert sorted(names[4:]) == sorted(nets) and "dense_closed_loop" not in names
-    assert isinstance(predictors["noise_aware"], NoiseAwareLinearPredictor) and scale > 0
+    assert isinstance(predictors["linear_noise_aware"], NoiseAwareLinearPredictor) and scale > 0
