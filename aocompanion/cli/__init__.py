@@ -138,8 +138,9 @@ def one_line(err: BaseException) -> str:
 def _resume_command(argv: list[str], how: str | None) -> str | None:
     if how == "again":
         return "aoc " + shlex.join(argv)
-    if how == "--resume":
-        return "aoc " + shlex.join(argv if "--resume" in argv else [*argv, "--resume"])
+    if how == "--resume":  # --resume-if-present resumes too, and the two exclude each other
+        resumes = "--resume" in argv or "--resume-if-present" in argv
+        return "aoc " + shlex.join(argv if resumes else [*argv, "--resume"])
     return None
 
 

@@ -79,6 +79,11 @@ def test_ctrl_c_in_training_exits_130_with_the_resume_command(campaign, tmp_path
     assert main(argv) == 130
     line = one_line(capsys.readouterr().err, "train")
     assert "interrupted" in line and line.endswith(" --resume") and str(tmp_path / "run") in line
+    # started with --resume-if-present (as converge_medium.sh does): the same command resumes,
+    # and adding --resume, which it excludes, would make it refused
+    assert main([*argv, "--resume-if-present"]) == 130
+    line = one_line(capsys.readouterr().err, "train")
+    assert line.endswith(" --resume-if-present") and " --resume " not in line
 
 
 def test_device_cuda_without_a_gpu_is_a_clear_error(campaign, tmp_path, capsys):
