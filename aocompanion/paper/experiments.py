@@ -36,6 +36,7 @@ from aocompanion.data.campaign import ParameterDistributions, draw_parameters
 from aocompanion.models.weights import load_checkpoint, resolve_checkpoint
 from aocompanion.paper import controllers as controllers_registry, error_budget as EB
 from aocompanion.paper.statistics import CONFIDENCE, paired_difference
+from aocompanion.train.open_loop import magnitude_bins
 from aocompanion.sim.config import SystemConfig, preset as system_preset
 from aocompanion.sim.loop import AOSystem, WindChange
 from aocompanion.sim.params import SimParams
@@ -683,8 +684,7 @@ def open_loop_comparison(ol: xr.Dataset, reference: str) -> xr.Dataset:
     mean, low, high = np.full(shape, np.nan), np.full(shape, np.nan), np.full(shape, np.nan)
     n_sims = np.zeros(len(lo), dtype=int)
     ref = ol.sigma2_nm2.sel(predictor=reference).values
-    for j, (a, b) in enumerate(zip(lo, hi)):
-        sel = (mag >= a) & ((mag < b) | ((mag == b) & (j == len(lo) - 1)))
+    for j, sel in enumerate(magnitude_bins(mag, lo, hi)):
         n_sims[j] = int(sel.sum())
         if not sel.any():
             continue

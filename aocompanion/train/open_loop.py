@@ -58,6 +58,12 @@ def _predict_slopes(predictor, maps: torch.Tensor, flat: torch.Tensor, context, 
     raise TypeError(f"cannot predict with a {type(predictor).__name__}")
 
 
+def magnitude_bins(magnitude: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[np.ndarray]:
+    """One boolean mask over ``magnitude`` per bin: lo <= mag < hi, the last bin also mag == hi."""
+    return [(magnitude >= a) & ((magnitude < b) | ((magnitude == b) & (j == len(lo) - 1)))
+            for j, (a, b) in enumerate(zip(lo, hi))]
+
+
 @torch.no_grad()
 def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Mapping[str, object], *,
                     magnitudes: Sequence[float] | np.ndarray | None = None,
@@ -127,8 +133,7 @@ def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Ma
             sq[name].append(((c @ Q) * c).sum(1).double())
             l1[name].append(err.abs().sum(1).double() / scale)
     lo, hi = edges[:-1], edges[1:]
-    inside = [(sample_mag >= a) & ((sample_mag < b) | ((sample_mag == b) & (j == len(lo) - 1)))
-              for j, (a, b) in enumerate(zip(lo, hi))]
+    inside = magnitude_bins(sample_mag, lo, hi)
     counts = np.array([int(s.sum()) for s in inside])
     wfe = np.full((len(names), len(lo)), np.nan)
     l1m = np.full((len(names), len(lo)), np.nan)
