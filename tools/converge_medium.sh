@@ -5,9 +5,11 @@
 # passes budget) returns at once, so after an interruption rerun the same command. Rerun it with
 # the same JOBS on the same CPU model for bit-identical weights: each run always uses one thread.
 #
-#   tools/converge_medium.sh [STAGE ...]      stages: open-loop (default), prior, lstm, linskip,
-#                                             seeds, closed-loop
+#   tools/converge_medium.sh [STAGE|RUN ...]  stages: open-loop (default), prior, lstm, linskip,
+#                                             seeds, closed-loop; or single runs by name
+#                                             (dense_l1, lstm_l1, ...), to put them first
 #
+# Runs are taken in the order given, a run named twice (by itself and in its stage) only once.
 # Environment: STORE (the medium campaign, default data/medium/campaign.zarr; make it with
 # `aoc dataset --preset medium --out data/medium/campaign.zarr`), RUNS (default
 # training/medium, tracked: commit its checkpoints at the end of a sitting, docs/training.md),
@@ -19,7 +21,7 @@
 # that won in open loop) again with training seeds 1 and 2, as NAME_seed1 and NAME_seed2, for
 # the spread that training itself adds.
 # The closed-loop stage fine-tunes, in the loop, the open-loop runs named in CLOSED_LOOP_FROM
-# (default "dense_noprior_l1 dense_l1"; name the arms that won in open loop) into
+# (default "dense_noprior_l1 dense_noprior_mse dense_l1"; name the arms that won in open loop) into
 # RUNS/NAME_closed_loop, each only once its open-loop run has ended by a plateau or its passes
 # budget (PY, default python, reads that from the run's last.pt): 50 epochs of 20 updates,
 # validated on 32 held-out closed loops after each (docs/training.md).
@@ -30,7 +32,7 @@ JOBS=${JOBS:-2}
 AOC=${AOC:-aoc}
 LINEAR=${LINEAR:-weights/medium/linear.pt}
 CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-100}
-CLOSED_LOOP_FROM=${CLOSED_LOOP_FROM:-dense_noprior_l1 dense_l1}
+CLOSED_LOOP_FROM=${CLOSED_LOOP_FROM:-dense_noprior_l1 dense_noprior_mse dense_l1}
 SEED_ARM=${SEED_ARM:-dense_noprior_mse}
 PY=${PY:-python}
 PRESET=${PRESET:-medium}
@@ -76,7 +78,11 @@ EOF
         echo "${init}_closed_loop|--closed-loop --init $RUNS/$init --epochs 50 --updates-per-epoch 20 --val-sims 32 --lr 3e-5"
       done
     ;;
-    *) echo "converge_medium: unknown stage '$1' (open-loop, prior, lstm, linskip, seeds, closed-loop)" >&2; exit 2 ;;
+    *) local all
+      all=$(for s in open-loop prior lstm linskip seeds closed-loop; do stage "$s"; done)
+      grep "^$1|" <<< "$all" \
+        || { echo "converge_medium: '$1' is no stage (open-loop, prior, lstm, linskip, seeds, closed-loop) and no run ($(cut -d'|' -f1 <<< "$all" | paste -sd, - | sed 's/,/, /g'))" >&2; exit 2; }
+    ;;
   esac
 }
 
@@ -109,4 +115,5 @@ export STORE RUNS AOC CHECKPOINT_EVERY PRESET EXTRA PY
 
 stages=("$@")
 [ ${#stages[@]} -gt 0 ] || stages=(open-loop)
-for s in "${stages[@]}"; do stage "$s"; done | xargs -d '\n' -P "$JOBS" -I{} bash -c 'one "$@"' _ {}
+lines=$(for s in "${stages[@]}"; do stage "$s" || exit 2; done) || exit 2
+awk -F'|' '!seen[$1]++' <<< "$lines" | xargs -d '\n' -P "$JOBS" -I{} bash -c 'one "$@"' _ {}
