@@ -8,6 +8,8 @@
 #   tools/converge_medium.sh [STAGE|RUN ...]  stages: open-loop (default), prior, lstm, linskip,
 #                                             seeds, closed-loop; or single runs by name
 #                                             (dense_l1, lstm_l1, ...), to put them first
+#   tools/converge_medium.sh ship             ship every finished run (aoc ship) under the
+#                                             name the figures know it by, then the model cards
 #
 # Runs are taken in the order given, a run named twice (by itself and in its stage) only once.
 # Environment: STORE (the medium campaign, default data/medium/campaign.zarr; make it with
@@ -86,17 +88,36 @@ EOF
   esac
 }
 
-converged() {  # whether the open-loop run in directory $1 ended by a plateau or its passes budget
+shipped_name() {  # the figures' name of run $1: the paper's L1 objective is the unnamed default
+  sed 's/_l1\(_\|$\)/\1/' <<< "$1"
+}
+
+finished() {  # whether run directory $1 is done: open loop by a plateau or its passes budget, a
+  # closed-loop fine-tune at its epoch budget
   [ -f "$1/last.pt" ] && "$PY" -c 'import sys, torch
 ck = torch.load(sys.argv[1], map_location="cpu", weights_only=False)
-sys.exit(0 if ck.get("ended_by") in ("plateau", "passes") else 1)' "$1/last.pt"
+cl = (ck.get("train_config") or {}).get("closed_loop")
+done = ck.get("epoch", 0) >= cl["epochs"] if cl and "closed_loop" in ck else ck.get("ended_by") in ("plateau", "passes")
+sys.exit(0 if done else 1)' "$1/last.pt"
+}
+
+ship() {  # every finished run of every stage into weights/ (aoc ship), then the model cards
+  local name
+  for name in $(for s in open-loop prior lstm linskip seeds closed-loop; do stage "$s"; done | cut -d'|' -f1); do
+    if finished "$RUNS/$name"; then
+      $AOC ship "$PRESET/$(shipped_name "$name")" "$RUNS/$name" --campaign "$STORE" && echo "$name: shipped as $PRESET/$(shipped_name "$name")"
+    else
+      echo "$name: not shipped: $([ -f "$RUNS/$name/last.pt" ] && echo "not finished" || echo "not started")"
+    fi
+  done
+  $AOC models --cards --preset "$PRESET"
 }
 
 one() {  # one run, its output appended to RUNS/NAME.log with a header naming the sitting's CPU
   local name=${1%%|*} args=${1#*|} init
   if [[ $args == --closed-loop* ]]; then
     init=$(sed -n 's/.*--init \([^ ]*\).*/\1/p' <<< "$args")
-    converged "$init" || { echo "$name: not started: $init has not converged yet (rerun this stage once it has)"; return; }
+    finished "$init" || { echo "$name: not started: $init has not converged yet (rerun this stage once it has)"; return; }
   fi
   {
     echo "=== $(date -u +%FT%TZ) $(lscpu | sed -n 's/^Model name: *//p' | head -1) ($(nproc) cores): $name $args"
@@ -110,10 +131,14 @@ one() {  # one run, its output appended to RUNS/NAME.log with a header naming th
   } >> "$RUNS/$name.log" 2>&1 && echo "$name: done ($(tail -1 "$RUNS/$name.log"))" \
     || echo "$name: stopped, rc $? (see $RUNS/$name.log)"
 }
-export -f one converged
+export -f one finished
 export STORE RUNS AOC CHECKPOINT_EVERY PRESET EXTRA PY
 
 stages=("$@")
 [ ${#stages[@]} -gt 0 ] || stages=(open-loop)
+if [ "${stages[0]}" = ship ]; then
+  [ ${#stages[@]} -eq 1 ] || { echo "converge_medium: ship takes no other stage" >&2; exit 2; }
+  ship; exit
+fi
 lines=$(for s in "${stages[@]}"; do stage "$s" || exit 2; done) || exit 2
 awk -F'|' '!seen[$1]++' <<< "$lines" | xargs -d '\n' -P "$JOBS" -I{} bash -c 'one "$@"' _ {}

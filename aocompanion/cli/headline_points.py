@@ -47,7 +47,9 @@ def run(args: argparse.Namespace) -> int:
 
     check_output(out, option="--out", suffixes=(".nc",), overwrite=args.overwrite)
     check_output(out.with_suffix(".md"), option="--out (its table)", suffixes=(".md",), overwrite=args.overwrite)
-    ctrls = E.preset_controllers(args.preset, registry.names("network"), missing="skip")
+    nets = registry.names("network")  # and any of them trained again with other seeds
+    nets += registry.seed_replicas(nets, paths.data_dir(args.preset) / "models")
+    ctrls = E.preset_controllers(args.preset, nets, missing="skip")
     if not [c for c in ctrls if registry.is_network(c)]:
         raise FileNotFoundError(f"--preset {args.preset}: no trained network in {paths.data_dir(args.preset) / 'models'} "
                                 f"(aoc reproduce --preset {args.preset} --only 02_training installs or trains them)")

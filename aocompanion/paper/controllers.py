@@ -17,7 +17,10 @@ Families:
   the best of these at each point);
 - ``network``: trained networks (a training directory under the models directory, named as the
   entry); ``paper=True`` marks the paper's two, the dense CNN and the ConvLSTM, which the
-  claims judge;
+  claims judge. A name without an objective is trained on the paper's L1 slope loss;
+  ``_mse`` marks the modal mirror-error objective. A network trained again with another
+  training seed is ``<name>_seed<k>`` (:data:`SEED_NAME`, :func:`seed_replicas`): not an entry
+  of its own, it takes its entry's style with the seed in the label;
 - ``reference``: zero-latency or noise-free references (oracle, DM best fit): bounds, not
   competitors.
 
@@ -27,6 +30,7 @@ at the switch (the integrator itself and the references).
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -179,6 +183,13 @@ _ENTRIES = [
                     artefact="dense_closed_loop"),
     ControllerEntry("dense_noprior_closed_loop", "network", "dense CNN, no prior, closed-loop fine-tune", None,
                     artefact="dense_noprior_closed_loop"),
+    ControllerEntry("dense_noprior_mse", "network", "dense CNN, no prior, modal-MSE objective", "#08306b",
+                    linestyle="--", artefact="dense_noprior_mse"),
+    ControllerEntry("dense_mse", "network", "dense CNN, modal-MSE objective", "#6baed6", linestyle="--",
+                    artefact="dense_mse"),
+    ControllerEntry("dense_noprior_mse_closed_loop", "network",
+                    "dense CNN, no prior, modal-MSE objective, closed-loop fine-tune", None,
+                    artefact="dense_noprior_mse_closed_loop"),
     ControllerEntry("oracle", "reference", "oracle (noise-free M s*, no lag)", "#2ca02c", linestyle="--",
                     build=_oracle, from_start=True),
     ControllerEntry("lagged-oracle", "reference", "oracle with the loop's lag", None, linestyle="-.",
@@ -219,6 +230,20 @@ def names(family: str | None = None, **flags: bool) -> tuple[str, ...]:
                  if (family is None or e.family == family) and all(getattr(e, k) == v for k, v in flags.items()))
 
 
+# a network trained again with another training seed: "<name>_seed<k>" beside "<name>" (seed 0)
+SEED_NAME = re.compile(r"^(?P<base>.+)_seed(?P<seed>[1-9][0-9]*)$")
+
+
+def seed_replicas(names, models_dir: Path) -> tuple[str, ...]:
+    """The ``<name>_seed<k>`` training directories under ``models_dir`` of the networks in
+    ``names``, in the order of ``names`` then seed."""
+    models_dir = Path(models_dir)
+    found = [(m["base"], int(m["seed"]), d.name) for d in (models_dir.iterdir() if models_dir.is_dir() else ())
+             if d.is_dir() and (m := SEED_NAME.match(d.name)) and m["base"] in names]
+    order = {n: i for i, n in enumerate(names)}
+    return tuple(n for _, _, n in sorted(found, key=lambda t: (order[t[0]], t[1])))
+
+
 def is_network(name: str) -> bool:
     """A trained network: registered as one, or any name the registry does not know (a
     network trained under a name of its own)."""
@@ -227,8 +252,13 @@ def is_network(name: str) -> bool:
 
 
 def style(name: str) -> dict:
-    """Matplotlib keywords (color, label, ls) of ``name``; unregistered names get their name."""
+    """Matplotlib keywords (color, label, ls) of ``name``; a seed replica its network's, the
+    seed in the label and a dotted line; other unregistered names get their name."""
     e = REGISTRY.get(name)
+    m = SEED_NAME.match(name)
+    if e is None and m and m["base"] in REGISTRY:
+        base = style(m["base"])
+        return {**base, "label": f"{base['label']} (training seed {m['seed']})", "ls": ":"}
     if e is None:
         return {"color": None, "label": name, "ls": "-"}
     return {"color": e.color, "label": e.label, "ls": e.linestyle}
@@ -256,5 +286,5 @@ def baseline_factories(model_dir: Callable[[str], Path], missing: Callable[[str,
     return out
 
 
-__all__ = ["ControllerEntry", "FAMILIES", "REGISTRY", "baseline_factories", "entry", "is_network", "label",
-           "names", "register", "style", "unregister"]
+__all__ = ["ControllerEntry", "FAMILIES", "REGISTRY", "SEED_NAME", "baseline_factories", "entry", "is_network",
+           "label", "names", "register", "seed_replicas", "style", "unregister"]

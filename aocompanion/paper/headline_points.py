@@ -18,7 +18,6 @@ figures take hours (see the README), these two points minutes.
 from __future__ import annotations
 
 import logging
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -161,10 +160,6 @@ def point_gains(ds: xr.Dataset, networks=None, point_refs: dict[str, PointRefere
     return out
 
 
-# a network trained again with another training seed: "<name>_seed<k>" beside "<name>" (seed 0)
-SEED_NAME = re.compile(r"^(?P<base>.+)_seed(?P<seed>[1-9][0-9]*)$")
-
-
 def seed_groups(networks) -> dict[str, list[str]]:
     """The networks trained more than once, with other training seeds: ``{name: [name,
     name_seed1, ...]}`` for each ``name`` present with at least one ``name_seed<k>`` (seed
@@ -172,7 +167,7 @@ def seed_groups(networks) -> dict[str, list[str]]:
     nets = list(networks)
     groups: dict[str, list[tuple[int, str]]] = {}
     for n in nets:
-        m = SEED_NAME.match(n)
+        m = registry.SEED_NAME.match(n)
         if m and m["base"] in nets:
             groups.setdefault(m["base"], [(0, m["base"])]).append((int(m["seed"]), n))
     return {base: [n for _, n in sorted(members)] for base, members in groups.items()}

@@ -31,6 +31,22 @@ def test_the_registry_declares_each_controller_once_with_its_family():
         controllers.ControllerEntry("x", "quantum", "x")
 
 
+def test_seed_replicas_are_found_beside_their_network_and_styled_as_it(tmp_path):
+    # what the headline points add to the registered networks: their retrainings with other seeds
+    for d in ("dense_noprior_mse_seed2", "dense_noprior_mse_seed1", "dense_seed1", "lstm_seed0", "stray_seed1",
+              "dense_noprior_mse"):
+        (tmp_path / d).mkdir()
+    (tmp_path / "lstm_seed3").write_text("a file, not a training directory")
+    got = controllers.seed_replicas(("dense", "lstm", "dense_noprior_mse"), tmp_path)
+    assert got == ("dense_seed1", "dense_noprior_mse_seed1", "dense_noprior_mse_seed2")
+    assert controllers.seed_replicas(("dense",), tmp_path / "absent") == ()
+    base = controllers.style("dense_noprior_mse")
+    seed = controllers.style("dense_noprior_mse_seed2")
+    assert seed["color"] == base["color"] and seed["label"] == base["label"] + " (training seed 2)"
+    assert seed["ls"] != base["ls"]
+    assert controllers.is_network("dense_noprior_mse_seed2")
+
+
 @pytest.fixture
 def my_linear(tmp_path):
     """A linear predictor registered once: 'linear_mine', read from linear/mine.txt (here an
