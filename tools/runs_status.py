@@ -14,7 +14,7 @@ from pathlib import Path
 
 from aocompanion.models.weights import load_checkpoint
 from aocompanion.train.run import read_metrics_csv
-from aocompanion.train.trainer import plateau_schedule
+from aocompanion.train.trainer import mirror_bin_columns, plateau_schedule
 
 
 def open_loop_line(name: str, ck: dict) -> str:
@@ -27,7 +27,7 @@ def open_loop_line(name: str, ck: dict) -> str:
     n = (ck.get("data") or {}).get("n_samples")
     passes = f"{ck['samples_seen'] / n:.2f}" if n else "?"
     best = min(rows, key=lambda r: r.get(select, float("inf"))) if rows else {}
-    keys = sorted((k for k in best if k.startswith("val_mirror_nm_")), key=lambda k: float(k.rsplit("_", 1)[1].split("-")[0]))
+    keys = mirror_bin_columns([best])
     bins = "/".join(f"{best[k]:.1f}" for k in keys) or "-"
     lr = rows[-1]["lr"] if rows else tc.get("lr")
     return (f"{name:28s} {ck['samples_seen']:>9d} {passes:>6s} {lr:>9.2g} {decays:>2d}/{tc.get('lr_decays', 0)} "

@@ -86,8 +86,16 @@ LOSSES = ("l1", "modal-mse")
 ENDINGS = ("plateau", "passes", "epochs")
 METRIC_COLUMNS = ("epoch", "samples_seen", "lr", "train_loss", "train_l1", "train_adv", "disc_loss", "disc_acc",
                   "val_l1", "val_mirror_nm", "seconds", "samples_per_s")
+
 # validation mirror error per guide-star magnitude bin: columns val_mirror_nm_<lo>-<hi>
 MIRROR_BIN_EDGES = (8.0, 10.0, 12.0, 14.0, 16.0)
+
+
+def mirror_bin_columns(rows) -> list[str]:
+    """The per-magnitude-bin mirror-error columns (``val_mirror_nm_<lo>-<hi>``) that any of
+    ``rows`` holds, faint bins last."""
+    return sorted({k for r in rows for k in r if k.startswith("val_mirror_nm_")},
+                  key=lambda k: float(k.rsplit("_", 1)[1].split("-")[0]))
 
 
 class TrainingDiverged(RuntimeError):
@@ -783,8 +791,7 @@ class Trainer(TrainingRun):
         if self.rank != 0:
             return
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        bins = sorted({k for r in self.history_rows for k in r if k.startswith("val_mirror_nm_")},
-                      key=lambda k: float(k.rsplit("_", 1)[1].split("-")[0]))
+        bins = mirror_bin_columns(self.history_rows)
         write_metrics_csv(self.out_dir / "metrics.csv", self.history_rows, list(METRIC_COLUMNS) + bins)
         loss = "L1" if self.config.loss == "l1" else "modal MSE"
         plot_metrics(self.history_rows, self.out_dir / "metrics.png",
@@ -1010,8 +1017,7 @@ def plot_metrics(rows: list[dict[str, float]], path: str | os.PathLike, title: s
     if has_mirror:
         ax = axes.pop(0)
         ax.plot(x, [r["val_mirror_nm"] for r in rows], "k-", lw=2, label="all")
-        for k in sorted({k for r in rows for k in r if k.startswith("val_mirror_nm_")},
-                        key=lambda k: float(k.rsplit("_", 1)[1].split("-")[0])):
+        for k in mirror_bin_columns(rows):
             ax.plot(x, [r.get(k, math.nan) for r in rows], "-", lw=1, label="mag " + k.rsplit("_", 1)[1])
         ax.set_yscale("log")
         ax.set_xlabel(xlabel)
