@@ -16,6 +16,7 @@ ConvLSTM), all on the same random subset of samples.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -35,17 +36,20 @@ DEFAULT_MAGNITUDE_EDGES = (8.0, 10.0, 12.0, 14.0, 16.0)
 
 
 def _predict_slopes(predictor, maps: torch.Tensor, flat: torch.Tensor, context, scale: float,
-                    magnitude: np.ndarray) -> torch.Tensor:
-    """ŝ [N, n_slopes] in arcsec; maps [N, H, 2, n, n] normalised, flat [N, H, n_slopes] arcsec,
-    magnitude [N] the guide star of each sample (the noise-aware predictor's bin)."""
+                    magnitude: np.ndarray, own_scale: float | None = None) -> torch.Tensor:
+    """ŝ [N, n_slopes] in arcsec; maps [N, H, 2, n, n] normalised by ``scale`` (arcsec), flat
+    [N, H, n_slopes] arcsec, magnitude [N] the guide star of each sample (the noise-aware
+    predictor's bin); ``own_scale``: a network's own normalisation (arcsec) where it differs."""
     if isinstance(predictor, str):
         if predictor != "persistence":
             raise ValueError(f"unknown built-in predictor {predictor!r}; the only one is 'persistence'")
         return flat[:, -1]
     if isinstance(predictor, nn.Module):
 
-        x = maps if isinstance(predictor, ConvLSTMPredictor) else maps.flatten(1, 2)
-        return context.maps_to_slopes(predictor(x)) * scale
+        own = scale if own_scale is None else float(own_scale)
+        x = maps if own == scale else maps * (scale / own)  # in the units the network was trained in
+        x = x if isinstance(predictor, ConvLSTMPredictor) else x.flatten(1, 2)
+        return context.maps_to_slopes(predictor(x)) * own
     if hasattr(predictor, "bin_of"):  # control.noise_aware_linear: each sample by its magnitude's filter
         bins = predictor.bin_of(torch.as_tensor(magnitude))
         out = flat.new_zeros(flat.shape[0], flat.shape[-1])
@@ -69,7 +73,7 @@ def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Ma
                     magnitudes: Sequence[float] | np.ndarray | None = None,
                     magnitude_edges: Sequence[float] = DEFAULT_MAGNITUDE_EDGES,
                     n_samples: int | None = 3000, seed: int = 0, batch_size: int = 200,
-                    progress: bool = False):
+                    network_scales: Mapping[str, float] | None = None, progress: bool = False):
     """Per-magnitude open-loop error of each predictor, as an ``xarray.Dataset``.
 
     samples : a ``data.samples.TrainingSamples`` split (normalised maps; ``scale_arcsec``).
@@ -81,6 +85,9 @@ def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Ma
         drawn parameters, ``samples.campaign.draw().magnitude``).
     magnitude_edges : bin edges; a bin holds lo <= mag < hi (the last also mag == hi).
     n_samples : a random subset of that many samples (``None``: all), the same for every predictor.
+    network_scales : name -> the slope normalisation (arcsec) a network was trained with (its
+        checkpoint's ``scale_arcsec``), where it may differ from the split's: its input is
+        rescaled to it and its output read with it. Networks not named use the split's.
 
     Returns dims (predictor, magnitude_bin) with ``wfe_rms_nm`` (root of the bin's mean σ²),
     ``l1`` (mean summed L1 in normalised units), ``n_samples``, ``magnitude_lo`` / ``_hi``; and,
@@ -101,6 +108,12 @@ def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Ma
         raise ValueError(f"n_samples = {n_samples!r} must be >= 1 or None")
     if batch_size < 1:
         raise ValueError(f"batch_size = {batch_size!r} must be >= 1")
+    network_scales = dict(network_scales or {})
+    for name, v in network_scales.items():
+        if name not in predictors or not isinstance(predictors[name], nn.Module):
+            raise ValueError(f"network_scales names {name!r}, which is no network of predictors")
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ValueError(f"network_scales[{name!r}] = {v!r} must be a positive number of arcsec")
     mags = np.asarray(samples.campaign.draw().magnitude if magnitudes is None else magnitudes, dtype=float)
     total = len(samples)
     if total == 0:
@@ -128,7 +141,7 @@ def open_loop_error(samples, context, phase_metric: torch.Tensor, predictors: Ma
         flat = context.maps_to_slopes(maps) * scale
         target = context.maps_to_slopes(y) * scale
         for name in names:
-            err = _predict_slopes(predictors[name], maps, flat, context, scale, mag) - target
+            err = _predict_slopes(predictors[name], maps, flat, context, scale, mag, network_scales.get(name)) - target
             c = err @ M.T  # nm of command
             sq[name].append(((c @ Q) * c).sum(1).double())
             l1[name].append(err.abs().sum(1).double() / scale)

@@ -110,3 +110,34 @@ def test_per_simulation_errors_pool_back_to_the_binned_rms(gemini, samples):
         pooled = (ds.sigma2_nm2.sel(predictor="persistence").values[sel] * w).sum() / w.sum()
         assert int(w.sum()) == int(ds.n_samples[j])
         assert pooled == pytest.approx(float(ds.wfe_rms_nm[0, j]) ** 2, rel=1e-9)
+
+
+def test_a_network_is_read_in_the_normalisation_it_was_trained_with(gemini, samples):
+    """A network trained on slopes normalised by another scale than the split's gets its input in
+    its own units and its output read with them: a network adding a constant b (its units) at
+    twice the split's scale is the same prediction as one adding 2b at the split's."""
+    import torch
+    from torch import nn
+
+    class NewestPlus(nn.Module):  # the newest frame plus a constant, in the network's own units
+        def __init__(self, b):
+            super().__init__()
+            self.b = b
+
+        def forward(self, x):  # x [N, 2H, n, n]
+            return x[:, -2:] + self.b
+
+    ctx, Q = gemini.context, system_phase_metric(gemini)
+    kw = dict(magnitudes=np.linspace(8.0, 16.0, samples.campaign.n_sims), magnitude_edges=(8.0, 16.0),
+              n_samples=40, seed=2)
+    mask = torch.as_tensor(np.asarray(samples.mask), dtype=torch.float32)
+    own = open_loop_error(samples, ctx, Q, {"net": NewestPlus(0.3 * mask)},
+                          network_scales={"net": 2 * float(samples.scale_arcsec)}, **kw)
+    same = open_loop_error(samples, ctx, Q, {"net": NewestPlus(0.6 * mask)}, **kw)
+    unscaled = open_loop_error(samples, ctx, Q, {"net": NewestPlus(0.3 * mask)}, **kw)
+    np.testing.assert_allclose(own.wfe_rms_nm.values, same.wfe_rms_nm.values, rtol=1e-5)
+    assert not np.allclose(own.wfe_rms_nm.values, unscaled.wfe_rms_nm.values, rtol=1e-3)
+    with pytest.raises(ValueError, match="network_scales"):
+        open_loop_error(samples, ctx, Q, {"p": "persistence"}, network_scales={"p": 1.0}, **kw)
+    with pytest.raises(ValueError, match="positive"):
+        open_loop_error(samples, ctx, Q, {"net": NewestPlus(0.0)}, network_scales={"net": -1.0}, **kw)
