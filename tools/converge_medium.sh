@@ -26,7 +26,9 @@
 # (default "dense_noprior_l1 dense_noprior_mse dense_l1"; name the arms that won in open loop) into
 # RUNS/NAME_closed_loop, each only once its open-loop run has ended by a plateau or its passes
 # budget (PY, default python, reads that from the run's last.pt): 50 epochs of 20 updates,
-# validated on 32 held-out closed loops after each (docs/training.md).
+# validated on 32 held-out closed loops after each, at CLOSED_LOOP_LR (default 1e-5, the
+# fine-tune's own default; a fine-tune already started resumes at the rate it started with)
+# (docs/training.md).
 set -euo pipefail
 STORE=${STORE:-data/medium/campaign.zarr}
 RUNS=${RUNS:-training/medium}
@@ -35,6 +37,7 @@ AOC=${AOC:-aoc}
 LINEAR=${LINEAR:-weights/medium/linear.pt}
 CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-100}
 CLOSED_LOOP_FROM=${CLOSED_LOOP_FROM:-dense_noprior_l1 dense_noprior_mse dense_l1}
+CLOSED_LOOP_LR=${CLOSED_LOOP_LR:-1e-5}
 SEED_ARM=${SEED_ARM:-dense_noprior_mse}
 PY=${PY:-python}
 PRESET=${PRESET:-medium}
@@ -77,7 +80,7 @@ EOF
     ;;
     closed-loop)
       for init in $CLOSED_LOOP_FROM; do
-        echo "${init}_closed_loop|--closed-loop --init $RUNS/$init --epochs 50 --updates-per-epoch 20 --val-sims 32 --lr 3e-5"
+        echo "${init}_closed_loop|--closed-loop --init $RUNS/$init --epochs 50 --updates-per-epoch 20 --val-sims 32 --lr $CLOSED_LOOP_LR"
       done
     ;;
     *) local all
@@ -114,10 +117,15 @@ ship() {  # every finished run of every stage into weights/ (aoc ship), then the
 }
 
 one() {  # one run, its output appended to RUNS/NAME.log with a header naming the sitting's CPU
-  local name=${1%%|*} args=${1#*|} init
+  local name=${1%%|*} args=${1#*|} init lr
   if [[ $args == --closed-loop* ]]; then
     init=$(sed -n 's/.*--init \([^ ]*\).*/\1/p' <<< "$args")
     finished "$init" || { echo "$name: not started: $init has not converged yet (rerun this stage once it has)"; return; }
+    if [ -f "$RUNS/$name/last.pt" ]; then  # a fine-tune resumes at the learning rate it started with
+      lr=$("$PY" -c 'import sys, torch
+print(torch.load(sys.argv[1], map_location="cpu", weights_only=False)["train_config"]["closed_loop"]["lr"])' "$RUNS/$name/last.pt")
+      args=$(sed "s/--lr [^ ]*/--lr $lr/" <<< "$args")
+    fi
   fi
   {
     echo "=== $(date -u +%FT%TZ) $(lscpu | sed -n 's/^Model name: *//p' | head -1) ($(nproc) cores): $name $args"
