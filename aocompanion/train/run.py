@@ -101,11 +101,15 @@ class TrainingRun:
         raise NotImplementedError
 
     def _save(self, name: str) -> Path | None:
-        """Write the payload to ``out_dir/name``."""
+        """Write the payload to ``out_dir/name`` (:meth:`_payload_for`)."""
         path = self.out_dir / name
         if self.is_writer:
-            save_checkpoint(path, self._payload())
+            save_checkpoint(path, self._payload_for(name))
         return path
+
+    def _payload_for(self, name: str) -> dict:
+        """What ``name`` holds: by default the whole payload."""
+        return self._payload()
 
     def _sitting_fields(self) -> dict[str, Any]:
         """More fields of a sitting's record, read once the run is open (e.g. the epoch it

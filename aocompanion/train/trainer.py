@@ -87,6 +87,9 @@ ENDINGS = ("plateau", "passes", "epochs")
 METRIC_COLUMNS = ("epoch", "samples_seen", "lr", "train_loss", "train_l1", "train_adv", "disc_loss", "disc_acc",
                   "val_l1", "val_mirror_nm", "seconds", "samples_per_s")
 
+# what only a resume needs, left out of best.pt (the selected weights), kept in last.pt
+TRAINING_STATE_KEYS = ("discriminator", "opt_p", "opt_d", "rng", "sampler", "partial", "position")
+
 # validation mirror error per guide-star magnitude bin: columns val_mirror_nm_<lo>-<hi>
 MIRROR_BIN_EDGES = (8.0, 10.0, 12.0, 14.0, 16.0)
 
@@ -704,6 +707,15 @@ class Trainer(TrainingRun):
             "code_commits": list(self.code_commits),
             "sittings": [dict(r) for r in self.sittings],
         }
+
+    def _payload_for(self, name: str) -> dict[str, Any]:
+        """last.pt: the whole state. best.pt: the selected network and its record, without the
+        training state only a resume needs (:data:`TRAINING_STATE_KEYS`; with the prior's
+        discriminator and the two optimisers that is ~90 % of the file)."""
+        payload = self._payload()
+        if name == "best.pt":
+            payload = {k: v for k, v in payload.items() if k not in TRAINING_STATE_KEYS}
+        return payload
 
     def _save(self, name: str) -> Path | None:
         path = self.out_dir / name

@@ -17,7 +17,7 @@ from torch.utils.data import Dataset
 
 from aocompanion.artefacts import machine as machine_module
 from aocompanion.sim.protocol import maps_to_slopes
-from aocompanion.train.checkpoint import CheckpointError, load_checkpoint
+from aocompanion.train.checkpoint import CheckpointError, load_checkpoint, predictor_from_checkpoint
 from aocompanion.train.trainer import METRIC_COLUMNS, EpochSampler, TrainConfig, Trainer, TrainingDiverged, native_bf16
 from tests.helpers import REPO, Toy, toy_trainer
 
@@ -377,6 +377,23 @@ def test_a_kill_while_best_pt_is_written_loses_no_best_weights(tmp_path):
     _small_trainer(tmp_path / "killed").fit(resume="if-present")  # no last.pt yet if killed in epoch 1
     _assert_same_state(load_checkpoint(tmp_path / "straight" / "best.pt")["model"],
                        load_checkpoint(tmp_path / "killed" / "best.pt")["model"])
+
+
+def test_best_pt_holds_the_network_without_the_training_state(tmp_path):
+    """best.pt is what is shipped and run: the weights and their record, not the optimisers,
+    the discriminator or the sample order, which only last.pt (the resume) needs."""
+    from aocompanion.train.trainer import TRAINING_STATE_KEYS
+
+    t = _small_trainer(tmp_path / "run", epochs=2)
+    t.fit()
+    best, last = load_checkpoint(tmp_path / "run" / "best.pt"), load_checkpoint(tmp_path / "run" / "last.pt")
+    assert not set(TRAINING_STATE_KEYS) & set(best) and set(TRAINING_STATE_KEYS) <= set(last)
+    assert last["discriminator"] is not None  # the run had the prior: its state is in last.pt only
+    assert {"kind", "model_config", "mask", "scale_arcsec", "model", "best_val", "train_config", "sittings"} <= set(best)
+    net, _ = predictor_from_checkpoint(tmp_path / "run")  # the directory resolves to best.pt
+    assert (tmp_path / "run" / "best.pt").stat().st_size < (tmp_path / "run" / "last.pt").stat().st_size
+    with pytest.raises(CheckpointError):  # nothing to resume from
+        _small_trainer(tmp_path / "other", epochs=3).resume_from(tmp_path / "run" / "best.pt")
 
 
 def test_bf16_runs_the_forward_passes_in_bf16_on_float32_weights(tmp_path):

@@ -140,7 +140,7 @@ def test_ship_lists_and_loads_a_network_bitwise(home, trained, capsys):
     # weights only: no training state, but everything the loop reads
     data = load_checkpoint(f)
     assert not {"opt_p", "opt_d", "discriminator", "rng", "partial", "sampler", "position"} & data.keys()
-    assert "opt_p" in load_checkpoint(trained / "best.pt")
+    assert "opt_p" in load_checkpoint(trained / "last.pt")  # the run's resume state, not shipped
     from aocompanion.control.learned import load_controller
 
     ctrl, ref = load_controller(f), load_controller(trained)
