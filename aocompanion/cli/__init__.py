@@ -160,6 +160,10 @@ def _bench(args: argparse.Namespace) -> int:
         if args.name != "train":
             raise ValueError(f"--compile is an option of aoc bench train, not of aoc bench {args.name}")
         extra["compile"] = True
+    if args.workers is not None:
+        if args.name != "experiment":
+            raise ValueError(f"--workers is an option of aoc bench experiment, not of aoc bench {args.name}")
+        extra["workers"] = args.workers
     result = fn(quick=args.quick, device=args.device, **extra)
     print(json.dumps(result, indent=None if args.json else 2))
     return 0
@@ -228,6 +232,9 @@ def build_parser(only: str | None = "*") -> argparse.ArgumentParser:
     b.add_argument("--compile", action="store_true",
                    help="train: also time the step compiled with torch.compile, at one thread, for the medium and "
                         "quick networks (adds their compilation, minutes)")
+    b.add_argument("--workers", type=int, default=None,
+                   help="experiment: processes of one thread that share the controllers out (default: the "
+                        "cores, at most 2; 1 runs the point as one figure notebook does)")
     b.set_defaults(_run=_bench)
     return parser
 

@@ -4,6 +4,7 @@ into the frame's stages; the timers change nothing of the results."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -23,16 +24,38 @@ def test_quick_point_reports_its_stages_and_every_controller():
     assert {"integrator", "integrator_opt", "linear", "adaptive", "oracle", "dm-best-fit"} <= set(res["controllers"])
     assert set(res["controllers_s"]) == set(res["controllers"]) == set(res["strehl_k_mean"])
     assert all(0 < s <= 1 for s in res["strehl_k_mean"].values())
-    # the stages partition the wall time: named ones non-negative, 'other' what is left
+    # the stages partition the timed runs' time: named ones non-negative, 'other' what is left
     stages = res["stages_s"]
     assert all(v >= 0 for k, v in stages.items() if k != "other")
-    assert sum(stages.values()) == pytest.approx(res["wall_s"], abs=0.01)
+    assert sum(stages.values()) == pytest.approx(res["cpu_s"], abs=0.01)
     assert sum(res["shares"].values()) == pytest.approx(1.0, abs=0.01)
     assert stages["wfs"] > 0 and stages["atmosphere"] > 0 and stages["controllers"] > 0
     # the WFS parts are inside the WFS's time
     assert 0 < sum(res["wfs_parts_s"].values()) <= stages["wfs"] + 1e-3
     assert {"photon_counts", "dft", "centroid"} <= set(res["wfs_parts_s"])
     assert len(res["results_sha256"]) == 64
+    # two workers on a 2-core machine (the default there), every controller in one group
+    assert res["workers"] == min(2, os.cpu_count() or 1)
+    assert sorted(c for g in res["groups"] for c in g) == sorted(res["controllers"])
+    assert res["wall_s"] > 0 and res["warm_up_s"] > 0
+
+
+def test_the_controllers_are_shared_out_by_cost_each_once():
+    from aocompanion.bench.experiment import share_out
+    names = ["integrator", "linear", "adaptive", "dense", "lstm", "dense_noprior", "oracle"]
+    groups = share_out(names, 2)
+    assert sorted(c for g in groups for c in g) == sorted(names)
+    # the two dense CNNs (3.7 each) go to different workers; each group keeps the given order
+    assert [sum(c.startswith("dense") for c in g) for g in groups] == [1, 1]
+    assert all(g == [c for c in names if c in g] for g in groups)
+    assert share_out(names, 1) == [names]
+    assert share_out(["a", "b"], 5) == [["a"], ["b"]]  # no empty group
+
+
+def test_the_bench_refuses_a_worker_count_below_one():
+    from aocompanion.bench.experiment import bench_experiment
+    with pytest.raises(ValueError, match="workers = 0"):
+        bench_experiment(quick=True, workers=0)
 
 
 def test_the_results_digest_sees_one_changed_bit_and_ignores_attributes():
@@ -94,3 +117,13 @@ def test_the_timers_change_no_result(tmp_path):
         assert np.array_equal(plain[v].values, timed[v].values), v
     assert clock.calls["wfs"] > 0 and clock.calls["controller:dense"] == 30 - 10  # stepped from the switch on
     assert "phase" not in vars(AOSystem.cached(cfg))  # restored
+
+    # the controllers run in two groups, each forked at the switch on its own, then merged: the
+    # same bits as one run of all of them (what a bench with two workers reports)
+    from aocompanion.bench.experiment import merge_shares, results_digest
+    plain.attrs = {}
+    shares = [experiments.run_paired(cfg, params, {k: pick[k] for k in group}, **kw)
+              for group in (["adaptive", "oracle"], ["integrator", "dense"])]
+    merged = merge_shares(shares, list(pick))
+    assert list(merged.controller.values) == list(pick)
+    assert results_digest(merged) == results_digest(plain)
