@@ -127,6 +127,7 @@ class ClosedLoopTrainer(TrainingRun):
 
     run_files = held_files = CLOSED_LOOP_FILES
     what = "closed-loop run"
+    resume_keys = ("opt_p",)  # the record (closed_loop: updates, curve, best) stays in best.pt
 
     def __init__(self, config: ClosedLoopConfig, init: str | Path, out_dir: str | Path, system=None,
                  progress: bool = True) -> None:

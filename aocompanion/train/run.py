@@ -83,6 +83,9 @@ class TrainingRun:
     held_files: tuple[str, ...] = ("last.pt", "best.pt", "metrics.csv")
     #: what a run is called in messages
     what = "training run"
+    #: payload keys only a resume needs (optimisers, sampler and random state, ...): ``last.pt``
+    #: keeps them, ``best.pt`` (the selected network and its record) leaves them out
+    resume_keys: tuple[str, ...] = ()
     out_dir: Path
     sittings: list[dict[str, Any]]
 
@@ -108,8 +111,13 @@ class TrainingRun:
         return path
 
     def _payload_for(self, name: str) -> dict:
-        """What ``name`` holds: by default the whole payload."""
-        return self._payload()
+        """What ``name`` holds: ``last.pt`` the whole payload, ``best.pt`` all but
+        :attr:`resume_keys` (with the prior's discriminator and two optimisers that is ~90 % of
+        the file; a fine-tune's optimiser two thirds)."""
+        payload = self._payload()
+        if name == "best.pt":
+            payload = {k: v for k, v in payload.items() if k not in self.resume_keys}
+        return payload
 
     def _sitting_fields(self) -> dict[str, Any]:
         """More fields of a sitting's record, read once the run is open (e.g. the epoch it

@@ -365,6 +365,8 @@ class Trainer(TrainingRun):
         they use the validation L1.
     """
 
+    resume_keys = TRAINING_STATE_KEYS
+
     def __init__(self, config: TrainConfig, train_data: Dataset, val_data: Dataset | None,
                  out_dir: str | os.PathLike, mask: torch.Tensor | None = None,
                  scale_arcsec: float | None = None, device: str | torch.device | None = None,
@@ -707,15 +709,6 @@ class Trainer(TrainingRun):
             "code_commits": list(self.code_commits),
             "sittings": [dict(r) for r in self.sittings],
         }
-
-    def _payload_for(self, name: str) -> dict[str, Any]:
-        """last.pt: the whole state. best.pt: the selected network and its record, without the
-        training state only a resume needs (:data:`TRAINING_STATE_KEYS`; with the prior's
-        discriminator and the two optimisers that is ~90 % of the file)."""
-        payload = self._payload()
-        if name == "best.pt":
-            payload = {k: v for k, v in payload.items() if k not in TRAINING_STATE_KEYS}
-        return payload
 
     def _save(self, name: str) -> Path | None:
         path = self.out_dir / name

@@ -11,7 +11,7 @@ import torch
 from aocompanion.control.learned import load_controller
 from aocompanion.models import DenseCNN
 from aocompanion.models.dense import DenseConfig
-from aocompanion.models.weights import load_checkpoint, save_checkpoint
+from aocompanion.models.weights import CheckpointError, load_checkpoint, save_checkpoint
 from aocompanion.sim.config import preset
 from aocompanion.sim.loop import AOSystem
 from aocompanion.train.closed_loop import ClosedLoopConfig, ClosedLoopTrainer
@@ -74,6 +74,12 @@ def test_fine_tune_moves_the_network_and_resumes_bit_identically(tiny, init, tmp
         assert [int(r["epoch"]) for r in csv.DictReader(f)] == [0, 1, 2]
     ctrl = load_controller(tmp_path / "killed")  # best.pt, a predictor checkpoint like any other
     assert ctrl.name == "dense"
+    # best.pt: the network and the fine-tune's record without the optimiser only a resume needs
+    best, last = (load_checkpoint(tmp_path / "killed" / n) for n in ("best.pt", "last.pt"))
+    assert "opt_p" in last and "opt_p" not in best and best["closed_loop"]["rows"]
+    with pytest.raises(CheckpointError, match="not a closed-loop training checkpoint"):
+        ClosedLoopTrainer(CFG, init, tmp_path / "other", system=tiny, progress=False).resume_from(
+            tmp_path / "killed" / "best.pt")
 
 
 def test_a_kill_while_best_pt_is_written_loses_no_best_weights(tiny, init, tmp_path):

@@ -139,7 +139,9 @@ def test_ship_lists_and_loads_a_network_bitwise(home, trained, capsys):
 
     # weights only: no training state, but everything the loop reads
     data = load_checkpoint(f)
-    assert not {"opt_p", "opt_d", "discriminator", "rng", "partial", "sampler", "position"} & data.keys()
+    from aocompanion.train.trainer import TRAINING_STATE_KEYS
+    assert not set(TRAINING_STATE_KEYS) & data.keys()
+    assert not set(TRAINING_STATE_KEYS) & set(shipped.NETWORK_KEYS)  # the two lists split a checkpoint
     assert "opt_p" in load_checkpoint(trained / "last.pt")  # the run's resume state, not shipped
     from aocompanion.control.learned import load_controller
 
