@@ -244,6 +244,19 @@ def seed_replicas(names, models_dir: Path) -> tuple[str, ...]:
     return tuple(n for _, _, n in sorted(found, key=lambda t: (order[t[0]], t[1])))
 
 
+def seed_groups(networks) -> dict[str, list[str]]:
+    """The networks trained more than once, with other training seeds: ``{name: [name,
+    name_seed1, ...]}`` for each ``name`` present with at least one ``name_seed<k>`` (seed
+    order); a replica without its seed-0 run forms no group."""
+    nets = list(networks)
+    groups: dict[str, list[tuple[int, str]]] = {}
+    for n in nets:
+        m = SEED_NAME.match(n)
+        if m and m["base"] in nets:
+            groups.setdefault(m["base"], [(0, m["base"])]).append((int(m["seed"]), n))
+    return {base: [n for _, n in sorted(members)] for base, members in groups.items()}
+
+
 def is_network(name: str) -> bool:
     """A trained network: registered as one, or any name the registry does not know (a
     network trained under a name of its own)."""
@@ -287,4 +300,4 @@ def baseline_factories(model_dir: Callable[[str], Path], missing: Callable[[str,
 
 
 __all__ = ["ControllerEntry", "FAMILIES", "REGISTRY", "SEED_NAME", "baseline_factories", "entry", "is_network",
-           "label", "names", "register", "seed_replicas", "style", "unregister"]
+           "label", "names", "register", "seed_groups", "seed_replicas", "style", "unregister"]

@@ -707,6 +707,50 @@ def open_loop_comparison(ol: xr.Dataset, reference: str) -> xr.Dataset:
         attrs={"reference": reference, "confidence": CONFIDENCE})
 
 
+def open_loop_seed_spread(cmp: xr.Dataset, ol: xr.Dataset) -> xr.Dataset:
+    """The spread that training itself adds to the open-loop table: for each network trained
+    with several seeds (:func:`~aocompanion.paper.controllers.seed_groups` among the predictors
+    of ``ol``), per magnitude bin, the seeds' pooled RMS mirror error (``ol.wfe_rms_nm``) and
+    their mean paired differences against the reference of ``cmp``
+    (:func:`open_loop_comparison` of ``ol``): mean, least and greatest over the seeds.
+    ``better_every_seed`` / ``worse_every_seed``: every seed's interval wholly below / above 0.
+
+    Returns dims (network, magnitude_bin), ``n_seeds`` (network) and ``members`` (network: the
+    group's names, comma-separated); no network when no group is present.
+    """
+    groups = controllers_registry.seed_groups(str(p) for p in ol.predictor.values)
+    nets = list(groups)
+    bins = ol.magnitude_bin.values
+    dims = ("network", "magnitude_bin")
+    ref = cmp.attrs.get("reference", "the reference")
+
+    def over_seeds(da, how):
+        out = np.full((len(nets), len(bins)), np.nan)
+        for i, n in enumerate(nets):
+            v = da.sel(predictor=groups[n]).values
+            out[i] = getattr(np, how)(v, axis=0) if v.size else np.nan
+        return out
+
+    vars_ = {}
+    for what, da, unit, long in (("wfe_rms", ol.wfe_rms_nm, "nm", "pooled RMS mirror error"),
+                                 ("d_sigma2", cmp.d_sigma2_nm2, "nm2",
+                                  f"mean paired difference of the mirror phase variance against {ref}")):
+        for how, word in (("mean", "mean"), ("min", "least"), ("max", "greatest")):
+            suffix = "_nm" if unit == "nm" else "_nm2"
+            vars_[f"{what}_{how}{suffix}"] = (dims, over_seeds(da, how), {"units": unit,
+                                                                         "long_name": f"{long}, {word} over the training seeds"})
+    for flag, word in (("better", "below"), ("worse", "above")):
+        every = np.array([[bool(cmp[flag].sel(predictor=groups[n], magnitude_bin=b).all().item()) for b in bins]
+                          for n in nets], dtype=bool).reshape(len(nets), len(bins))
+        vars_[f"{flag}_every_seed"] = (dims, every, {"long_name": f"every seed's interval wholly {word} 0"})
+    vars_["n_seeds"] = ("network", np.array([len(groups[n]) for n in nets], dtype=int),
+                        {"long_name": "training seeds (the network and its replicas)"})
+    vars_["members"] = ("network", np.array([", ".join(groups[n]) for n in nets], dtype=object),
+                        {"long_name": "the runs of the group, seed order"})
+    return xr.Dataset(vars_, coords={"network": np.array(nets, dtype=object), "magnitude_bin": bins},
+                      attrs={"reference": ref})
+
+
 def training_curves(metrics: Mapping[str, object]) -> xr.Dataset:
     """The training curves of several networks as one Dataset, dims ``(model, epoch)``.
 

@@ -160,19 +160,6 @@ def point_gains(ds: xr.Dataset, networks=None, point_refs: dict[str, PointRefere
     return out
 
 
-def seed_groups(networks) -> dict[str, list[str]]:
-    """The networks trained more than once, with other training seeds: ``{name: [name,
-    name_seed1, ...]}`` for each ``name`` present with at least one ``name_seed<k>`` (seed
-    order); a replica without its seed-0 run forms no group."""
-    nets = list(networks)
-    groups: dict[str, list[tuple[int, str]]] = {}
-    for n in nets:
-        m = registry.SEED_NAME.match(n)
-        if m and m["base"] in nets:
-            groups.setdefault(m["base"], [(0, m["base"])]).append((int(m["seed"]), n))
-    return {base: [n for _, n in sorted(members)] for base, members in groups.items()}
-
-
 @dataclass(frozen=True)
 class SeedSpread:
     """The spread that training itself adds: one network trained with several seeds, at one
@@ -202,12 +189,13 @@ class SeedSpread:
 
 
 def seed_spread(gains: list[PointGain]) -> list[SeedSpread]:
-    """:class:`SeedSpread` of every seed group (:func:`seed_groups`) among ``gains``, per point
-    and reference column."""
+    """:class:`SeedSpread` of every seed group
+    (:func:`~aocompanion.paper.controllers.seed_groups`) among ``gains``, per point and
+    reference column."""
     out = []
     for p in dict.fromkeys(g.point for g in gains):
         at = {g.network: g for g in gains if g.point == p}
-        for base, members in seed_groups(at).items():
+        for base, members in registry.seed_groups(at).items():
             for r in at[base].refs.columns:
                 out.append(SeedSpread(p, base, tuple(members), r, tuple(at[m].vs[r].mean for m in members)))
     return out

@@ -102,7 +102,8 @@ def test_networks_trained_with_several_seeds_get_their_spread():
     mean and range, per point and reference; a replica without its seed-0 run is no group."""
     import xarray as xr
 
-    from aocompanion.paper.headline_points import point_gains, seed_groups, seed_spread
+    from aocompanion.paper.controllers import seed_groups
+    from aocompanion.paper.headline_points import point_gains, seed_spread
 
     assert seed_groups(["net", "net_seed2", "net_seed1", "other_seed1", "x"]) == {"net": ["net", "net_seed1", "net_seed2"]}
     assert seed_groups(["net_seed0", "net"]) == {}  # seed 0 is the plain name

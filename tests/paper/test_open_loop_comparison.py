@@ -51,3 +51,34 @@ def test_bad_input_names_what_is_wrong():
         open_loop_comparison(ol, "linear")
     with pytest.raises(ValueError, match="sigma2_nm2"):
         open_loop_comparison(ol.drop_vars("sigma2_nm2"), "ref")
+
+
+def test_a_network_trained_with_three_seeds_gets_the_seeds_spread():
+    """net, net_seed1, net_seed2 a fixed 300, 100 and 200 nm² below the reference on every
+    simulation: mean 200, range 100-300, below on every seed; a replica without its seed-0 run
+    ('lone_seed1') and a network trained once ('other') form no group."""
+    from aocompanion.paper.experiments import open_loop_seed_spread
+
+    rng = np.random.default_rng(1)
+    mags = np.repeat([9.0, 14.0], 15)
+    ref = rng.uniform(5e3, 2e4, 30)
+    ol = _table({"ref": ref, "net": ref - 300.0, "net_seed1": ref - 100.0, "net_seed2": ref - 200.0,
+                 "other": ref + 50.0, "lone_seed1": ref}, mags)
+    cmp = open_loop_comparison(ol, "ref")
+    sp = open_loop_seed_spread(cmp, ol)
+    assert sp.network.values.tolist() == ["net"] and int(sp.n_seeds.sel(network="net")) == 3
+    assert str(sp.members.sel(network="net").item()) == "net, net_seed1, net_seed2"
+    net = sp.sel(network="net")
+    assert net.d_sigma2_mean_nm2.values == pytest.approx([-200.0, -200.0])
+    assert net.d_sigma2_min_nm2.values == pytest.approx([-300.0, -300.0])
+    assert net.d_sigma2_max_nm2.values == pytest.approx([-100.0, -100.0])
+    assert net.better_every_seed.all() and not net.worse_every_seed.any()
+    rms = ol.wfe_rms_nm.sel(predictor=["net", "net_seed1", "net_seed2"])
+    assert net.wfe_rms_min_nm.values == pytest.approx(rms.min("predictor").values)
+    assert net.wfe_rms_max_nm.values == pytest.approx(rms.max("predictor").values)
+    assert sp.attrs["reference"] == "ref" and sp.d_sigma2_mean_nm2.attrs["units"] == "nm2"
+    # one seed no better than the reference: not better on every seed
+    ol2 = _table({"ref": ref, "net": ref - 300.0, "net_seed1": ref + rng.normal(0, 1, 30)}, mags)
+    assert not open_loop_seed_spread(open_loop_comparison(ol2, "ref"), ol2).better_every_seed.any()
+    # no seed group: an empty table, not an error
+    assert open_loop_seed_spread(cmp.sel(predictor=["ref", "other"]), ol.sel(predictor=["ref", "other"])).sizes["network"] == 0
