@@ -1,7 +1,8 @@
 """Where each training run under a folder stands: samples seen and passes, the learning rate,
 the plateau rule's state (decays made, epochs since the last counted improvement, out of the
 patience), how it ended, and its best validation score with the best epoch's mirror error by
-magnitude bin. Read from each run's ``last.pt`` (open-loop trainer) or ``metrics.csv``
+magnitude bin; for a run going on, the hours left to its passes budget at its last epoch's
+rate (the plateau rule may end it sooner). Read from each run's ``last.pt`` (open-loop trainer) or ``metrics.csv``
 (closed-loop fine-tunes), so it costs a second and touches nothing.
 
     python tools/runs_status.py [RUNS]        RUNS: default training/medium
@@ -30,9 +31,13 @@ def open_loop_line(name: str, ck: dict) -> str:
     keys = mirror_bin_columns([best])
     bins = "/".join(f"{best[k]:.1f}" for k in keys) or "-"
     lr = rows[-1]["lr"] if rows else tc.get("lr")
+    left = ""
+    rate = float(rows[-1].get("samples_per_s") or 0) if rows else 0.0
+    if not ck.get("ended_by") and n and tc.get("max_passes") and rate > 0:
+        left = f"; <= {(tc['max_passes'] * n - ck['samples_seen']) / rate / 3600:.1f} h to {tc['max_passes']:g} passes"
     return (f"{name:28s} {ck['samples_seen']:>9d} {passes:>6s} {lr:>9.2g} {decays:>2d}/{tc.get('lr_decays', 0)} "
             f"{since:>2d}/{tc.get('patience')} {str(ck.get('ended_by') or 'going on'):>9s} "
-            f"{ck.get('best_val', float('nan')):>8.2f} (epoch {best.get('epoch', '?')}) {bins}")
+            f"{ck.get('best_val', float('nan')):>8.2f} (epoch {best.get('epoch', '?')}) {bins}{left}")
 
 
 def closed_loop_line(name: str, metrics: Path) -> str:
