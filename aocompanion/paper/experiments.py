@@ -88,6 +88,13 @@ class ExperimentPreset:
     # thread: the figure notebooks run one per core); eager fp32 is the module itself
     dense_runtime: str = "eager"
     dense_precision: str = "fp32"
+    # the optimised-gain integrator's scan on training seeds (control.gain_scan, 02_training):
+    # >= 16 simulations at every magnitude a figure runs (6-18), so that no figure extrapolates
+    # the table, over gains up to 1 (persistence) since the bright end's optimum sat at the
+    # first scan's top gain, 0.9; best_gains smooths the optimum to fall with magnitude
+    gain_scan_gains: tuple[float, ...] = (0.05, 0.1, 0.15, 0.25, 0.35, 0.5, 0.7, 0.9, 1.0)
+    gain_scan_sims: int = 16
+    gain_scan_steps: int = 500
 
     def __post_init__(self) -> None:
         if self.n_sims < 1:
@@ -96,9 +103,25 @@ class ExperimentPreset:
             raise ValueError(f"switch_frame = {self.switch_frame} must be in [0, steps = {self.steps})")
         if self.psd_length_factor < 1:
             raise ValueError(f"psd_length_factor = {self.psd_length_factor} must be >= 1")
+        if self.gain_scan_sims < 1 or self.gain_scan_steps <= self.switch_frame:
+            raise ValueError(f"gain_scan_sims = {self.gain_scan_sims} must be >= 1 and gain_scan_steps = "
+                             f"{self.gain_scan_steps} > switch_frame = {self.switch_frame}")
+        if not self.gain_scan_gains or not all(0 < g < 2 for g in self.gain_scan_gains):
+            raise ValueError(f"gain_scan_gains = {self.gain_scan_gains} must be gains in (0, 2)")
         if not 2 <= self.r0_sweep_wfs_pixels <= 64:
             raise ValueError(f"r0_sweep_wfs_pixels = {self.r0_sweep_wfs_pixels} must be in [2, 64]")
         self.dense_runtime_spec()  # validates the pair, naming both
+
+    @property
+    def gain_scan_magnitudes(self) -> tuple[float, ...]:
+        """Every magnitude a figure of this preset runs (the scan's magnitudes)."""
+        return tuple(sorted({*self.magnitudes, *self.sweep_magnitudes, *self.budget_magnitudes}))
+
+    @property
+    def gain_scan_grid(self) -> dict:
+        """``scan_gains`` keywords: gains, magnitudes, n_sims, steps."""
+        return {"gains": self.gain_scan_gains, "magnitudes": self.gain_scan_magnitudes,
+                "n_sims": self.gain_scan_sims, "steps": self.gain_scan_steps}
 
     def dense_runtime_spec(self):
         """The dense networks' engine (``control.learned.controller_runtime``), one thread."""
@@ -121,13 +144,14 @@ EXPERIMENT_PRESETS = {
     "smoke": ExperimentPreset("smoke", n_sims=1, steps=115, sweep_sims=1, magnitudes=(8.0, 16.0),
                               wind_multipliers=(1.0, 5.0), r0_values_m=(0.1, 0.15), L0_values_m=(20.0, 30.0),
                               L0_sims=1, psd_length_factor=1, budget_magnitudes=(8.0, 16.0), budget_sims=1,
-                              closed_loop_sims=1),
+                              closed_loop_sims=1, gain_scan_gains=(0.35, 0.5), gain_scan_sims=1, gain_scan_steps=120),
     # the default of `make reproduce`: ~an hour for everything on 2 CPU cores
     # (sweeps thinned to keep the whole chain near an hour on a shared 2-core machine)
     "quick": ExperimentPreset("quick", n_sims=10, steps=500, sweep_sims=3,
                               magnitudes=(6.0, 8.0, 10.0, 12.0, 14.0, 15.0, 16.0, 18.0),
                               r0_values_m=(0.05, 0.10, 0.15, 0.20), L0_values_m=(10.0, 30.0, 100.0),
-                              L0_sims=3, psd_length_factor=2, budget_sims=4, closed_loop_sims=5),
+                              L0_sims=3, psd_length_factor=2, budget_sims=4, closed_loop_sims=5,
+                              gain_scan_gains=(0.1, 0.15, 0.25, 0.35, 0.5, 0.7, 0.9, 1.0)),
     # the paper's sample sizes (25 paired simulations per magnitude, 5 per outer scale, 20x
     # longer PSD runs) behind the shipped paper-width networks; the wind and r0 sweeps and the
     # error budget, whose sizes the paper does not give, at 5 and 2 simulations per point: the

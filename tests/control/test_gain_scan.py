@@ -3,6 +3,8 @@ gain table lookup; (slow) a small scan on training seeds."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -29,6 +31,37 @@ def test_table_lookup_nearest_magnitude_and_r0():
         PerSimulationIntegrator([0.3, 2.5])
     with pytest.raises(ValueError, match="r0_bins"):
         scan_gains(None, [0.3], [8.0], r0_bins=[-0.1])
+
+
+def _scan(argmax: dict, gains=(0.15, 0.25, 0.35, 0.5), r0s=(0.15,)) -> xr.Dataset:
+    """A scan whose best gain at magnitude m (per r0 bin: argmax[m] a float or a tuple) is
+    argmax[m]: Strehl 0.8 there, 0.5 elsewhere."""
+    mags = list(argmax)
+    per = {m: (v if isinstance(v, tuple) else (v,) * len(r0s)) for m, v in argmax.items()}
+    st = np.array([[[0.8 if g == per[m][j] else 0.5 for j in range(len(r0s))] for m in mags] for g in gains])
+    return xr.Dataset({"strehl_k": (("gain", "magnitude", "r0_m"), st)},
+                      coords={"gain": list(gains), "magnitude": mags, "r0_m": list(r0s)})
+
+
+def test_best_gains_fall_monotonically_with_magnitude():
+    """The argmax gain 0.15 at magnitude 15 and 0.25 at 16 (the first medium scan's kind of
+    jump) becomes 0.2 at both, the least-squares non-increasing fit; a monotone table, and any
+    table with monotone=False, stays the argmax; each r0 bin is smoothed on its own, and the
+    magnitudes need not come sorted."""
+    b = best_gains(_scan({8.0: 0.5, 12.0: 0.35, 15.0: 0.15, 16.0: 0.25}))
+    assert b.dims == ("magnitude", "r0_m")
+    assert b.squeeze("r0_m").values.tolist() == pytest.approx([0.5, 0.35, 0.2, 0.2])
+    assert json.loads(b.attrs["argmax_gain"]) == [[0.5], [0.35], [0.15], [0.25]] and b.attrs["monotone"] == 1
+    raw = best_gains(_scan({8.0: 0.5, 12.0: 0.35, 15.0: 0.15, 16.0: 0.25}), monotone=False)
+    assert raw.squeeze("r0_m").values.tolist() == pytest.approx([0.5, 0.35, 0.15, 0.25])
+    ok = best_gains(_scan({8.0: 0.5, 12.0: 0.35, 16.0: 0.15}))
+    assert ok.squeeze("r0_m").values.tolist() == pytest.approx([0.5, 0.35, 0.15])
+    unsorted = best_gains(_scan({16.0: 0.25, 8.0: 0.5, 15.0: 0.15}))
+    assert unsorted.sel(magnitude=[8.0, 15.0, 16.0]).squeeze("r0_m").values.tolist() == pytest.approx([0.5, 0.2, 0.2])
+    two = best_gains(_scan({8.0: (0.25, 0.5), 16.0: (0.35, 0.15)}, r0s=(0.1, 0.2)))
+    assert two.sel(r0_m=0.1).values.tolist() == pytest.approx([0.3, 0.3])  # smoothed
+    assert two.sel(r0_m=0.2).values.tolist() == pytest.approx([0.5, 0.15])  # already monotone
+    assert best_gains(_scan({8.0: 0.25})).values.ravel().tolist() == [0.25]  # one magnitude: nothing to smooth
 
 
 def test_per_simulation_gain_equals_scalar_integrator_alone(gemini):

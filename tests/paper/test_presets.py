@@ -38,3 +38,20 @@ def test_one_object_gathers_a_presets_sizes():
 def test_an_unknown_preset_is_refused_naming_the_choices():
     with pytest.raises(ValueError, match="preset = 'huge' is not one of smoke, quick, medium, paper"):
         presets.preset("huge")
+
+
+def test_the_gain_scan_covers_every_figure_magnitude_on_16_simulations():
+    """The optimised gain is scanned at every magnitude a figure of the preset runs, on >= 16
+    training simulations (smoke: the 2-gain test grid), so no figure reads an extrapolated gain."""
+    from aocompanion.paper.experiments import ExperimentPreset
+    for name in ("quick", "medium", "paper"):
+        e = EXPERIMENT_PRESETS[name]
+        grid = e.gain_scan_grid
+        assert set(e.magnitudes) | set(e.sweep_magnitudes) | set(e.budget_magnitudes) <= set(grid["magnitudes"])
+        assert min(grid["magnitudes"]) <= 6.0 and max(grid["magnitudes"]) >= 18.0
+        assert grid["n_sims"] >= 16 and grid["steps"] == e.steps and max(grid["gains"]) >= 0.9
+    assert EXPERIMENT_PRESETS["smoke"].gain_scan_grid["n_sims"] == 1
+    with pytest.raises(ValueError, match="gain_scan_gains"):
+        ExperimentPreset("x", n_sims=1, steps=200, gain_scan_gains=(0.5, 2.5))
+    with pytest.raises(ValueError, match="gain_scan_sims = 0"):
+        ExperimentPreset("x", n_sims=1, steps=200, gain_scan_sims=0)
