@@ -8,8 +8,7 @@ fixed gain 0.35.
   returns the mean long-exposure K Strehl per (gain, magnitude, r0_m) as an xarray Dataset.
   The seeds are paired across gains, magnitudes and r0 bins (simulation k always uses seed
   ``seed_offset + seed + k``), so gains are compared on the same atmospheres and photon seeds.
-- ``best_gains`` picks the gain of highest mean Strehl per (magnitude, r0_m), smoothed to be
-  non-increasing in magnitude.
+- ``best_gains`` picks the gain of highest mean Strehl per (magnitude, r0_m).
 - ``OptimisedIntegrator`` is a POL integrator with one gain per simulation, chosen from such a
   table by the nearest magnitude and nearest r0 bin; ``controller.gains`` holds them and
   ``controller.annotate(ds)`` stores them with a run's results.
@@ -30,7 +29,6 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 import xarray as xr
-from scipy.optimize import isotonic_regression
 
 from aocompanion.control.integrator import POLIntegrator
 from aocompanion.sim.batching import matmul_right
@@ -174,45 +172,28 @@ def scan_gains(system, gains: Sequence[float], magnitudes: Sequence[float], r0_b
     return out
 
 
-def best_gains(scan: xr.Dataset, monotone: bool = True) -> xr.DataArray:
-    """The optimised gain per (magnitude, r0_m): the scanned gain of highest mean K Strehl,
-    smoothed (``monotone``) to be non-increasing in magnitude in each r0 bin.
+def best_gains(scan: xr.Dataset) -> xr.DataArray:
+    """The gain of highest mean K Strehl per (magnitude, r0_m), as a DataArray with the Strehl
+    it reached in ``attrs`` (``strehl_k`` JSON) and the scan's seeds.
 
-    Why smoothed: on a few training simulations the mean Strehl is flat near its optimum, so the
-    argmax gain jumps between neighbouring grid gains from one magnitude to the next (0.15 at
-    magnitude 15 and 0.25 at 16 on the first medium scan), while the optimum can only fall as the
-    guide star fades (photon noise grows, servo lag does not). The least-squares fit under that
-    constraint (isotonic regression, ``scipy.optimize.isotonic_regression``, equal weights)
-    averages a violating run of magnitudes into one gain, which may lie between grid values.
-    A table already monotone is returned as the argmax.
-
-    Returns a DataArray (magnitude, r0_m) ``best_gain``; ``attrs``: the best mean Strehl per
-    point (``strehl_k`` JSON, at the argmax gain), the argmax gains (``argmax_gain`` JSON), whether
-    it was smoothed, and the scan's seeds.
+    Not smoothed to fall with magnitude (**decision**, measured): on the medium scan's 16
+    training simulations a magnitude the optimum falls from 1.0 at magnitudes 6-8 to 0.15 at
+    15-16 and rises again at 17 and 18 (0.35 and 0.5, by +0.051 [+0.038, +0.064] and +0.063
+    [+0.044, +0.082] K Strehl over 0.15 and 0.25 on the same simulations). Below one photon per
+    subaperture per frame (0.54 at 17, 0.21 at 18) most subapertures see none in a frame
+    (58 % and 81 %), their slopes read zero and the loop moves only by the share that sees light,
+    so a higher nominal gain pays. A monotone fit (isotonic regression) would put 0.28 at 14-18
+    and hand the faint end a weaker baseline. The 4-simulation scan's jump (0.15 at 15, 0.25 at
+    16) was noise: 16 simulations remove it.
     """
     if "strehl_k" not in scan or "gain" not in scan.strehl_k.dims:
         raise ValueError("scan must be a Dataset from scan_gains with strehl_k over a 'gain' dimension")
     s = scan.strehl_k.fillna(-np.inf)
     idx = s.argmax("gain")
-    argmax = scan.gain.isel(gain=idx).drop_vars("gain", errors="ignore")
-    best = argmax
-    if monotone and "magnitude" in argmax.dims and argmax.sizes["magnitude"] > 1:
-        order = np.argsort(argmax.magnitude.values)
-
-        def non_increasing(v):  # one r0 bin's gains along magnitude
-            out = np.empty_like(v, dtype=float)
-            out[order] = isotonic_regression(np.asarray(v, float)[order], increasing=False).x
-            return out
-
-        best = xr.apply_ufunc(non_increasing, argmax, input_core_dims=[["magnitude"]],
-                              output_core_dims=[["magnitude"]], vectorize=True).transpose(*argmax.dims)
+    best = scan.gain.isel(gain=idx).drop_vars("gain", errors="ignore")
     best = best.rename("best_gain")
-    best.attrs.update({"units": "1",
-                       "long_name": "POL gain of highest mean K Strehl on training simulations"
-                                    + (", made non-increasing in magnitude (isotonic regression)" if monotone else ""),
+    best.attrs.update({"units": "1", "long_name": "POL gain of highest mean K Strehl on training simulations",
                        "strehl_k": json.dumps(s.max("gain").values.tolist()),
-                       "argmax_gain": json.dumps(argmax.values.tolist()),
-                       "monotone": int(bool(monotone)),
                        "first_seed": int(scan.attrs.get("first_seed", -1)),
                        "n_sims": int(scan.attrs.get("n_sims", -1))})
     return best

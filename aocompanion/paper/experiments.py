@@ -90,8 +90,8 @@ class ExperimentPreset:
     dense_precision: str = "fp32"
     # the optimised-gain integrator's scan on training seeds (control.gain_scan, 02_training):
     # >= 16 simulations at every magnitude a figure runs (6-18), so that no figure extrapolates
-    # the table, over gains up to 1 (persistence) since the bright end's optimum sat at the
-    # first scan's top gain, 0.9; best_gains smooths the optimum to fall with magnitude
+    # the table (the optimum rises again past magnitude 16: best_gains), over gains up to 1
+    # (persistence) since the bright end's optimum sat at the first scan's top gain, 0.9
     gain_scan_gains: tuple[float, ...] = (0.05, 0.1, 0.15, 0.25, 0.35, 0.5, 0.7, 0.9, 1.0)
     gain_scan_sims: int = 16
     gain_scan_steps: int = 500

@@ -43,25 +43,17 @@ def _scan(argmax: dict, gains=(0.15, 0.25, 0.35, 0.5), r0s=(0.15,)) -> xr.Datase
                       coords={"gain": list(gains), "magnitude": mags, "r0_m": list(r0s)})
 
 
-def test_best_gains_fall_monotonically_with_magnitude():
-    """The argmax gain 0.15 at magnitude 15 and 0.25 at 16 (the first medium scan's kind of
-    jump) becomes 0.2 at both, the least-squares non-increasing fit; a monotone table, and any
-    table with monotone=False, stays the argmax; each r0 bin is smoothed on its own, and the
-    magnitudes need not come sorted."""
-    b = best_gains(_scan({8.0: 0.5, 12.0: 0.35, 15.0: 0.15, 16.0: 0.25}))
-    assert b.dims == ("magnitude", "r0_m")
-    assert b.squeeze("r0_m").values.tolist() == pytest.approx([0.5, 0.35, 0.2, 0.2])
-    assert json.loads(b.attrs["argmax_gain"]) == [[0.5], [0.35], [0.15], [0.25]] and b.attrs["monotone"] == 1
-    raw = best_gains(_scan({8.0: 0.5, 12.0: 0.35, 15.0: 0.15, 16.0: 0.25}), monotone=False)
-    assert raw.squeeze("r0_m").values.tolist() == pytest.approx([0.5, 0.35, 0.15, 0.25])
-    ok = best_gains(_scan({8.0: 0.5, 12.0: 0.35, 16.0: 0.15}))
-    assert ok.squeeze("r0_m").values.tolist() == pytest.approx([0.5, 0.35, 0.15])
-    unsorted = best_gains(_scan({16.0: 0.25, 8.0: 0.5, 15.0: 0.15}))
-    assert unsorted.sel(magnitude=[8.0, 15.0, 16.0]).squeeze("r0_m").values.tolist() == pytest.approx([0.5, 0.2, 0.2])
+def test_best_gains_are_each_magnitudes_argmax_rising_again_where_it_does():
+    """Each (magnitude, r0) bin gets the gain of its highest mean Strehl, also where the optimum
+    rises again past a minimum (as the medium scan's does at magnitudes 17-18: not smoothed away);
+    the magnitudes need not come sorted."""
+    b = best_gains(_scan({8.0: 0.5, 16.0: 0.15, 12.0: 0.35, 18.0: 0.5}))
+    assert b.dims == ("magnitude", "r0_m") and b.attrs["units"] == "1"
+    assert b.sel(magnitude=[8.0, 12.0, 16.0, 18.0]).squeeze("r0_m").values.tolist() == pytest.approx([0.5, 0.35, 0.15, 0.5])
+    assert json.loads(b.attrs["strehl_k"]) == [[0.8]] * 4
     two = best_gains(_scan({8.0: (0.25, 0.5), 16.0: (0.35, 0.15)}, r0s=(0.1, 0.2)))
-    assert two.sel(r0_m=0.1).values.tolist() == pytest.approx([0.3, 0.3])  # smoothed
-    assert two.sel(r0_m=0.2).values.tolist() == pytest.approx([0.5, 0.15])  # already monotone
-    assert best_gains(_scan({8.0: 0.25})).values.ravel().tolist() == [0.25]  # one magnitude: nothing to smooth
+    assert two.sel(r0_m=0.1).values.tolist() == pytest.approx([0.25, 0.35])
+    assert two.sel(r0_m=0.2).values.tolist() == pytest.approx([0.5, 0.15])
 
 
 def test_per_simulation_gain_equals_scalar_integrator_alone(gemini):
