@@ -98,6 +98,9 @@ NETWORK_KEYS = ("kind", "model_config", "mask", "scale_arcsec", "history", "lead
 # file classes declare all three (control.linear.PredictorFile)
 LINEAR_FORMATS = {fmt: (cls.KIND, cls, cls.FILE) for fmt, cls in PredictorFile.formats.items()}
 GAIN_SCAN_INSTALL = "gain_scan/gain_scan.nc"
+# what install() wrote where, by sha256 (relative paths under the models folder): a file still
+# holding those bytes came from an install, not from training, and may be updated
+INSTALLED_RECORD = "installed.json"
 ACCEPTED_SOURCES = ("a training directory (best.pt, else last.pt), a predictor checkpoint (.pt), "
                     "a linear predictor (.pt: " + ", ".join(v[0] for v in LINEAR_FORMATS.values())
                     + ") or a gain scan (.nc)")
@@ -771,9 +774,12 @@ def install(preset: str, models_dir: str | os.PathLike | None = None, *, overwri
     ``models_dir``, default ``paths.data_dir(preset) / "models"``.
 
     Every shipped file is verified before anything is copied, and a destination holding the
-    same bytes is left as it is. A destination holding other bytes (e.g. a model trained
-    here) is refused with FileExistsError unless ``overwrite``. An installed last.pt holds no
-    training state: ``aoc train --resume`` refuses it, clearly.
+    same bytes is left as it is. A destination holding what an earlier install put there
+    (``<models>/INSTALLED_RECORD``: each installed file's sha256) is updated to the shipped file
+    now in the manifest, so a checkout that pulls new weights installs them. A destination
+    holding other bytes (e.g. a model trained here) is refused with FileExistsError unless
+    ``overwrite``. An installed last.pt holds no training state: ``aoc train --resume``
+    refuses it, clearly.
     """
     paths.check_preset(preset)
     entries = list_models(preset)
@@ -793,12 +799,24 @@ def install(preset: str, models_dir: str | os.PathLike | None = None, *, overwri
             copies.append((src, dest_dir / "last.pt", e["sha256"]))
             if e.get("metrics_file"):
                 copies.append((weights_dir() / e["metrics_file"], dest_dir / "metrics.csv", e["metrics_sha256"]))
+    root = Path(models_dir) if models_dir is not None else paths.data_dir(preset) / "models"
+    record_path = root / INSTALLED_RECORD
+    try:
+        record = json.loads(record_path.read_text()) if record_path.is_file() else {}
+    except (OSError, ValueError):
+        record = {}  # an unreadable record protects nothing: every differing file is refused
+    key = lambda d: Path(os.path.relpath(d, root)).as_posix()  # noqa: E731 - the record's keys
     todo = [(s, d) for s, d, digest in copies if not (d.is_file() and sha256_file(d) == digest)]
-    held = [str(d) for _, d in todo if d.exists()]
+    held = [str(d) for _, d in todo if d.exists() and record.get(key(d)) != sha256_file(d)]
     if held and not overwrite:
         raise FileExistsError(f"install: {', '.join(held)} already exist with other content (a model trained "
                               f"here?); pass overwrite=True to replace them with the shipped weights")
     for src, dst in todo:
         _copy_atomic(src, dst)
         log.info("installed %s -> %s", src, dst)
+    record.update({key(d): digest for _, d, digest in copies})
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = record_path.with_name(record_path.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, record_path)
     return installed

@@ -191,6 +191,30 @@ def test_gain_scan_ships_and_loads(home, tmp_path):
     xr.testing.assert_identical(shipped.load_predictor("quick/gain_scan"), scan)
 
 
+def test_install_updates_what_it_installed_before_and_refuses_what_it_did_not(home, tmp_path):
+    """A checkout that pulls newly shipped weights installs them over its earlier install (the
+    install record knows those bytes), while a file changed since (a model trained here) is
+    still refused."""
+    def scan(seed):
+        ds = xr.Dataset({"strehl_k": (("gain", "magnitude", "r0_m"), np.random.default_rng(seed).random((2, 2, 1)))},
+                        coords={"gain": [0.2, 0.5], "magnitude": [8.0, 16.0], "r0_m": [0.15]},
+                        attrs={"n_sims": 4, "first_seed": 1000, "steps": 50})
+        ds.to_netcdf(tmp_path / f"scan{seed}.nc", engine="h5netcdf")
+        return tmp_path / f"scan{seed}.nc"
+
+    shipped.ship("quick/gain_scan", scan(1), code_commit="1234567")
+    dest = shipped.install("quick")["quick/gain_scan"]
+    assert dest.read_bytes() == scan(1).read_bytes()
+    record = json.loads((dest.parent.parent / shipped.INSTALLED_RECORD).read_text())
+    assert record == {"gain_scan/gain_scan.nc": shipped.sha256_file(dest)}
+    shipped.ship("quick/gain_scan", scan(2), code_commit="1234567")  # new weights pulled
+    assert shipped.install("quick")["quick/gain_scan"].read_bytes() == scan(2).read_bytes()
+    dest.write_bytes(scan(3).read_bytes())  # changed here since
+    with pytest.raises(FileExistsError, match="gain_scan.nc"):
+        shipped.install("quick")
+    assert dest.read_bytes() == scan(3).read_bytes()
+
+
 def test_install_puts_files_where_the_pipeline_does_and_is_idempotent(home, trained, tmp_path):
     shipped.ship("smoke/dense", trained)
     _linear("linear", tmp_path / "linear.pt")
