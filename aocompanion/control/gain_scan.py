@@ -177,13 +177,13 @@ def best_gains(scan: xr.Dataset) -> xr.DataArray:
     it reached in ``attrs`` (``strehl_k`` JSON) and the scan's seeds.
 
     Not smoothed to fall with magnitude (**decision**, measured): on the medium scan's 16
-    training simulations a magnitude the optimum falls from 1.0 at magnitudes 6-8 to 0.15 at
-    15-16 and rises again at 17 and 18 (0.35 and 0.5, by +0.051 [+0.038, +0.064] and +0.063
-    [+0.044, +0.082] K Strehl over 0.15 and 0.25 on the same simulations). Below one photon per
+    training simulations a magnitude the optimum falls from 1.0 at magnitudes 6-8 to 0.2 at
+    15-16 and rises again at 17 and 18 (0.3 and 0.5: +0.011 [+0.002, +0.020] K Strehl over 0.2 at
+    17, +0.099 [+0.077, +0.121] over 0.2 at 18, on the same simulations). Below one photon per
     subaperture per frame (0.54 at 17, 0.21 at 18) most subapertures see none in a frame
     (58 % and 81 %), their slopes read zero and the loop moves only by the share that sees light,
-    so a higher nominal gain pays. A monotone fit (isotonic regression) would put 0.28 at 14-18
-    and hand the faint end a weaker baseline. The 4-simulation scan's jump (0.15 at 15, 0.25 at
+    so a higher nominal gain pays. A monotone fit (isotonic regression) would flatten 14-18 and
+    hand the faint end a weaker baseline. The old 4-simulation scan's jump (0.15 at 15, 0.25 at
     16) was noise: 16 simulations remove it.
     """
     if "strehl_k" not in scan or "gain" not in scan.strehl_k.dims:
