@@ -753,8 +753,7 @@ def open_loop_seed_spread(cmp: xr.Dataset, ol: xr.Dataset) -> xr.Dataset:
     def over_seeds(da, how):
         out = np.full((len(nets), len(bins)), np.nan)
         for i, n in enumerate(nets):
-            v = da.sel(predictor=groups[n]).values
-            out[i] = getattr(np, how)(v, axis=0) if v.size else np.nan
+            out[i] = getattr(np, how)(da.sel(predictor=groups[n]).values, axis=0)  # a group has >= 2 runs
         return out
 
     vars_ = {}
@@ -762,9 +761,8 @@ def open_loop_seed_spread(cmp: xr.Dataset, ol: xr.Dataset) -> xr.Dataset:
                                  ("d_sigma2", cmp.d_sigma2_nm2, "nm2",
                                   f"mean paired difference of the mirror phase variance against {ref}")):
         for how, word in (("mean", "mean"), ("min", "least"), ("max", "greatest")):
-            suffix = "_nm" if unit == "nm" else "_nm2"
-            vars_[f"{what}_{how}{suffix}"] = (dims, over_seeds(da, how), {"units": unit,
-                                                                         "long_name": f"{long}, {word} over the training seeds"})
+            vars_[f"{what}_{how}_{unit}"] = (dims, over_seeds(da, how), {"units": unit,
+                                                                       "long_name": f"{long}, {word} over the training seeds"})
     for flag, word in (("better", "below"), ("worse", "above")):
         every = np.array([[bool(cmp[flag].sel(predictor=groups[n], magnitude_bin=b).all().item()) for b in bins]
                           for n in nets], dtype=bool).reshape(len(nets), len(bins))

@@ -775,7 +775,7 @@ def install(preset: str, models_dir: str | os.PathLike | None = None, *, overwri
 
     Every shipped file is verified before anything is copied, and a destination holding the
     same bytes is left as it is. A destination holding what an earlier install put there
-    (``<models>/INSTALLED_RECORD``: each installed file's sha256) is updated to the shipped file
+    (``<models>/installed.json``, :data:`INSTALLED_RECORD`: each installed file's sha256) is updated to the shipped file
     now in the manifest, so a checkout that pulls new weights installs them. A destination
     holding other bytes (e.g. a model trained here) is refused with FileExistsError unless
     ``overwrite``. An installed last.pt holds no training state: ``aoc train --resume``
@@ -806,8 +806,9 @@ def install(preset: str, models_dir: str | os.PathLike | None = None, *, overwri
     except (OSError, ValueError):
         record = {}  # an unreadable record protects nothing: every differing file is refused
     key = lambda d: Path(os.path.relpath(d, root)).as_posix()  # noqa: E731 - the record's keys
-    todo = [(s, d) for s, d, digest in copies if not (d.is_file() and sha256_file(d) == digest)]
-    held = [str(d) for _, d in todo if d.exists() and record.get(key(d)) != sha256_file(d)]
+    present = {d: sha256_file(d) for _, d, _ in copies if d.is_file()}  # each destination hashed once
+    todo = [(s, d) for s, d, digest in copies if present.get(d) != digest]
+    held = [str(d) for _, d in todo if d.exists() and record.get(key(d)) != present.get(d)]
     if held and not overwrite:
         raise FileExistsError(f"install: {', '.join(held)} already exist with other content (a model trained "
                               f"here?); pass overwrite=True to replace them with the shipped weights")
