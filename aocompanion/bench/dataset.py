@@ -48,7 +48,7 @@ def bench_dataset(quick: bool = False, device: str | None = None, simulator: Any
     """Simulations per minute for the quick campaign and projected hours for the paper one."""
     import torch
 
-    from aocompanion.data.generate import AOSimulator, default_workers, generate, quiet_distributed
+    from aocompanion.data.generate import AOSimulator, default_workers, generate, local_cluster, quiet_distributed
 
     simulator = simulator or AOSimulator()
     base, cfg = PRESETS["quick"].build()
@@ -87,12 +87,11 @@ def bench_dataset(quick: bool = False, device: str | None = None, simulator: Any
         single = 60.0 * campaign.sims_per_chunk / dt * rescale
         out["single_process"] = {"calibration_s": round(calibration_s, 3), "first_chunk_s": round(first, 3),
                                  "chunk_s": round(dt, 3), "sims_per_minute": round(single, 3)}
-        from distributed import Client, LocalCluster
+        from distributed import Client
 
         quiet_distributed()
         t0 = time.perf_counter()
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
-                               silence_logs=logging.WARNING)
+        cluster = local_cluster(workers, silence_logs=logging.WARNING)
         client = Client(cluster)
         start_s = time.perf_counter() - t0
         try:

@@ -8,7 +8,7 @@ writes the chunk to the store (data first, then its hashes, done flag last; see
 
 Tasks run on a ``dask.distributed`` cluster: by default a ``LocalCluster`` of one single-threaded
 worker process per core (torch is also limited to one thread per task, so the workers do not
-oversubscribe the cores); ``scheduler=ADDRESS`` sends the same tasks to an existing cluster
+oversubscribe the cores; :func:`local_cluster`, which also turns the workers' profiler off); ``scheduler=ADDRESS`` sends the same tasks to an existing cluster
 (whose workers must see ``path``, e.g. on a shared file system); ``workers=0`` runs the chunks in
 this process, one after the other.
 
@@ -260,6 +260,30 @@ def default_workers() -> int:
         return os.cpu_count() or 1
 
 
+def local_cluster(n_workers: int, **kwargs: Any):
+    """A ``distributed.LocalCluster`` of ``n_workers`` single-threaded worker processes, as the
+    campaign runs need (any free dashboard port, so that two never clash), with the workers'
+    sampling profiler off; ``kwargs`` go to ``LocalCluster``.
+
+    Why no profiler: every 10 ms it takes the stacks of the worker's task thread
+    (``sys._current_frames``) and keeps them while it walks them. When it catches torch's
+    ``_enter_inference_mode`` returning, the ``torch._C._InferenceMode`` guard that function made
+    stays alive in the held frame; it is then destroyed on the profiler's thread, not the task's,
+    so the task thread is left with grad mode on. Dynamo's compile wrapper calls that function
+    last before it checks the global state, so a compile of a hot-path kernel then failed with
+    "Global grad_mode state changed while dynamo tracing" (seen once in a campaign test; a
+    thread holding frames the same way left grad mode on in 29 of 200 000 calls). The kernels
+    retry a failed compile (:class:`aocompanion.sim.kernels._Fused`) for clusters started
+    elsewhere (``scheduler=``); set ``distributed.worker.profile.enabled: false`` there."""
+    import dask
+    from distributed import LocalCluster
+
+    kwargs = {"threads_per_worker": 1, "processes": True, "dashboard_address": ":0", **kwargs}
+    # the nannies hand the configuration of this moment to the worker processes they start
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        return LocalCluster(n_workers=n_workers, **kwargs)
+
+
 def quiet_distributed() -> None:
     """distributed logs its start-up and shutdown at INFO through its own configuration; keep a
     run quiet unless this package's logging is at INFO (``aoc -v``)."""
@@ -463,7 +487,7 @@ def _silence_worker() -> None:
 
 def _run_on_dask(path, campaign, cfg, missing, simulator, device, torch_threads, workers, scheduler,
                  client, account, failed, report) -> None:
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import Client, as_completed
 
     cluster = own_client = None
     restore_logging = None
@@ -475,9 +499,7 @@ def _run_on_dask(path, campaign, cfg, missing, simulator, device, torch_threads,
                 n = workers if workers is not None else min(default_workers(), len(missing))
                 quiet_distributed()
                 with _sigint_blocked():
-                    cluster = LocalCluster(n_workers=max(1, n), threads_per_worker=1, processes=True,
-                                           dashboard_address=":0",  # any free port: never clash
-                                           silence_logs=logging.WARNING)
+                    cluster = local_cluster(max(1, n), silence_logs=logging.WARNING)
                     own_client = client = Client(cluster)
         report.n_workers = len(client.scheduler_info().get("workers", {}))
         log.info("running %d chunks on %d Dask workers (scheduler %s, dashboard %s)", len(missing),

@@ -71,9 +71,11 @@ class _Fused:
     """
 
     # Compilations retried after a failure before the eager fallback. Why: a trace can fail
-    # for a reason outside it (dynamo's "Global grad_mode state changed while dynamo tracing",
-    # seen once in a Dask worker) and then succeed; the eager fallback would give other last
-    # bits than the compiled kernel for the rest of the process.
+    # for a reason outside it and then succeed; the eager fallback would give other last bits
+    # than the compiled kernel for the rest of the process. The case seen: dynamo's "Global
+    # grad_mode state changed while dynamo tracing" in a Dask worker whose sampling profiler
+    # held a torch frame (the clusters this package starts run without it:
+    # aocompanion.data.generate.local_cluster).
     RETRIES = 1
 
     def __init__(self, fn: Callable, batched: tuple[int, ...]) -> None:

@@ -25,7 +25,7 @@ import xarray as xr
 import zarr
 
 from aocompanion.data.campaign import Campaign
-from aocompanion.data.generate import CampaignIncomplete, RandomWalkSimulator, generate
+from aocompanion.data.generate import CampaignIncomplete, RandomWalkSimulator, generate, local_cluster
 from aocompanion.data.store import CHUNK_ARRAYS, FLAG, StoreError, StoreMismatchError, create_or_resume, open_store
 from aocompanion.sim.config import preset
 from tests.helpers import REPO
@@ -52,13 +52,21 @@ class FailInWorker(RandomWalkSimulator):
 
 @pytest.fixture(scope="module")
 def client():
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
-    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0")
+    cluster = local_cluster(2)
     c = Client(cluster)
     yield c
     c.close()
     cluster.close()
+
+
+def test_cluster_workers_run_without_the_sampling_profiler(client):
+    """The module's cluster comes from ``local_cluster``, as ``generate``'s own does: its workers
+    have no profiler callback, whose held frames once left a task thread in grad mode and broke a
+    kernel's compilation (``local_cluster``'s docstring). A plain LocalCluster has one."""
+    profiling = client.run(lambda dask_worker: "profile" in dask_worker.periodic_callbacks)
+    assert len(profiling) == 2 and not any(profiling.values()), profiling
 
 
 @pytest.fixture(scope="module")
