@@ -123,8 +123,10 @@ def scan_gains(system, gains: Sequence[float], magnitudes: Sequence[float], r0_b
     if not (isinstance(max_batch, int) and max_batch >= 1):
         raise ValueError(f"max_batch = {max_batch!r} must be an integer >= 1")
     burn_in = cfg.loop.burn_in_frames if burn_in is None else int(burn_in)
+    if not (isinstance(steps, int) and 0 <= burn_in < steps):
+        raise ValueError(f"steps = {steps!r} must be an integer > burn_in = {burn_in}, the frames left out of "
+                         "the Strehl (default: the system's loop.burn_in_frames)")
     if params_factory is None:
-
         params_factory = SimParams.from_config
     first = int(seed_offset) + int(seed)
     # one row per (gain, magnitude, r0, sim), gain slowest

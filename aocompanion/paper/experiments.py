@@ -105,9 +105,11 @@ class ExperimentPreset:
             raise ValueError(f"switch_frame = {self.switch_frame} must be in [0, steps = {self.steps})")
         if self.psd_length_factor < 1:
             raise ValueError(f"psd_length_factor = {self.psd_length_factor} must be >= 1")
-        if self.gain_scan_sims < 1 or self.gain_scan_steps <= self.switch_frame:
-            raise ValueError(f"gain_scan_sims = {self.gain_scan_sims} must be >= 1 and gain_scan_steps = "
-                             f"{self.gain_scan_steps} > switch_frame = {self.switch_frame}")
+        # the scan's runs burn in over the system's own frames, not switch_frame: scan_gains
+        # checks gain_scan_steps against those, once it has the system
+        if self.gain_scan_sims < 1 or self.gain_scan_steps < 1:
+            raise ValueError(f"gain_scan_sims = {self.gain_scan_sims} and gain_scan_steps = "
+                             f"{self.gain_scan_steps} must be >= 1")
         if not self.gain_scan_gains or not all(0 < g < 2 for g in self.gain_scan_gains):
             raise ValueError(f"gain_scan_gains = {self.gain_scan_gains} must be gains in (0, 2)")
         if not 2 <= self.r0_sweep_wfs_pixels <= 64:

@@ -4,6 +4,7 @@ gain table lookup; (slow) a small scan on training seeds."""
 from __future__ import annotations
 
 import json
+import types
 
 import numpy as np
 import pytest
@@ -31,6 +32,13 @@ def test_table_lookup_nearest_magnitude_and_r0():
         PerSimulationIntegrator([0.3, 2.5])
     with pytest.raises(ValueError, match="r0_bins"):
         scan_gains(None, [0.3], [8.0], r0_bins=[-0.1])
+    # runs no longer than their burn-in would average the Strehl over no frame
+    cfg = types.SimpleNamespace(loop=types.SimpleNamespace(burn_in_frames=100), atmosphere=types.SimpleNamespace(r0_m=0.15))
+    system = types.SimpleNamespace(cfg=cfg)
+    with pytest.raises(ValueError, match="steps = 100 must be an integer > burn_in = 100"):
+        scan_gains(system, [0.3], [8.0], steps=100)
+    with pytest.raises(ValueError, match="steps = 50 must be an integer > burn_in = 60"):
+        scan_gains(system, [0.3], [8.0], steps=50, burn_in=60)
 
 
 def _scan(argmax: dict, gains=(0.15, 0.25, 0.35, 0.5), r0s=(0.15,)) -> xr.Dataset:

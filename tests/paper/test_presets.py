@@ -55,3 +55,5 @@ def test_the_gain_scan_covers_every_figure_magnitude_on_16_simulations():
         ExperimentPreset("x", n_sims=1, steps=200, gain_scan_gains=(0.5, 2.5))
     with pytest.raises(ValueError, match="gain_scan_sims = 0"):
         ExperimentPreset("x", n_sims=1, steps=200, gain_scan_sims=0)
+    with pytest.raises(ValueError, match="gain_scan_steps = 0 must be >= 1"):
+        ExperimentPreset("x", n_sims=1, steps=200, gain_scan_steps=0)
