@@ -265,16 +265,18 @@ def local_cluster(n_workers: int, **kwargs: Any):
     campaign runs need (any free dashboard port, so that two never clash), with the workers'
     sampling profiler off; ``kwargs`` go to ``LocalCluster``.
 
-    Why no profiler: every 10 ms it takes the stacks of the worker's task thread
-    (``sys._current_frames``) and keeps them while it walks them. When it catches torch's
-    ``_enter_inference_mode`` returning, the ``torch._C._InferenceMode`` guard that function made
-    stays alive in the held frame; it is then destroyed on the profiler's thread, not the task's,
-    so the task thread is left with grad mode on. Dynamo's compile wrapper calls that function
-    last before it checks the global state, so a compile of a hot-path kernel then failed with
-    "Global grad_mode state changed while dynamo tracing" (seen once in a campaign test; a
-    thread holding frames the same way left grad mode on in 29 of 200 000 calls). The kernels
-    retry a failed compile (:class:`aocompanion.sim.kernels._Fused`) for clusters started
-    elsewhere (``scheduler=``); set ``distributed.worker.profile.enabled: false`` there."""
+    Why no profiler, the likely cause of a compile failure seen once in a campaign test
+    ("Global grad_mode state changed while dynamo tracing"): every 10 ms the profiler takes the
+    task thread's stack (``sys._current_frames``) and holds it while it walks it. A frame held
+    while torch's ``_enter_inference_mode`` returns keeps the ``torch._C._InferenceMode`` guard
+    made there alive, and the guard is then destroyed on the profiler's thread, not the task's:
+    the task thread is left with grad mode on. Dynamo's compile wrapper calls that function last
+    before it checks the global state, so the compile fails. The mechanism is shown with a
+    thread that holds frames (grad mode left on after 29 of 200 000 calls); in a Dask worker the
+    event is rare (not reproduced in 1 488 compilations with the profiler sampling every 1 ms).
+    The kernels also retry a failed compile (:class:`aocompanion.sim.kernels._Fused`), which
+    covers clusters started elsewhere (``scheduler=``); set
+    ``distributed.worker.profile.enabled: false`` there."""
     import dask
     from distributed import LocalCluster
 
