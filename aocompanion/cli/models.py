@@ -67,6 +67,12 @@ def _table(entries: list[dict]) -> str:
             return "-"
         return f"{t['samples_seen']:,}" + (f" ({t['passes']:.1f})" if t.get("passes") is not None else "")
 
+    def ended(e):  # how training ended; a budget that ended it before convergence says so
+        stopped, t = e.get("stopped_by"), e.get("training") or {}
+        if t.get("converged") is False and stopped not in (None, "not converged"):
+            return f"{stopped}, not converged"
+        return cell(stopped)
+
     rows = [("name", "type", "kind", "parameters", "best/epochs", "samples (passes)", "best validation", "size",
              "ended")]
     def size(e):  # a malformed entry's size is the audit's to report, not the table's to crash on
@@ -74,7 +80,7 @@ def _table(entries: list[dict]) -> str:
         return _size(b) if isinstance(b, int) and not isinstance(b, bool) else "?"
 
     rows += [(str(e.get("name")), str(e.get("type")), cell(e.get("kind")), cell(e.get("parameters"), "{:,}"),
-              epochs(e), seen(e), val(e), size(e), cell(e.get("stopped_by"))) for e in entries]
+              epochs(e), seen(e), val(e), size(e), ended(e)) for e in entries]
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     right = {3, 4, 5, 6, 7}  # numbers
     return "\n".join("  ".join(c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))

@@ -29,12 +29,15 @@ import xarray as xr
 from aocompanion.artefacts import paths
 from aocompanion.models.weights import load_checkpoint
 from aocompanion.paper import controllers as registry, headline_points
+from aocompanion.train.trainer import CONVERGED_PASSES
 from aocompanion.zoo import shipped
 
 log = logging.getLogger(__name__)
 
 CARD = shipped.CARD
-CONVERGED = ("plateau", "passes budget")  # the manifest's stopped_by of a run that converged
+# the manifest's stopped_by of a run that converged, for entries without a training record
+# (those with one say it themselves: training.converged, zoo.shipped)
+CONVERGED = ("plateau",)
 POINT_TEXT = {"mag16": "magnitude 16, Table-1 winds", "mag8_winds5": "magnitude 8, winds × 5"}
 RECIPE = (("lr", "learning rate"), ("batch_size", "batch"), ("prior", "adversarial prior"), ("gamma", "prior weight γ"),
           ("loss", "objective"), ("select_on", "selected on"), ("precision", "precision"), ("seed", "seed"),
@@ -42,7 +45,7 @@ RECIPE = (("lr", "learning rate"), ("batch_size", "batch"), ("prior", "adversari
 
 
 CONVERGENCE_RULE = ("a plateau of the validation mirror error after a learning-rate decay, or a budget of "
-                    "at least 8 passes")
+                    f"at least {CONVERGED_PASSES:g} passes")
 FINE_TUNE_RULE = "at least 1 000 updates or a plateau, validated on at least 32 held-out closed loops"
 
 
@@ -71,6 +74,17 @@ def _epochs(e: dict) -> str:
     if done is not None and kept is not None and done != kept:
         return f"{done} epochs, kept epoch {kept} (the best on the selection score)"
     return f"{done if done is not None else kept} epochs"
+
+
+def _budget_end(record: dict) -> str:
+    """For a run its passes budget ended: the budget and where the plateau rule stood then."""
+    rule = record.get("plateau_rule")
+    if record.get("ended_by") != "passes" or not rule:
+        return ""
+    budget = (record.get("recipe") or {}).get("max_passes")
+    return (f" (a budget of {budget:g} passes; the plateau rule had made {rule['lr_decays']} of "
+            f"{rule['max_lr_decays']} learning-rate decays and seen {rule['epochs_since_improvement']} "
+            f"epochs since its last counted improvement or decay)" if budget is not None else "")
 
 
 def card_path(preset: str) -> Path:
@@ -146,7 +160,8 @@ def network_card(e: dict, ol: xr.Dataset | None = None, hp: xr.Dataset | None = 
     n_valid = int(ck["mask"].sum()) if "mask" in ck else data.get("n_valid_subapertures", "?")
     n_train = data.get("n_samples")
     stopped = e.get("stopped_by", "not recorded")
-    converged = stopped in CONVERGED or (e.get("training") or {}).get("converged") is True
+    record = e.get("training") or {}
+    converged = record["converged"] is True if "converged" in record else stopped in CONVERGED
     camp = e.get("campaign") or {}
     lines = [f"## `{e['name']}`" + (f": {reg.label}" if reg else ""), ""]
     lines += ["| | |", "|---|---|",
@@ -165,6 +180,7 @@ def network_card(e: dict, ol: xr.Dataset | None = None, hp: xr.Dataset | None = 
               + (f"; {samples:,} samples seen ({how})" if samples is not None and not e.get("fine_tune") else "")
               + (f", {samples / n_train:.2f} passes over the training split" if samples and n_train
                  and not e.get("fine_tune") else "")
+              + _budget_end(record)
               + f"; {'converged' if converged else '**not converged**'} "
               f"(the rule: {FINE_TUNE_RULE if e.get('fine_tune') else CONVERGENCE_RULE}) |",
               f"| code | commit {e.get('code_commit') or 'not recorded'}"

@@ -961,6 +961,12 @@ class Trainer(TrainingRun):
         return p if p.exists() else None
 
 
+# The fewest passes over the training split a budget must allow for a run it ends to count as
+# converged; a run ended by a smaller budget (the medium ConvLSTMs' 3 passes, set by their cost)
+# converged only if it also met the plateau rule (zoo.shipped records it, the model cards say it).
+CONVERGED_PASSES = 8.0
+
+
 def plateau_schedule(scores: list[float], patience: int | None, min_improvement: float = 0.0,
                      max_decays: int = 0) -> tuple[int, int, bool]:
     """Replay of the plateau rule over per-epoch scores (lower is better).

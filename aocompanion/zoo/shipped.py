@@ -75,6 +75,7 @@ from aocompanion.models.weights import (
     save_checkpoint,
 )
 from aocompanion.train.run import read_metrics_csv
+from aocompanion.train.trainer import CONVERGED_PASSES, plateau_schedule
 
 log = logging.getLogger(__name__)
 
@@ -545,10 +546,12 @@ RECIPE_KEYS = ("loss", "lr", "batch_size", "gamma", "prior", "prior_real", "l1_r
 def _training_record(best: Path, ck: dict) -> dict | None:
     """``training``: how an open-loop run that records it ended, from the run's last.pt beside
     ``best`` (best.pt is written mid-run): ``ended_by`` (``plateau`` | ``passes`` | ``epochs`` |
-    None: stopped from outside, not converged), ``converged`` (a plateau, or the passes budget
-    spent), ``samples_seen``, ``passes`` over the training split, ``select_on`` and the best
-    score (``best_val_mirror_nm`` or ``best_val_l1``), the ``recipe`` and the CPU of every
-    sitting. None for checkpoints of trainers before these were recorded."""
+    None: stopped from outside, not converged), ``converged`` (a plateau, or a passes budget of
+    at least ``CONVERGED_PASSES`` spent), ``samples_seen``, ``passes`` over the training split,
+    ``select_on`` and the best score (``best_val_mirror_nm`` or ``best_val_l1``), ``plateau_rule``
+    (its state at the end, replayed from the run's scores: learning-rate decays made of those
+    allowed, epochs since the last counted improvement, of the patience), the ``recipe`` and
+    the CPU of every sitting. None for checkpoints of trainers before these were recorded."""
 
     last_path = best.parent / "last.pt"
     last = load_checkpoint(last_path) if last_path.is_file() and last_path != best else ck
@@ -557,13 +560,21 @@ def _training_record(best: Path, ck: dict) -> dict | None:
     tc = last.get("train_config") or {}
     n_train = (last.get("data") or {}).get("n_samples")
     ended = last.get("ended_by")
+    select = last["select_on"]
+    scores = [float(r[select]) for r in last.get("history_rows") or [] if r.get(select) is not None]
+    decays, since, reached = plateau_schedule(scores, tc.get("patience"), tc.get("min_improvement", 0.0),
+                                              tc.get("lr_decays", 0))
+    budget = tc.get("max_passes")
     return {
         "ended_by": ended,
-        "converged": ended in ("plateau", "passes"),
+        "converged": ended == "plateau" or (ended == "passes" and budget is not None
+                                            and float(budget) >= CONVERGED_PASSES),
         "samples_seen": int(last["samples_seen"]),
         "passes": round(last["samples_seen"] / n_train, 3) if n_train else None,
         "select_on": last["select_on"],
         f"best_{last['select_on']}": _finite_or_none(last.get("best_val")),
+        "plateau_rule": {"lr_decays": decays, "max_lr_decays": tc.get("lr_decays", 0), "epochs_since_improvement": since,
+                         "patience": tc.get("patience"), "reached": reached},
         "recipe": {k: tc[k] for k in RECIPE_KEYS if k in tc},
         "sittings": [{k: r.get(k) for k in ("started_utc", "cpu", "threads", "world_size", "samples_seen")}
                      for r in last.get("sittings") or []],

@@ -253,6 +253,32 @@ def test_reshipping_replaces_the_entry_and_drops_its_stale_files(home, trained, 
     assert shipped.verify("smoke/dense") == home / "weights" / "smoke" / "dense.pt"
 
 
+@pytest.mark.parametrize("budget, converged", [(3.0, False), (8.0, True)])
+def test_a_passes_budget_counts_as_converged_only_from_eight_passes(home, trained, tmp_path, capsys, budget,
+                                                                     converged):
+    """A run its passes budget ended converged only if the budget allowed CONVERGED_PASSES
+    (8) passes: a smaller budget (the medium ConvLSTMs' 3) ends a run the plateau rule has not
+    judged. The record carries where that rule stood, replayed from the run's scores."""
+    from aocompanion.models.weights import save_checkpoint
+    from aocompanion.paper.model_cards import _budget_end
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    last = load_checkpoint(run / "last.pt")
+    last["ended_by"] = "passes"
+    last["train_config"] = {**last["train_config"], "max_passes": budget, "patience": 5, "lr_decays": 2}
+    save_checkpoint(run / "last.pt", last)
+    t = shipped.ship("smoke/dense", run)["training"]
+    assert t["ended_by"] == "passes" and t["converged"] is converged
+    assert t["plateau_rule"] == {"lr_decays": 0, "max_lr_decays": 2, "epochs_since_improvement": 0, "patience": 5,
+                                 "reached": False}
+    assert _budget_end(t) == (f" (a budget of {budget:g} passes; the plateau rule had made 0 of 2 learning-rate "
+                              "decays and seen 0 epochs since its last counted improvement or decay)")
+    assert _budget_end({**t, "ended_by": "plateau"}) == ""
+    table = _aoc(capsys, "models")[1]
+    assert ("passes budget, not converged" in table) is not converged and "passes budget" in table
+
+
 def test_campaign_is_read_from_the_store(home, tmp_path, trained):
     from aocompanion.data.presets import PRESETS
     from aocompanion.data.store import campaign_id, create_or_resume
