@@ -20,7 +20,8 @@
   (the RMS phase the prediction error leaves on the mirror, :mod:`aocompanion.train.mirror`;
   the L1 ranks predictors unlike the loop's Strehl), until it plateaus — no improvement of
   0.5 % in 5 epochs after two learning-rate decays on such plateaus — or 8 passes over the
-  training split were seen (3 for the ConvLSTM, whose steps cost several times more). The quick design (linear-predictor skip) is trained at the same
+  training split were seen, the ConvLSTM too (a 3-pass budget, tried first for its cost, ended
+  it still improving by ~1 % an epoch, with no learning-rate decay made). The quick design (linear-predictor skip) is trained at the same
   widths as a second pair (``aoc train --skip-from``, model names ``*_linskip``).
 - ``smoke``: tiny networks, 1 short epoch — seconds, for tests and notebook checks only.
 
@@ -123,11 +124,11 @@ PRESETS: dict[str, TrainPreset] = {
         # validation sees the curve often; the ConvLSTM's epochs are shorter because each step
         # costs more. Convergence (module docstring): a plateau of the validation mirror error
         # (no 0.5 % improvement in 5 epochs, after two learning-rate decays x0.2), or 8 passes
-        # over the training split (the ConvLSTM: 3); the epoch caps are never reached first.
+        # over the training split, the ConvLSTM too; the epoch caps are never reached first.
         # Validation on a fixed 6 000-sample subset (~1 500 per magnitude bin): ~1/5 of an
         # epoch's cost for the dense CNN.
         epochs=400, max_steps_per_epoch=1000, lstm_epochs=1000, lstm_max_steps_per_epoch=600,
-        patience=5, lr_decays=2, min_improvement=0.005, max_passes=8.0, lstm_max_passes=3.0, val_samples=6000,
+        patience=5, lr_decays=2, min_improvement=0.005, max_passes=8.0, lstm_max_passes=8.0, val_samples=6000,
     ),
     "paper": TrainPreset(
         "paper",

@@ -962,8 +962,8 @@ class Trainer(TrainingRun):
 
 
 # The fewest passes over the training split a budget must allow for a run it ends to count as
-# converged; a run ended by a smaller budget (the medium ConvLSTMs' 3 passes, set by their cost)
-# converged only if it also met the plateau rule (zoo.shipped records it, the model cards say it).
+# converged; a run a smaller budget ended (aoc train --max-passes) did not, as the plateau rule
+# had not judged it (zoo.shipped records it, the model cards and aoc models say it).
 CONVERGED_PASSES = 8.0
 
 

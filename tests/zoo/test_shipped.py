@@ -257,7 +257,7 @@ def test_reshipping_replaces_the_entry_and_drops_its_stale_files(home, trained, 
 def test_a_passes_budget_counts_as_converged_only_from_eight_passes(home, trained, tmp_path, capsys, budget,
                                                                      converged):
     """A run its passes budget ended converged only if the budget allowed CONVERGED_PASSES
-    (8) passes: a smaller budget (the medium ConvLSTMs' 3) ends a run the plateau rule has not
+    (8) passes: a smaller budget ends a run the plateau rule has not
     judged. The record carries where that rule stood, replayed from the run's scores."""
     from aocompanion.models.weights import save_checkpoint
     from aocompanion.paper.model_cards import _budget_end
