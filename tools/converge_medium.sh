@@ -25,10 +25,10 @@
 # The closed-loop stage fine-tunes, in the loop, the open-loop runs named in CLOSED_LOOP_FROM
 # (default "dense_noprior_l1 dense_noprior_mse dense_l1"; name the arms that won in open loop) into
 # RUNS/NAME_closed_loop, each only once its open-loop run has ended by a plateau or its passes
-# budget (PY, default python, reads that from the run's last.pt): 50 epochs of 20 updates,
-# validated on 32 held-out closed loops after each, at CLOSED_LOOP_LR (default 1e-5, the
-# fine-tune's own default; a fine-tune already started resumes at the rate it started with)
-# (docs/training.md).
+# budget (PY, default python, reads that from the run's last.pt), with the preset's fine-tune
+# settings (aocompanion.paper.presets: medium's 50 epochs of 20 updates, validated on 32
+# held-out closed loops after each, at 1e-5); CLOSED_LOOP_LR sets another learning rate (a
+# fine-tune already started resumes at the rate it started with) (docs/training.md).
 set -euo pipefail
 STORE=${STORE:-data/medium/campaign.zarr}
 RUNS=${RUNS:-training/medium}
@@ -37,11 +37,17 @@ AOC=${AOC:-aoc}
 LINEAR=${LINEAR:-weights/medium/linear.pt}
 CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-100}
 CLOSED_LOOP_FROM=${CLOSED_LOOP_FROM:-dense_noprior_l1 dense_noprior_mse dense_l1}
-CLOSED_LOOP_LR=${CLOSED_LOOP_LR:-1e-5}
+CLOSED_LOOP_LR=${CLOSED_LOOP_LR:-}
 SEED_ARM=${SEED_ARM:-dense_noprior_mse}
 PY=${PY:-python}
 PRESET=${PRESET:-medium}
 EXTRA=${EXTRA:-}
+
+# the preset's fine-tune settings, read once (the one registry: aocompanion.paper.presets)
+FINE_TUNE=$("$PY" -c 'import sys; from aocompanion.paper.presets import preset
+print(" ".join(preset(sys.argv[1]).fine_tune_options))' "$PRESET") \
+  || { echo "converge_medium: cannot read the fine-tune settings of PRESET=$PRESET with PY=$PY" >&2; exit 2; }
+[ -z "$CLOSED_LOOP_LR" ] || FINE_TUNE=$(sed "s/--lr [^ ]*/--lr $CLOSED_LOOP_LR/" <<< "$FINE_TUNE")
 
 [ -d "$STORE" ] || { echo "converge_medium: no campaign at STORE=$STORE (aoc dataset --preset medium --out $STORE)" >&2; exit 2; }
 mkdir -p "$RUNS"
@@ -80,7 +86,7 @@ EOF
     ;;
     closed-loop)
       for init in $CLOSED_LOOP_FROM; do
-        echo "${init}_closed_loop|--closed-loop --init $RUNS/$init --epochs 50 --updates-per-epoch 20 --val-sims 32 --lr $CLOSED_LOOP_LR"
+        echo "${init}_closed_loop|--closed-loop --init $RUNS/$init $FINE_TUNE"
       done
     ;;
     *) local all

@@ -461,9 +461,12 @@ CLOSED_LOOP_TRAINING = {
               "val_sims": 1, "val_steps": 130, "lr": 1e-4},
     "quick": {"models": ("dense",), "frames": 20, "settle_frames": 10, "updates_per_epoch": 20, "sims": 4,
               "epochs": 5, "val_sims": 8, "val_steps": 300, "lr": 3e-5},
-    # quick's 100 updates: ~5 s each at paper width on one core (results/bench/closed_loop.json)
+    # to convergence as docs/training.md defines it: >= 1 000 updates (~5 s each at paper width on
+    # one core, results/bench/closed_loop.json), validated on >= 32 held-out loops (8 swung by
+    # +-0.02 from epoch to epoch); 1e-5, as the first converged network's fine-tune at 3e-5 swung
+    # by +-0.01 (tools/converge_medium.sh runs these)
     "medium": {"models": ("dense", "dense_noprior"), "frames": 20, "settle_frames": 10, "updates_per_epoch": 20,
-               "sims": 4, "epochs": 5, "val_sims": 8, "val_steps": 300, "lr": 3e-5},
+               "sims": 4, "epochs": 50, "val_sims": 32, "val_steps": 300, "lr": 1e-5},
     "paper": {"models": ("dense", "dense_noprior", "lstm", "lstm_noprior"), "frames": 20, "settle_frames": 10,
               "updates_per_epoch": 50, "sims": 8, "epochs": 10, "val_sims": 16, "val_steps": 500, "lr": 3e-5},
 }

@@ -49,6 +49,16 @@ class Preset:
     shipped: tuple[str, ...] = ()
 
     @property
+    def fine_tune_options(self) -> list[str]:
+        """The closed-loop fine-tune's ``aoc train --closed-loop`` options (``closed_loop`` less
+        its ``models``), as ``20_closed_loop_training`` and ``tools/converge_medium.sh`` pass them."""
+        out = []
+        for k, v in self.closed_loop.items():
+            if k != "models":
+                out += [f"--{k.replace('_', '-')}", str(v)]
+        return out
+
+    @property
     def ships_weights(self) -> bool:
         return bool(self.shipped)
 

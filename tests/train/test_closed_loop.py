@@ -140,15 +140,17 @@ def test_aoc_train_closed_loop_fine_tunes_and_resumes(campaign, tmp_path, capsys
 
 @pytest.mark.parametrize("preset_name", ["smoke", "quick", "medium", "paper"])
 def test_every_presets_closed_loop_settings_are_valid_cli_options(preset_name):
-    """20_closed_loop_training turns experiments.CLOSED_LOOP_TRAINING into aoc train options."""
+    """20_closed_loop_training and tools/converge_medium.sh pass the preset's fine-tune settings
+    (experiments.CLOSED_LOOP_TRAINING) as aoc train options, Preset.fine_tune_options: each
+    setting arrives as itself."""
     from aocompanion.cli import build_parser
     from aocompanion.paper.experiments import CLOSED_LOOP_TRAINING
+    from aocompanion.paper.presets import preset
 
     settings = {k: v for k, v in CLOSED_LOOP_TRAINING[preset_name].items() if k != "models"}
-    argv = ["train", "--closed-loop", "--init", "x", "--out", "y"]
-    for k, v in settings.items():
-        argv += [f"--{k.replace('_', '-')}", str(v)]
+    argv = ["train", "--closed-loop", "--init", "x", "--out", "y", *preset(preset_name).fine_tune_options]
     args = build_parser().parse_args(argv)
+    assert {k: getattr(args, k) for k in settings} == settings
     ClosedLoopConfig(frames=args.frames, settle_frames=args.settle_frames, batch=args.sims,
                      updates_per_epoch=args.updates_per_epoch, epochs=args.epochs, lr=args.lr,
                      val_sims=args.val_sims, val_steps=args.val_steps, switch_frame=args.switch_frame)
