@@ -8,9 +8,10 @@ writes the chunk to the store (data first, then its hashes, done flag last; see
 
 Tasks run on a ``dask.distributed`` cluster: by default a ``LocalCluster`` of one single-threaded
 worker process per core (torch is also limited to one thread per task, so the workers do not
-oversubscribe the cores; :func:`local_cluster`, which also turns the workers' profiler off); ``scheduler=ADDRESS`` sends the same tasks to an existing cluster
-(whose workers must see ``path``, e.g. on a shared file system); ``workers=0`` runs the chunks in
-this process, one after the other.
+oversubscribe the cores), without the workers' sampling profiler (:func:`local_cluster`);
+``scheduler=ADDRESS`` sends the same tasks to an existing cluster (whose workers must see
+``path``, e.g. on a shared file system); ``workers=0`` runs the chunks in this process, one after
+the other.
 
 Reproducibility: every chunk runs with one torch thread (``torch_threads=1``), in a Dask worker
 and in this process alike, and the thread-sensitive factorisations (the calibration's SVD and

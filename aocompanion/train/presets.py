@@ -21,8 +21,9 @@
   the L1 ranks predictors unlike the loop's Strehl), until it plateaus — no improvement of
   0.5 % in 5 epochs after two learning-rate decays on such plateaus — or 8 passes over the
   training split were seen, the ConvLSTM too (a 3-pass budget, tried first for its cost, ended
-  it still improving by ~1 % an epoch, with no learning-rate decay made). The quick design (linear-predictor skip) is trained at the same
-  widths as a second pair (``aoc train --skip-from``, model names ``*_linskip``).
+  it still improving by ~1 % an epoch, with no learning-rate decay made). The quick design
+  (linear-predictor skip) is trained at the same widths as a second pair (``aoc train
+  --skip-from``, model names ``*_linskip``).
 - ``smoke``: tiny networks, 1 short epoch — seconds, for tests and notebook checks only.
 
 ``linear_skip`` (quick and smoke): the networks' skip connection is the linear MMSE predictor

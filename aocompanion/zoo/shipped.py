@@ -573,8 +573,8 @@ def _training_record(best: Path, ck: dict) -> dict | None:
         "passes": round(last["samples_seen"] / n_train, 3) if n_train else None,
         "select_on": last["select_on"],
         f"best_{last['select_on']}": _finite_or_none(last.get("best_val")),
-        "plateau_rule": {"lr_decays": decays, "max_lr_decays": tc.get("lr_decays", 0), "epochs_since_improvement": since,
-                         "patience": tc.get("patience"), "reached": reached},
+        "plateau_rule": {"lr_decays": decays, "max_lr_decays": tc.get("lr_decays", 0),
+                         "epochs_since_improvement": since, "patience": tc.get("patience"), "reached": reached},
         "recipe": {k: tc[k] for k in RECIPE_KEYS if k in tc},
         "sittings": [{k: r.get(k) for k in ("started_utc", "cpu", "threads", "world_size", "samples_seen")}
                      for r in last.get("sittings") or []],

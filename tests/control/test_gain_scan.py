@@ -33,7 +33,8 @@ def test_table_lookup_nearest_magnitude_and_r0():
     with pytest.raises(ValueError, match="r0_bins"):
         scan_gains(None, [0.3], [8.0], r0_bins=[-0.1])
     # runs no longer than their burn-in would average the Strehl over no frame
-    cfg = types.SimpleNamespace(loop=types.SimpleNamespace(burn_in_frames=100), atmosphere=types.SimpleNamespace(r0_m=0.15))
+    cfg = types.SimpleNamespace(loop=types.SimpleNamespace(burn_in_frames=100),
+                                atmosphere=types.SimpleNamespace(r0_m=0.15))
     system = types.SimpleNamespace(cfg=cfg)
     with pytest.raises(ValueError, match="steps = 100 must be an integer > burn_in = 100"):
         scan_gains(system, [0.3], [8.0], steps=100)
