@@ -10,6 +10,8 @@
 #                                             (dense_l1, lstm_l1, ...), to put them first
 #   tools/converge_medium.sh ship             ship every finished run (aoc ship) under the
 #                                             name the figures know it by, then the model cards
+#   tools/converge_medium.sh list [STAGE|RUN ...]  the runs those would start, "name|arguments"
+#                                             a line, in order, without running anything
 #
 # Runs are taken in the order given, a run named twice (by itself and in its stage) only once.
 # Environment: STORE (the medium campaign, default data/medium/campaign.zarr; make it with
@@ -154,5 +156,11 @@ if [ "${stages[0]}" = ship ]; then
   [ ${#stages[@]} -eq 1 ] || { echo "converge_medium: ship takes no other stage" >&2; exit 2; }
   ship; exit
 fi
+list=0
+if [ "${stages[0]}" = list ]; then
+  list=1; stages=("${stages[@]:1}")
+  [ ${#stages[@]} -gt 0 ] || stages=(open-loop)
+fi
 lines=$(for s in "${stages[@]}"; do stage "$s" || exit 2; done) || exit 2
+if [ $list = 1 ]; then awk -F'|' '!seen[$1]++' <<< "$lines"; exit; fi
 awk -F'|' '!seen[$1]++' <<< "$lines" | xargs -d '\n' -P "$JOBS" -I{} bash -c 'one "$@"' _ {}

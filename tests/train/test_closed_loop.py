@@ -156,6 +156,33 @@ def test_every_presets_closed_loop_settings_are_valid_cli_options(preset_name):
                      val_sims=args.val_sims, val_steps=args.val_steps, switch_frame=args.switch_frame)
 
 
+def test_the_convergence_script_fine_tunes_with_the_presets_settings(tmp_path):
+    """tools/converge_medium.sh lists the runs it would start: its fine-tunes carry the medium
+    preset's settings (Preset.fine_tune_options), CLOSED_LOOP_LR replacing the learning rate
+    only, and a run named alone its stage's arguments."""
+    import os
+    import subprocess
+    import sys
+
+    from aocompanion.paper.presets import preset
+    from tests.helpers import REPO
+
+    def listed(*argv, **env):
+        out = subprocess.run(["bash", str(REPO / "tools" / "converge_medium.sh"), "list", *argv], check=True,
+                             capture_output=True, text=True, cwd=tmp_path,
+                             env={**os.environ, "STORE": str(tmp_path), "PY": sys.executable, **env}).stdout
+        return dict(line.split("|", 1) for line in out.splitlines())
+
+    opts = " ".join(preset("medium").fine_tune_options)
+    runs = listed("closed-loop")
+    assert list(runs) == ["dense_noprior_l1_closed_loop", "dense_noprior_mse_closed_loop", "dense_l1_closed_loop"]
+    assert runs["dense_l1_closed_loop"] == f"--closed-loop --init training/medium/dense_l1 {opts}"
+    assert "--epochs 50 " in opts and "--val-sims 32 " in opts
+    slower = listed("closed-loop", CLOSED_LOOP_LR="3e-5")["dense_l1_closed_loop"]
+    assert slower == runs["dense_l1_closed_loop"].replace("--lr 1e-05", "--lr 3e-5") != runs["dense_l1_closed_loop"]
+    assert listed("lstm_l1") == {"lstm_l1": "--model lstm --loss l1 --compile"}
+
+
 def test_bench_closed_loop_quick_reports_time_and_memory():
     from aocompanion.bench.closed_loop import bench_closed_loop
 
