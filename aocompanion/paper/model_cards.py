@@ -29,6 +29,7 @@ import xarray as xr
 from aocompanion.artefacts import paths
 from aocompanion.models.weights import load_checkpoint
 from aocompanion.paper import controllers as registry, headline_points
+from aocompanion.train.closed_loop import CONVERGED_UPDATES, CONVERGED_VAL_SIMS, fine_tune_converged
 from aocompanion.train.trainer import CONVERGED_PASSES
 from aocompanion.zoo import shipped
 
@@ -46,7 +47,8 @@ RECIPE = (("lr", "learning rate"), ("batch_size", "batch"), ("prior", "adversari
 
 CONVERGENCE_RULE = ("a plateau of the validation mirror error after a learning-rate decay, or a budget of "
                     f"at least {CONVERGED_PASSES:g} passes")
-FINE_TUNE_RULE = "at least 1 000 updates or a plateau, validated on at least 32 held-out closed loops"
+FINE_TUNE_RULE = (f"at least {CONVERGED_UPDATES:,} updates (a fine-tune has no plateau rule), ".replace(",", " ", 1)
+                  + f"validated on at least {CONVERGED_VAL_SIMS} held-out closed loops")
 
 
 def _yes(v) -> str:
@@ -160,8 +162,11 @@ def network_card(e: dict, ol: xr.Dataset | None = None, hp: xr.Dataset | None = 
     n_valid = int(ck["mask"].sum()) if "mask" in ck else data.get("n_valid_subapertures", "?")
     n_train = data.get("n_samples")
     stopped = e.get("stopped_by", "not recorded")
-    record = e.get("training") or {}
-    converged = record["converged"] is True if "converged" in record else stopped in CONVERGED
+    record, ft = e.get("training") or {}, e.get("fine_tune")
+    if ft is not None:
+        converged = fine_tune_converged(ft.get("config") or {}, len(ft.get("val_strehl_k") or []) - 1)
+    else:
+        converged = record["converged"] is True if "converged" in record else stopped in CONVERGED
     camp = e.get("campaign") or {}
     lines = [f"## `{e['name']}`" + (f": {reg.label}" if reg else ""), ""]
     lines += ["| | |", "|---|---|",

@@ -55,6 +55,19 @@ log = logging.getLogger(__name__)
 
 METRICS = ("epoch", "updates", "train_loss", "train_strehl_marechal", "val_strehl_k", "seconds")
 
+# A fine-tune counts as converged when it ran at least CONVERGED_UPDATES updates and was scored on
+# at least CONVERGED_VAL_SIMS held-out closed loops: 8 swung by +-0.02 K Strehl from epoch to
+# epoch, more than the differences it selects on (docs/training.md). It has no plateau rule.
+CONVERGED_UPDATES = 1000
+CONVERGED_VAL_SIMS = 32
+
+
+def fine_tune_converged(config: dict, epochs_done: int) -> bool:
+    """Whether a fine-tune of ``ClosedLoopConfig`` fields ``config`` (a dict, as checkpoints and
+    the manifest hold it) that ran ``epochs_done`` epochs meets the rule above."""
+    updates = int(epochs_done) * int(config.get("updates_per_epoch") or 0)
+    return updates >= CONVERGED_UPDATES and int(config.get("val_sims") or 0) >= CONVERGED_VAL_SIMS
+
 
 @dataclass(frozen=True)
 class ClosedLoopConfig:

@@ -156,6 +156,16 @@ def test_every_presets_closed_loop_settings_are_valid_cli_options(preset_name):
                      val_sims=args.val_sims, val_steps=args.val_steps, switch_frame=args.switch_frame)
 
 
+def test_a_fine_tune_converged_from_1000_updates_on_32_validation_loops():
+    """The fine-tune's rule (docs/training.md): >= 1 000 updates, scored on >= 32 held-out loops."""
+    from aocompanion.train.closed_loop import fine_tune_converged
+
+    assert fine_tune_converged({"updates_per_epoch": 20, "val_sims": 32}, 50)
+    assert not fine_tune_converged({"updates_per_epoch": 20, "val_sims": 32}, 49)  # 980 updates
+    assert not fine_tune_converged({"updates_per_epoch": 20, "val_sims": 8}, 50)  # too few loops to select on
+    assert not fine_tune_converged({}, 50)
+
+
 def test_the_convergence_script_fine_tunes_with_the_presets_settings(tmp_path):
     """tools/converge_medium.sh lists the runs it would start: its fine-tunes carry the medium
     preset's settings (Preset.fine_tune_options), CLOSED_LOOP_LR replacing the learning rate
