@@ -15,16 +15,14 @@ from pathlib import Path
 
 from aocompanion.models.weights import load_checkpoint
 from aocompanion.train.run import read_metrics_csv
-from aocompanion.train.trainer import mirror_bin_columns, plateau_schedule
+from aocompanion.train.trainer import checkpoint_schedule, mirror_bin_columns
 
 
 def open_loop_line(name: str, ck: dict) -> str:
     tc = ck.get("train_config") or {}
     rows = ck.get("history_rows") or []
     select = ck.get("select_on", "val_l1")
-    scores = [float(r[select]) for r in rows if select in r]
-    decays, since, _ = plateau_schedule(scores, tc.get("patience"), tc.get("min_improvement", 0.0),
-                                        tc.get("lr_decays", 0))
+    decays, since, _ = checkpoint_schedule(ck)
     n = (ck.get("data") or {}).get("n_samples")
     passes = f"{ck['samples_seen'] / n:.2f}" if n else "?"
     best = min(rows, key=lambda r: r.get(select, float("inf"))) if rows else {}

@@ -36,9 +36,6 @@ from aocompanion.zoo import shipped
 log = logging.getLogger(__name__)
 
 CARD = shipped.CARD
-# the manifest's stopped_by of a run that converged, for entries without a training record
-# (those with one say it themselves: training.converged, zoo.shipped)
-CONVERGED = ("plateau",)
 POINT_TEXT = {"mag16": "magnitude 16, Table-1 winds", "mag8_winds5": "magnitude 8, winds × 5"}
 RECIPE = (("lr", "learning rate"), ("batch_size", "batch"), ("prior", "adversarial prior"), ("gamma", "prior weight γ"),
           ("loss", "objective"), ("select_on", "selected on"), ("precision", "precision"), ("seed", "seed"),
@@ -166,7 +163,9 @@ def network_card(e: dict, ol: xr.Dataset | None = None, hp: xr.Dataset | None = 
     if ft is not None:
         converged = fine_tune_converged(ft.get("config") or {}, len(ft.get("val_strehl_k") or []) - 1)
     else:
-        converged = record["converged"] is True if "converged" in record else stopped in CONVERGED
+        # an entry without a training record (shipped before runs recorded how they ended) had
+        # no plateau rule to meet: zoo.shipped._training_end calls it early-stopped or not converged
+        converged = record.get("converged") is True
     camp = e.get("campaign") or {}
     lines = [f"## `{e['name']}`" + (f": {reg.label}" if reg else ""), ""]
     lines += ["| | |", "|---|---|",

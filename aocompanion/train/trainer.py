@@ -906,23 +906,18 @@ class Trainer(TrainingRun):
         self.epoch += 1
         self.position = 0
         self.partial = self._zero_sums()
-        score = self._score(row)
+        score = epoch_score(row, self.select_on)
         improved = score < self.best_val
         if improved:
             self.best_val = score
         self.commit_epoch(improved)
 
-    def _score(self, row: dict[str, float]) -> float:
-        """An epoch's selection score: its validation ``select_on``, else its training L1."""
-        v = row.get(self.select_on, math.nan)
-        return v if math.isfinite(v) else row["train_l1"]
-
     def schedule(self) -> tuple[int, int, bool]:
         """(learning-rate decays made, epochs since the last counted improvement, plateau
         reached), replayed from the metrics history (:func:`plateau_schedule`)."""
         cfg = self.config
-        return plateau_schedule([self._score(r) for r in self.history_rows], cfg.patience, cfg.min_improvement,
-                                cfg.lr_decays)
+        return plateau_schedule([epoch_score(r, self.select_on) for r in self.history_rows], cfg.patience,
+                                cfg.min_improvement, cfg.lr_decays)
 
     def lr_now(self) -> float:
         """The learning rate of the next epoch: the configured one after the plateau decays so far."""
@@ -965,6 +960,20 @@ class Trainer(TrainingRun):
 # converged; a run a smaller budget ended (aoc train --max-passes) did not, as the plateau rule
 # had not judged it (zoo.shipped records it, the model cards and aoc models say it).
 CONVERGED_PASSES = 8.0
+
+
+def epoch_score(row: dict[str, float], select_on: str) -> float:
+    """An epoch's selection score: its validation ``select_on``, else its training L1."""
+    v = row.get(select_on, math.nan)
+    return v if math.isfinite(v) else row["train_l1"]
+
+
+def checkpoint_schedule(ck: dict) -> tuple[int, int, bool]:
+    """:func:`plateau_schedule` of a trainer checkpoint (its ``history_rows``, ``select_on`` and
+    ``train_config``), replayed as the trainer replays it on resume."""
+    tc = ck.get("train_config") or {}
+    scores = [epoch_score(r, ck.get("select_on", "val_l1")) for r in ck.get("history_rows") or []]
+    return plateau_schedule(scores, tc.get("patience"), tc.get("min_improvement", 0.0), tc.get("lr_decays", 0))
 
 
 def plateau_schedule(scores: list[float], patience: int | None, min_improvement: float = 0.0,

@@ -75,7 +75,7 @@ from aocompanion.models.weights import (
     save_checkpoint,
 )
 from aocompanion.train.run import read_metrics_csv
-from aocompanion.train.trainer import CONVERGED_PASSES, plateau_schedule
+from aocompanion.train.trainer import CONVERGED_PASSES, checkpoint_schedule
 
 log = logging.getLogger(__name__)
 
@@ -560,10 +560,7 @@ def _training_record(best: Path, ck: dict) -> dict | None:
     tc = last.get("train_config") or {}
     n_train = (last.get("data") or {}).get("n_samples")
     ended = last.get("ended_by")
-    select = last["select_on"]
-    scores = [float(r[select]) for r in last.get("history_rows") or [] if r.get(select) is not None]
-    decays, since, reached = plateau_schedule(scores, tc.get("patience"), tc.get("min_improvement", 0.0),
-                                              tc.get("lr_decays", 0))
+    decays, since, reached = checkpoint_schedule(last)
     budget = tc.get("max_passes")
     return {
         "ended_by": ended,
@@ -786,8 +783,9 @@ def install(preset: str, models_dir: str | os.PathLike | None = None, *, overwri
 
     Every shipped file is verified before anything is copied, and a destination holding the
     same bytes is left as it is. A destination holding what an earlier install put there
-    (``<models>/installed.json``, :data:`INSTALLED_RECORD`: each installed file's sha256) is updated to the shipped file
-    now in the manifest, so a checkout that pulls new weights installs them. A destination
+    (``<models>/installed.json``, :data:`INSTALLED_RECORD`: each installed file's sha256) is
+    updated to the shipped file now in the manifest, so a checkout that pulls new weights
+    installs them. A destination
     holding other bytes (e.g. a model trained here) is refused with FileExistsError unless
     ``overwrite``. An installed last.pt holds no training state: ``aoc train --resume``
     refuses it, clearly.
