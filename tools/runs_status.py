@@ -15,7 +15,7 @@ from pathlib import Path
 
 from aocompanion.models.weights import load_checkpoint
 from aocompanion.train.run import read_metrics_csv
-from aocompanion.train.trainer import checkpoint_schedule, mirror_bin_columns
+from aocompanion.train.trainer import checkpoint_schedule, epoch_score, mirror_bin_columns
 
 
 def open_loop_line(name: str, ck: dict) -> str:
@@ -25,7 +25,7 @@ def open_loop_line(name: str, ck: dict) -> str:
     decays, since, _ = checkpoint_schedule(ck)
     n = (ck.get("data") or {}).get("n_samples")
     passes = f"{ck['samples_seen'] / n:.2f}" if n else "?"
-    best = min(rows, key=lambda r: r.get(select, float("inf"))) if rows else {}
+    best = min(rows, key=lambda r: epoch_score(r, select)) if rows else {}  # as the trainer scores
     keys = mirror_bin_columns([best])
     bins = "/".join(f"{best[k]:.1f}" for k in keys) or "-"
     lr = rows[-1]["lr"] if rows else tc.get("lr")
