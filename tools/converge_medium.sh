@@ -21,6 +21,9 @@
 # *_linskip networks start from, default the shipped weights/medium/linear.pt),
 # PRESET (default medium) and EXTRA (more aoc open-loop train arguments), e.g. to try the script
 # in seconds: PRESET=smoke EXTRA="--paper-skip --epochs 2" on a smoke campaign.
+# PRECISION (default fp32) is the open-loop runs' arithmetic, pinned rather than aoc train's
+# "auto": the sittings draw CPUs with and without bf16 units, a run resumes only in the
+# precision it started in, and every medium run so far is fp32.
 # The seeds stage trains the run named in SEED_ARM (default dense_noprior_mse; name the arm
 # that won in open loop) again with training seeds 1 and 2, as NAME_seed1 and NAME_seed2, for
 # the spread that training itself adds.
@@ -42,6 +45,7 @@ CLOSED_LOOP_FROM=${CLOSED_LOOP_FROM:-dense_noprior_l1 dense_noprior_mse dense_l1
 CLOSED_LOOP_LR=${CLOSED_LOOP_LR:-}
 SEED_ARM=${SEED_ARM:-dense_noprior_mse}
 PY=${PY:-python}
+PRECISION=${PRECISION:-fp32}
 PRESET=${PRESET:-medium}
 EXTRA=${EXTRA:-}
 
@@ -142,13 +146,13 @@ print(torch.load(sys.argv[1], map_location="cpu", weights_only=False)["train_con
       OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $AOC --verbose train --out "$RUNS/$name" --resume-if-present --no-progress $args
     else
       OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $AOC --verbose train --preset "$PRESET" --data "$STORE" --out "$RUNS/$name" \
-        --resume-if-present --no-progress --checkpoint-every "$CHECKPOINT_EVERY" $args $EXTRA
+        --resume-if-present --no-progress --checkpoint-every "$CHECKPOINT_EVERY" --precision "$PRECISION" $args $EXTRA
     fi
   } >> "$RUNS/$name.log" 2>&1 && echo "$name: done ($(tail -1 "$RUNS/$name.log"))" \
     || echo "$name: stopped, rc $? (see $RUNS/$name.log)"
 }
 export -f one finished
-export STORE RUNS AOC CHECKPOINT_EVERY PRESET EXTRA PY
+export STORE RUNS AOC CHECKPOINT_EVERY PRECISION PRESET EXTRA PY
 
 stages=("$@")
 [ ${#stages[@]} -gt 0 ] || stages=(open-loop)
