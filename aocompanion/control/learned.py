@@ -150,25 +150,73 @@ class DenseController(_LearnedController):
 
 
 class LSTMController(_LearnedController):
-    """ConvLSTM in the loop: one ``step`` per frame with the state carried between calls
-    (zero state after ``reset``)."""
+    """ConvLSTM in the loop.
 
-    def __init__(self, model: ConvLSTMPredictor, scale_arcsec: float, name: str = "lstm", **runtime) -> None:
+    memory : how the network's state spans the run.
+
+        ``"window"`` (default): every frame the network runs over the last ``history`` frames
+        (``model.config.history``, the length of the sequences it was trained on) from the zero
+        state, and its prediction after the newest one is the command's. That is the function
+        training fitted: the paper's recipe (and ``train.trainer``) scores one prediction after
+        20 frames from a zero state, so after another number of frames the state is one the
+        network never learned to read. Measured on the medium ConvLSTM-32 with the prior
+        (``docs/training.md``): open-loop mirror error 80 nm at magnitudes 8-10 after 20 frames,
+        230 nm after 48 and 1 070 after 5; carried through a closed loop, its residual grew
+        to microns within ten frames of the switch. Before ``history`` frames exist the window
+        is padded with the oldest frame, as the dense CNN's is (``models.history``).
+
+        ``"stateful"``: one step per frame, the state carried from ``reset`` (the paper's
+        "at each iteration a state is saved and used to process subsequent data"), for a
+        network trained on whole runs with a loss at every step; ``history`` frames cost the
+        window mode ``history`` steps a frame, this one step.
+    """
+
+    MEMORIES = ("window", "stateful")
+
+    def __init__(self, model: ConvLSTMPredictor, scale_arcsec: float, name: str = "lstm", memory: str = "window",
+                 **runtime) -> None:
+        if memory not in self.MEMORIES:
+            raise ValueError(f"memory must be one of {self.MEMORIES}, got {memory!r}")
         super().__init__(model, scale_arcsec, name, **runtime)
+        self.memory = memory
+        self.history = int(model.config.history)
         self.state = None
+        self.buffer: torch.Tensor | None = None  # window mode: [B, T, 2, n, n], newest last
 
     def reset(self, context: ControlContext, batch: int) -> None:
         super().reset(context, batch)
         self.state = self.model.initial_state(batch, device=context.device)
+        self.buffer = None
+
+    def observe(self, obs: Observation) -> None:
+        """Take in a frame whose command will not be used (``sim.switch.watch``): in window mode
+        only the history, without a forward pass (the commands that follow are the same bit for
+        bit as after ``step``); stateful, a step, since the state must advance."""
+        if self.memory == "stateful":
+            self.step(obs)
+            return
+        with self._grad():
+            self.buffer = push_history(self.buffer, self._to_maps(self._pol(obs)), self.history)
+
+    def _step(self, frame: torch.Tensor, state: tuple) -> tuple[torch.Tensor, tuple]:
+        if self._compiled is None:
+            return self.model.step(frame, state)
+        prediction, *state = self._compiled(frame, *full_history_state(self.model, frame, state))
+        return prediction, tuple(state)
 
     def step(self, obs: Observation) -> torch.Tensor:
         with self._grad():
             frame = self._to_maps(self._pol(obs))
+            if self.memory == "stateful":
+                prediction, self.state = self._step(frame, self.state)
+                return self._to_command(prediction)
+            self.buffer = push_history(self.buffer, frame, self.history)
             if self._compiled is None:
-                prediction, self.state = self.model.step(frame, self.state)
+                prediction = self.model(self.buffer)  # the zero state, oldest frame first
             else:
-                prediction, *state = self._compiled(frame, *full_history_state(self.model, frame, self.state))
-                self.state = tuple(state)
+                state = self.model.initial_state(self.batch, device=frame.device)
+                for t in range(self.history):
+                    prediction, state = self._step(self.buffer[:, t], state)
             return self._to_command(prediction)
 
 

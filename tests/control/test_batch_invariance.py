@@ -103,7 +103,7 @@ def test_controller_alone_in_3_and_in_13_is_bit_identical(gemini, modal, threads
             assert np.array_equal(alone[v].values[0], together[v].values[i]), (kind, "alone", i, v)
 
 
-@pytest.mark.parametrize("kind", ["dense", "lstm"])
+@pytest.mark.parametrize("kind", ["dense", "lstm", "lstm-stateful"])
 def test_learned_controller_alone_in_3_and_in_13_within_1e5(gemini, kind):
     from aocompanion.control.learned import DenseController, LSTMController
     from aocompanion.models import ConvLSTMPredictor, DenseCNN
@@ -115,7 +115,8 @@ def test_learned_controller_alone_in_3_and_in_13_within_1e5(gemini, kind):
     net = (DenseCNN(DenseConfig(width=8, blocks=2, layers=2, history=5), mask=mask) if kind == "dense"
            else ConvLSTMPredictor(LSTMConfig(encoder=8, history=5), mask=mask))
     torch.nn.init.normal_(net.head.weight, std=0.02)
-    cls = DenseController if kind == "dense" else LSTMController
+    cls = DenseController if kind == "dense" else \
+        (lambda m, scale: LSTMController(m, scale, memory="stateful" if kind == "lstm-stateful" else "window"))
     p13 = _params(gemini)
     kw = dict(steps=STEPS, burn_in=BURN_IN, warmup=POLIntegrator(), switch_frame=10, noise=False)
 

@@ -87,6 +87,56 @@ def test_dense_history_pads_with_the_oldest_frame():
     torch.testing.assert_close(last, maps[2:6])
 
 
+def _lstm(ctx, history=4, encoder=6):
+    torch.manual_seed(1)
+    model = ConvLSTMPredictor(LSTMConfig(encoder=encoder, history=history), mask=ctx.valid_subapertures)
+    torch.nn.init.normal_(model.head.weight, std=0.2)  # a head that changes the state's effect
+    return model
+
+
+def test_lstm_window_runs_the_trained_function_on_the_last_frames():
+    """Window mode (the default) computes, every frame, what training scored: the network
+    over the last ``history`` frames from the zero state (``model(x)``, oldest first), padded
+    with the oldest frame before ``history`` frames exist. Stateful mode carries the state,
+    which after more than ``history`` frames gives another command (the head is not zero)."""
+    ctx = _context()
+    model = _lstm(ctx)
+    slopes = torch.randn(9, 2, ctx.n_slopes, generator=torch.Generator().manual_seed(5)) * SCALE
+    u = _run(LSTMController(model, SCALE), ctx, slopes)
+    maps = torch.stack([ctx.slopes_to_maps(s) / SCALE for s in slopes], dim=1)  # [B, 9, 2, n, n]
+    with torch.no_grad():
+        for t in range(9):
+            window = maps[:, max(0, t - 3):t + 1]
+            window = torch.cat([window[:, :1].expand(-1, 4 - window.shape[1], -1, -1, -1), window], dim=1)
+            expected = ctx.maps_to_slopes(model(window) * SCALE) @ ctx.command_matrix.T
+            torch.testing.assert_close(u[t], expected, rtol=1e-5, atol=1e-5, msg=f"frame {t}")
+    stateful = _run(LSTMController(model, SCALE, memory="stateful"), ctx, slopes)
+    # after exactly ``history`` frames both have run the same steps from the zero state
+    torch.testing.assert_close(stateful[3], u[3], rtol=1e-5, atol=1e-5)
+    # a state carried past the window's length: a few per cent apart, not last bits
+    assert not torch.allclose(stateful[8], u[8], rtol=1e-3, atol=1e-6)
+
+
+def test_lstm_observe_matches_step():
+    """Frames shown with ``observe`` (the warm-up before the switch) leave the controller where
+    ``step`` would: the commands that follow are the same bits, in either memory."""
+    ctx = _context()
+    slopes = torch.randn(8, 2, ctx.n_slopes, generator=torch.Generator().manual_seed(6)) * SCALE
+    for memory in LSTMController.MEMORIES:
+        stepped, watched = LSTMController(_lstm(ctx), SCALE, memory=memory), LSTMController(_lstm(ctx), SCALE, memory=memory)
+        a = _run(stepped, ctx, slopes)
+        watched.reset(ctx, 2)
+        for t in range(5):
+            watched.observe(_obs(t, slopes[t]))
+        b = torch.stack([watched.step(_obs(t, slopes[t])) for t in range(5, 8)])
+        torch.testing.assert_close(b, a[5:], rtol=0, atol=0, msg=memory)
+
+
+def test_lstm_memory_is_checked():
+    with pytest.raises(ValueError, match="memory must be one of"):
+        LSTMController(_lstm(_context()), SCALE, memory="forever")
+
+
 def test_load_controller_from_checkpoint(tmp_path):
     ctx = _context()
     ctrl = _models(ctx.valid_subapertures)["lstm"]
