@@ -1,7 +1,8 @@
 """``aoc bench infer``: batch-1 inference latency of the predictors (the loop's real-time budget).
 
-For the dense CNN (one forward pass on [1, 40, 16, 16]) and one ConvLSTM step (frame + state),
-at paper and quick widths, per runtime, precision and thread count of
+For the dense CNN (one forward pass on [1, 40, 16, 16]) and one ConvLSTM step (frame + state;
+in the loop a ConvLSTM runs its 20-frame window every frame, ``LSTMController``'s default, so a
+frame costs about 20 steps), at paper and quick widths, per runtime, precision and thread count of
 :mod:`aocompanion.models.runtime` (entries named ``<runtime>-<precision>-<threads>t``, e.g.
 ``openvino-bf16-1t``): eager fp32/bf16, TorchScript fp32, ONNX Runtime fp32/int8 (static QDQ,
 calibrated on random inputs), OpenVINO fp32/bf16 when it is installed, each at 1 thread and at
