@@ -167,8 +167,8 @@ class LSTMController(_LearnedController):
 
         ``"stateful"``: one step per frame, the state carried from ``reset`` (the paper's
         "at each iteration a state is saved and used to process subsequent data"), for a
-        network trained on whole runs with a loss at every step; ``history`` frames cost the
-        window mode ``history`` steps a frame, this one step.
+        network trained on whole runs with a loss at every step. The window mode costs
+        ``history`` steps a frame, this one.
     """
 
     MEMORIES = ("window", "stateful")
