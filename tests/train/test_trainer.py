@@ -328,30 +328,31 @@ def test_a_compiled_run_resumes_bit_identically_and_stays_near_the_eager_one(tmp
     (the 72-sample epochs end on a batch of 8, so the resumed process meets the two batch shapes
     in another order); it stays near the eager run (same arithmetic, other fusion: last bits,
     carried through 15 Adam steps), and a checkpoint of one setting does not resume under the
-    other."""
+    other. fp32 throughout: under precision "auto" a CPU with bf16 units trains in bf16, where
+    the two fusions round to bf16 in other places (5.7e-4 apart after 15 steps on an EPYC 26/2)."""
     torch.set_num_threads(1)  # the fixture restores the count; one thread: bitwise the same runs
-    straight = _small_trainer(tmp_path / "straight", compile=True)
+    straight = _small_trainer(tmp_path / "straight", compile=True, precision="fp32")
     assert straight.step_model is not straight.model and straight.step_disc is not straight.disc
     straight.fit()
-    first = _small_trainer(tmp_path / "killed", checkpoint_every=2, compile=True)
+    first = _small_trainer(tmp_path / "killed", checkpoint_every=2, compile=True, precision="fp32")
     assert first.fit(stop_after_steps=7).stopped_early
-    resumed = _small_trainer(tmp_path / "killed", compile=True)
+    resumed = _small_trainer(tmp_path / "killed", compile=True, precision="fp32")
     resumed.fit(resume=True)
     assert resumed.step == straight.step == 15
     _assert_same_state(straight.model.state_dict(), resumed.model.state_dict())
     _assert_same_state(straight.disc.state_dict(), resumed.disc.state_dict())
     assert load_checkpoint(tmp_path / "killed" / "last.pt")["compiled"] is True
 
-    eager = _small_trainer(tmp_path / "eager")
+    eager = _small_trainer(tmp_path / "eager", precision="fp32")
     assert eager.step_model is eager.model
     eager.fit()
     w_c = torch.cat([p.detach().flatten() for p in straight.model.parameters()])
     w_e = torch.cat([p.detach().flatten() for p in eager.model.parameters()])
     assert float((w_c - w_e).norm() / w_e.norm()) < 1e-5  # measured 4e-8 on an EPYC 25/1: last bits, not another training
     with pytest.raises(CheckpointError, match="trained compiled.*pass --compile"):
-        _small_trainer(tmp_path / "killed").fit(resume=True)
+        _small_trainer(tmp_path / "killed", precision="fp32").fit(resume=True)
     with pytest.raises(CheckpointError, match="trained eagerly.*leave out --compile"):
-        _small_trainer(tmp_path / "eager", compile=True).fit(resume=True)
+        _small_trainer(tmp_path / "eager", compile=True, precision="fp32").fit(resume=True)
     with pytest.raises(ValueError, match="TrainConfig.compile must be True or False"):
         TrainConfig(compile=1)
 
