@@ -185,7 +185,8 @@ class LSTMController(_LearnedController):
 
     def reset(self, context: ControlContext, batch: int) -> None:
         super().reset(context, batch)
-        self.state = self.model.initial_state(batch, device=context.device)
+        # window mode starts each frame's run from its own zero state; only stateful keeps one
+        self.state = self.model.initial_state(batch, device=context.device) if self.memory == "stateful" else None
         self.buffer = None
 
     def observe(self, obs: Observation) -> None:
