@@ -20,15 +20,7 @@ from pathlib import Path
 
 import torch
 
-from aocompanion.artefacts import paths
-from aocompanion.control.linear import system_phase_metric
-from aocompanion.data.samples import TrainingSamples
-from aocompanion.sim.config import preset as system_preset
-from aocompanion.sim.loop import AOSystem
-from aocompanion.train.checkpoint import predictor_from_checkpoint
-from aocompanion.train.open_loop import open_loop_error
-
-PRESET = "medium"
+from runs_evaluate import mirror_error, run_networks  # the sibling tool (tools/ is on sys.path when run)
 
 
 def main(argv=None) -> int:
@@ -42,21 +34,18 @@ def main(argv=None) -> int:
     bad = [n for n in args.lengths if not 1 <= n <= 48]
     if bad:
         ap.error(f"--lengths {bad}: each must be in 1..48 frames")
+    runs = {r: Path(args.folder) / r for r in args.runs}
+    for r, d in runs.items():
+        if not (d / "best.pt").is_file():
+            ap.error(f"run {r!r}: no {d / 'best.pt'}")
     torch.set_num_threads(1)
-    system = AOSystem.cached(system_preset("gemini"))
-    preds, scales = {"persistence": "persistence"}, {}
-    for r in args.runs:
-        f = Path(args.folder) / r / "best.pt"
-        if not f.is_file():
-            ap.error(f"run {r!r}: no {f}")
-        model, ck = predictor_from_checkpoint(f)
-        if ck["kind"] != "lstm":
-            ap.error(f"run {r!r} holds a {ck['kind']!r} network, not a ConvLSTM")
-        preds[r], scales[r] = model, float(ck["scale_arcsec"])
+    nets, scales, kinds = run_networks(runs)
+    for r, kind in kinds.items():
+        if kind != "lstm":
+            ap.error(f"run {r!r} holds a {kind!r} network, not a ConvLSTM")
+    preds = {"persistence": "persistence", **nets}
     for n in args.lengths:
-        va = TrainingSamples(paths.campaign_store(PRESET), split="val", history=n)
-        ol = open_loop_error(va, system.context, system_phase_metric(system), preds, network_scales=scales,
-                             n_samples=args.n_samples)
+        ol = mirror_error(preds, scales, args.n_samples, history=n)
         print(f"\n{n} frames from the zero state: mirror error, nm RMS, by R-magnitude bin")
         print(ol.wfe_rms_nm.to_pandas().round(1).to_string(), flush=True)
     return 0

@@ -39,18 +39,32 @@ PRESET = "medium"
 REFERENCE = "linear_noise_aware"
 
 
-def open_loop(runs: dict[str, Path], out: Path, n_samples: int) -> None:
-    system = AOSystem.cached(system_preset("gemini"))
-    lin = paths.model_dir(PRESET, "linear")
-    preds = {"persistence": "persistence", "linear": LinearPredictor.load(lin / "linear.pt"),
-             REFERENCE: NoiseAwareLinearPredictor.load(lin / "noise_aware.pt")}
-    scales = {}
+def run_networks(runs: dict[str, Path]) -> tuple[dict, dict[str, float], dict[str, str]]:
+    """The ``best.pt`` network of each run (name -> folder): the networks, the slope scale each
+    was trained with (arcsec, its checkpoint's ``scale_arcsec``) and each one's kind."""
+    nets, scales, kinds = {}, {}, {}
     for name, d in runs.items():
-        preds[name], ck = predictor_from_checkpoint(d / "best.pt")
-        scales[name] = float(ck["scale_arcsec"])
-    va = TrainingSamples(paths.campaign_store(PRESET), split="val")
-    ol = open_loop_error(va, system.context, system_phase_metric(system), preds, network_scales=scales,
-                         n_samples=n_samples)
+        nets[name], ck = predictor_from_checkpoint(d / "best.pt")
+        scales[name], kinds[name] = float(ck["scale_arcsec"]), ck["kind"]
+    return nets, scales, kinds
+
+
+def mirror_error(predictors: dict, scales: dict[str, float], n_samples: int, history: int = 20):
+    """``open_loop_error`` of the predictors on the medium campaign's validation split, its
+    windows cut to ``history`` input frames: dims (predictor, magnitude_bin), nm RMS on the
+    mirror in ``wfe_rms_nm``."""
+    system = AOSystem.cached(system_preset("gemini"))
+    va = TrainingSamples(paths.campaign_store(PRESET), split="val", history=history)
+    return open_loop_error(va, system.context, system_phase_metric(system), predictors,
+                           network_scales=scales, n_samples=n_samples)
+
+
+def open_loop(runs: dict[str, Path], out: Path, n_samples: int) -> None:
+    lin = paths.model_dir(PRESET, "linear")
+    nets, scales, _ = run_networks(runs)
+    preds = {"persistence": "persistence", "linear": LinearPredictor.load(lin / "linear.pt"),
+             REFERENCE: NoiseAwareLinearPredictor.load(lin / "noise_aware.pt"), **nets}
+    ol = mirror_error(preds, scales, n_samples)
     E.save(ol, out / "open_loop.nc", title="open-loop prediction error of training runs on the validation split")
     print("mirror error, nm RMS, by R-magnitude bin:")
     print(ol.wfe_rms_nm.to_pandas().round(1).to_string())
