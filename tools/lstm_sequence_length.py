@@ -16,11 +16,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import torch
 
-from runs_evaluate import mirror_error, run_networks  # the sibling tool (tools/ is on sys.path when run)
+from runs_evaluate import mirror_error, run_folders, run_networks  # the sibling tool (tools/ is on sys.path when run)
 
 
 def main(argv=None) -> int:
@@ -34,10 +33,7 @@ def main(argv=None) -> int:
     bad = [n for n in args.lengths if not 1 <= n <= 48]
     if bad:
         ap.error(f"--lengths {bad}: each must be in 1..48 frames")
-    runs = {r: Path(args.folder) / r for r in args.runs}
-    for r, d in runs.items():
-        if not (d / "best.pt").is_file():
-            ap.error(f"run {r!r}: no {d / 'best.pt'}")
+    runs = run_folders(ap, args.folder, args.runs)
     torch.set_num_threads(1)
     nets, scales, kinds = run_networks(runs)
     for r, kind in kinds.items():

@@ -39,6 +39,15 @@ PRESET = "medium"
 REFERENCE = "linear_noise_aware"
 
 
+def run_folders(ap: argparse.ArgumentParser, folder: str, names: list[str]) -> dict[str, Path]:
+    """name -> run folder under ``folder``, each holding a ``best.pt`` (else one parser error)."""
+    runs = {r: Path(folder) / r for r in names}
+    for r, d in runs.items():
+        if not (d / "best.pt").is_file():
+            ap.error(f"run {r!r}: no {d / 'best.pt'}")
+    return runs
+
+
 def run_networks(runs: dict[str, Path]) -> tuple[dict, dict[str, float], dict[str, str]]:
     """The ``best.pt`` network of each run (name -> folder): the networks, the slope scale each
     was trained with (arcsec, its checkpoint's ``scale_arcsec``) and each one's kind."""
@@ -103,10 +112,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n-sims", type=int, default=25, help="paired simulations a headline point")
     ap.add_argument("--out", default=None, help="folder for the netCDF results (default: a temporary one)")
     args = ap.parse_args(argv)
-    runs = {r: Path(args.folder) / r for r in args.runs}
-    for r, d in runs.items():
-        if not (d / "best.pt").is_file():
-            ap.error(f"run {r!r}: no {d / 'best.pt'}")
+    runs = run_folders(ap, args.folder, args.runs)
     if not (paths.model_dir(PRESET, "linear") / "noise_aware.pt").is_file():
         ap.error(f"no shipped linear predictors under {paths.model_dir(PRESET, 'linear')}: "
                  f"python -c 'from aocompanion.zoo import shipped; shipped.install(\"{PRESET}\")'")
