@@ -465,7 +465,7 @@ CLOSED_LOOP_TRAINING = {
     # one core, results/bench/closed_loop.json), validated on >= 32 held-out loops (8 swung by
     # +-0.02 from epoch to epoch); 1e-5, as the first converged network's fine-tune at 3e-5 swung
     # by +-0.01 (tools/converge_medium.sh runs these)
-    "medium": {"models": ("dense", "dense_noprior"), "frames": 20, "settle_frames": 10, "updates_per_epoch": 20,
+    "medium": {"models": ("dense", "dense_noprior", "dense_noprior_mse"), "frames": 20, "settle_frames": 10, "updates_per_epoch": 20,
                "sims": 4, "epochs": 50, "val_sims": 32, "val_steps": 300, "lr": 1e-5},
     "paper": {"models": ("dense", "dense_noprior", "lstm", "lstm_noprior"), "frames": 20, "settle_frames": 10,
               "updates_per_epoch": 50, "sims": 8, "epochs": 10, "val_sims": 16, "val_steps": 500, "lr": 3e-5},

@@ -83,7 +83,9 @@ log = logging.getLogger(__name__)
 # and what a complete set holds: every network and baseline the figures of that preset use
 SHIPPED_PRESETS = ("medium",)
 COMPLETE_SETS = {"medium": ("dense", "lstm", "dense_noprior", "lstm_noprior", "dense_linskip", "lstm_linskip",
+                            "dense_mse", "dense_noprior_mse",  # the modal-MSE objective's arm (headline points)
                             "dense_closed_loop", "dense_noprior_closed_loop",  # 20_closed_loop_training
+                            "dense_noprior_mse_closed_loop",
                             "linear", "noise_aware", "spatiotemporal", "gain_scan")}
 FORMAT = "aocompanion-weights-manifest"
 CARD = "MODEL_CARD.md"  # <preset>/MODEL_CARD.md: the model cards, generated (paper.model_cards), no entry
