@@ -316,6 +316,15 @@ def _integrator_like_papers(ds: xr.Dataset, net: str) -> dict | None:
         _strehl(ds, "integrator", magnitude=near).mean()), "gain": gain}
 
 
+def faint_gain_verdict(gain: Stat) -> str:
+    """Claim 1's rule on a network's paired gain over the integrator at magnitude 16: its CI
+    lower bound (n = 1: the estimate) ≥ :data:`PAPER_FAINT_GAIN` holds; significantly > 0
+    partly; else does not hold."""
+    if (gain.lo if gain.has_ci else gain.mean) >= PAPER_FAINT_GAIN:
+        return "holds"
+    return "partly" if gain.positive else "does not hold"
+
+
 def claim_01_faint_gain(preset: str) -> Verdict:
     """Claim 1, *a network*: the dense CNN decides (fixed in advance: :func:`judged_network`;
     the paper assigns the noise-dominated faint end to its feed-forward model).
@@ -343,8 +352,7 @@ def claim_01_faint_gain(preset: str) -> Verdict:
     lin = [c for c in linear_controllers() if c in _controllers(ds)]
     best_lin = best_linear(lin, lambda c: _strehl(ds, c, **at).mean())
     vs_lin = {c: paired_gain(_strehl(ds, c, **at), _strehl(ds, best_lin, **at)) for c in nets} if best_lin else {}
-    threshold_ok = (b.lo if b.has_ci else b.mean) >= PAPER_FAINT_GAIN
-    verdict = "holds" if threshold_ok else ("partly" if b.positive else "does not hold")
+    verdict = faint_gain_verdict(b)
     ceiling, share, ceiling_text = _ceiling(ds, nets, **at)
     # the paper's classical loop: the plain pseudo-inverse integrator, where the results have it
     vs_paper = ({c: paired_gain(_strehl(ds, c, **at), _strehl(ds, "integrator_paper", **at)) for c in nets}

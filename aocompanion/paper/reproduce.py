@@ -30,7 +30,7 @@ from pathlib import Path
 from aocompanion.artefacts import paths
 from aocompanion.artefacts.machine import cpu_model
 from aocompanion.data.lock import writer_lock
-from aocompanion.paper import claims, controllers, model_cards
+from aocompanion.paper import claims, controllers, decision_rule, model_cards
 from aocompanion.paper.error_budget import removable_share
 from aocompanion.paper.experiments import PAPER
 from aocompanion.paper.headline_points import gains_table
@@ -433,7 +433,8 @@ def write_claims(preset: str, presets=("quick", "medium")) -> Path:
     shown = " and ".join(f"`{p}`" for p in presets)
     out.write_text(f"# The paper's claims, preset {shown}\n\nEach verdict is computed from the results files by "
                    "`aocompanion.paper.claims` (its rules are in that module's docstring): paired K-Strehl gains, "
-                   "mean and 95 % CI over simulations.\n\n" + claims.claims_table(presets))
+                   "mean and 95 % CI over simulations.\n\n" + claims.claims_table(presets)
+                   + "".join("\n" + rule for p in presets if (rule := decision_rule.markdown(p))))
     order = tuple(sorted(presets, key=lambda p: p != headline_preset()))
     update_readme_verdicts(claims.verdict_table(order))
     return out
