@@ -123,9 +123,13 @@ def markdown(preset: str) -> str:
     res = paths.results_dir(preset)
     if not (res / OPEN_LOOP_FILE).exists():
         return ""
+    head = [f"## The decision rule (`{preset}`)", ""]
     with xr.open_dataset(res / OPEN_LOOP_FILE) as ol:
-        out = outcome(ol.load())
-    lines = [f"## The decision rule (`{preset}`)", "",
+        try:
+            out = outcome(ol.load())
+        except ValueError as e:  # a table of before the rule (no per-simulation errors, no reference)
+            return "\n".join(head + [f"Not read on `{OPEN_LOOP_FILE}`: {e}."]) + "\n"
+    lines = head + [
              "Stated before the converged results: if no converged network's open-loop mirror error at magnitudes "
              f"{out.bin} falls below the noise-aware linear predictor's, \"the paper's recipe does not beat linear "
              "prediction in this loop\" stands; if one does, the claims are read on it too. \"Below\": the paired "

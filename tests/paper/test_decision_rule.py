@@ -98,3 +98,11 @@ def test_the_markdown_reads_a_passing_network_at_the_headline_points(home):
 
 def test_no_open_loop_table_no_section(home):
     assert rule.markdown("medium") == ""
+
+
+def test_a_table_without_the_reference_is_named_not_read(home):
+    _table({"dense": 0.0}).drop_sel(predictor="linear_noise_aware").to_netcdf(home / rule.OPEN_LOOP_FILE,
+                                                                              engine="h5netcdf")
+    md = rule.markdown("medium")
+    assert md.startswith("## The decision rule (`medium`)") and "Not read on" in md
+    assert "reference = 'linear_noise_aware' is not among" in md
