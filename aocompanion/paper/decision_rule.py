@@ -157,12 +157,20 @@ def _headline_reading(points: Path, networks: list[str]) -> str:
     if not have:
         return f"The headline points (`{POINTS_FILE}`) do not include {', '.join(networks)}."
     gains = point_gains(ds, networks=have)
-    cols = list(dict.fromkeys(r for g in gains for r in g.vs))
-    lines = ["| point | network | mean K Strehl | " + " | ".join(f"vs {c}" for c in cols) + " |",
-             "|---|---|---|" + "---|" * len(cols)]
+    refs = list(dict.fromkeys(r for g in gains for r in g.refs.references))
+    lines = ["| point | network | mean K Strehl | " + " | ".join(f"vs {r}" for r in refs) + " | vs best linear |",
+             "|---|---|---|" + "---|" * (len(refs) + 1)]
+
+    def cell(g, r: str) -> str:
+        if r not in g.vs:
+            return "—"
+        lost = g.lost.get(r)  # a reference that lost lock: a ratio to almost nothing
+        return f"— ({r} lost lock in {lost} of {g.refs.n_sims})" if lost else g.vs[r].text()
+
     for g in gains:
+        best = f"{cell(g, g.best_linear)} ({g.best_linear})" if g.best_linear else "—"
         lines.append(f"| {g.point} | {g.network} | {100 * float(np.mean(g.strehl_k)):.1f} % | "
-                     + " | ".join(g.vs[c].text() if c in g.vs else "—" for c in cols) + " |")
+                     + " | ".join(cell(g, r) for r in refs) + f" | {best} |")
     faint = [g for g in gains if g.point == "mag16" and "integrator" in g.vs]
     notes = []
     for g in faint:

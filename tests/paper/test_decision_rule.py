@@ -106,3 +106,15 @@ def test_a_table_without_the_reference_is_named_not_read(home):
     md = rule.markdown("medium")
     assert md.startswith("## The decision rule (`medium`)") and "Not read on" in md
     assert "reference = 'linear_noise_aware' is not among" in md
+
+
+def test_a_reference_that_lost_lock_gets_no_ratio(home):
+    _table({"dense": +2000.0, "dense_noprior_mse": -1500.0}).to_netcdf(home / rule.OPEN_LOOP_FILE, engine="h5netcdf")
+    integ = np.array([0.60, 0.62, 0.64, 0.66])
+    s = np.stack([integ, np.array([0.02, 0.3, 0.3, 0.3]), integ * 1.02, integ * 1.05])[None]  # point, controller, sim
+    xr.Dataset({"strehl_k": (("point", "controller", "sim"), s)},
+               coords={"point": ["mag16"], "controller": ["integrator", "integrator_paper", "linear", "dense_noprior_mse"],
+                       "sim": np.arange(4)}).to_netcdf(home / rule.POINTS_FILE, engine="h5netcdf")
+    md = rule.markdown("medium")
+    assert "— (integrator_paper lost lock in 1 of 4)" in md
+    assert "(linear) |" in md  # the best linear predictor of the point, named
