@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import signal
 import sys
 import threading
@@ -107,6 +108,37 @@ def relativize_outputs(nb: Path, root: str | None = None) -> None:
     nb.write_text(text)
 
 
+_CARRIAGE = re.compile(r".*\r(?=[^\n])")  # a line overwritten by the \r after it (a text progress bar's update)
+
+
+def coalesce_streams(nb: Path) -> None:
+    """Rewrite an executed notebook's consecutive stream outputs of one cell and name (stdout,
+    stderr) into one, keeping of each line what a terminal would show after its carriage
+    returns: a text progress bar's thousands of updates become its last state.
+
+    nbconvert's ``CoalesceStreamsPreprocessor`` does the same; it is not used because
+    nbconvert is not a dependency of the package (it comes with JupyterLab, in the test
+    extra). The kernels show text bars where ipywidgets is not installed
+    (``artefacts.progress``)."""
+    doc = json.loads(nb.read_text())
+    for cell in doc.get("cells", []):
+        merged: list[dict] = []
+        for out in cell.get("outputs", []):
+            last = merged[-1] if merged else None
+            if (out.get("output_type") == "stream" and last is not None and last.get("output_type") == "stream"
+                    and last.get("name") == out.get("name")):
+                last["text"] = "".join(last["text"]) + "".join(out["text"])
+            else:
+                merged.append(out)
+        for out in merged:
+            if out.get("output_type") == "stream":
+                text = _CARRIAGE.sub("", "".join(out["text"]))
+                out["text"] = text.splitlines(keepends=True)
+        if "outputs" in cell:
+            cell["outputs"] = merged
+    nb.write_text(json.dumps(doc, indent=1, ensure_ascii=False) + "\n")
+
+
 def _declares(nb: Path, name: str) -> bool:
     """Whether ``nb``'s parameters cell assigns ``name`` (papermill injects what it is given
     either way; passing ``retrain`` only where it is read keeps the executed copies clean)."""
@@ -179,6 +211,7 @@ def _reproduce(preset: str, only: list[str] | None, progress: bool, retrain: boo
             papermill.execute_notebook(str(nb), str(out_dir / nb.name), parameters=params,
                                        kernel_name="python3", cwd=str(paths.notebooks_dir()), progress_bar=False)
             relativize_outputs(out_dir / nb.name)
+            coalesce_streams(out_dir / nb.name)
             for problem in executed_problems(out_dir / nb.name):  # a reader would miss it in the executed copy
                 log.warning("%s: %s", nb.name, problem)
         except papermill.PapermillExecutionError as err:  # one line: the notebook, the error, where to look

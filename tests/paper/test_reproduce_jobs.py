@@ -125,3 +125,23 @@ def test_executed_copies_name_no_path_of_the_machine(tmp_path):
     R.relativize_outputs(nb, root=root)
     assert json.loads(nb.read_text())["outputs"] == ["wrote results/medium/a.nc", "in .",
                                                      "<python>/lib/python3.11/site-packages/tqdm/auto.py:21"]
+
+
+def test_a_text_progress_bar_is_committed_as_its_last_state(tmp_path):
+    """A kernel without ipywidgets streams a text bar as one output per update (thousands in a
+    medium figure); the executed copy keeps one stream per run of outputs, each line as a
+    terminal shows it after its carriage returns."""
+    bar = [{"output_type": "stream", "name": "stderr", "text": ["\r", f"PSD: {k:3d}%|"]} for k in range(0, 101, 25)]
+    outputs = ([{"output_type": "stream", "name": "stdout", "text": ["['integrator', 'dense']\n"]}] + bar
+               + [{"output_type": "stream", "name": "stderr", "text": ["\n"]},
+                  {"output_type": "display_data", "data": {"text/plain": ["<Figure>"]}, "metadata": {}},
+                  {"output_type": "stream", "name": "stdout", "text": ["a\n", "b\n"]}])
+    nb = tmp_path / "x.ipynb"
+    nb.write_text(json.dumps({"cells": [{"cell_type": "code", "outputs": outputs}, {"cell_type": "markdown"}]}))
+    R.coalesce_streams(nb)
+    cells = json.loads(nb.read_text())["cells"]
+    out = cells[0]["outputs"]
+    assert [o["output_type"] for o in out] == ["stream", "stream", "display_data", "stream"]
+    assert out[0]["text"] == ["['integrator', 'dense']\n"]
+    assert out[1] == {"output_type": "stream", "name": "stderr", "text": ["PSD: 100%|\n"]}
+    assert out[3]["text"] == ["a\n", "b\n"] and "outputs" not in cells[1]
