@@ -70,6 +70,11 @@ class RuleOutcome:
         return tuple(r.network for r in self.rows if r.reading == "below")
 
     @property
+    def beyond_paper(self) -> tuple[str, ...]:
+        """The passing networks that are not the paper's."""
+        return tuple(r.network for r in self.rows if r.reading == "below" and not r.paper)
+
+    @property
     def paper_passes(self) -> bool:
         """Whether one of the paper's networks falls below the reference."""
         return any(r.paper and r.reading == "below" for r in self.rows)
@@ -79,7 +84,7 @@ class RuleOutcome:
         if not paper:
             return (f"The open-loop table has none of the paper's networks ({', '.join(registry.names('network', paper=True))}): "
                     "the rule cannot be read on the paper's recipe.")
-        beyond = [n for n in self.passing if not registry.entry(n) or not registry.entry(n).paper]
+        beyond = self.beyond_paper
         if self.paper_passes:
             text = (f"The paper's {', '.join(r.network for r in paper if r.reading == 'below')} falls below "
                     f"{self.reference} at magnitudes {self.bin}: the claims are read on converged networks that beat "
@@ -90,8 +95,8 @@ class RuleOutcome:
                     "stands, on converged networks.")
         if beyond:
             text += (f" Beyond the paper's recipe, {', '.join(beyond)} {'does' if len(beyond) == 1 else 'do'} fall below it; "
-                     "the claims stay judged on the paper's networks, and "
-                     f"{'that network is' if len(beyond) == 1 else 'those networks are'} read at the headline points below.")
+                     "the claims stay judged on the paper's networks, and the claims table reads "
+                     f"{'it' if len(beyond) == 1 else 'them'} at the headline points.")
         return text
 
 
@@ -140,9 +145,8 @@ def markdown(preset: str) -> str:
     lines += [f"| {r.network} | {'yes' if r.paper else 'no'} | {r.rms_nm:.1f} | {_fmt(r.d_nm2)} "
               f"[{_fmt(r.lo_nm2)}, {_fmt(r.hi_nm2)}] | {r.reading} |" for r in out.rows]
     lines += ["", out.verdict()]
-    beyond = [n for n in out.passing if not (registry.entry(n) and registry.entry(n).paper)]
-    if beyond:
-        lines += ["", _headline_reading(res / POINTS_FILE, beyond)]
+    if out.beyond_paper:
+        lines += ["", _headline_reading(res / POINTS_FILE, list(out.beyond_paper))]
     return "\n".join(lines) + "\n"
 
 

@@ -47,7 +47,7 @@ def test_the_papers_networks_above_and_one_beyond_below_keeps_the_verdict_and_na
     assert by["dense_noprior_mse"].reading == "below" and by["dense_noprior"].reading == "tie"
     assert by["dense_noprior_mse"].d_nm2 == pytest.approx(-1500.0)
     assert by["dense"].paper and not by["dense_noprior_mse"].paper
-    assert out.passing == ("dense_noprior_mse",) and not out.paper_passes
+    assert out.passing == out.beyond_paper == ("dense_noprior_mse",) and not out.paper_passes
     text = out.verdict()
     assert "does not beat linear prediction in this loop\" stands" in text
     assert "Beyond the paper's recipe, dense_noprior_mse does fall below it" in text
