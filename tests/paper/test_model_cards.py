@@ -53,10 +53,15 @@ def test_a_card_quotes_the_results_and_says_what_is_wrong(home):
     dense = cards["medium/dense"]
     assert f"| magnitude 16, Table-1 winds | {100 * float(sub.sel(controller='dense').mean()):.1f} % | {g.text()} |" \
         in dense
-    # the shipped dense CNN kept its first epoch: the card must not pass it off as converged
-    assert "**not converged**" in dense and "kept epoch 1" in dense
-    assert "worse than persistence" in dense and "loses to the POL integrator at magnitude 16" in dense
-    assert "uncommitted code" in cards["medium/dense_closed_loop"]  # trained from a dirty tree
+    # how the shipped dense CNN's training ended, from its checkpoint (a run that did not
+    # converge says so: tests/zoo/test_shipped.py builds one)
+    assert "plateau; 25 epochs, kept epoch 20" in dense and "; converged (the rule:" in dense
+    # what is wrong is said where the results show it: the linear-skip ConvLSTM is above
+    # persistence at the bright end and below the integrator in the fast wind
+    lstm_linskip = cards["medium/lstm_linskip"]
+    assert "worse than persistence (copying the newest frame) in open loop at magnitudes 8-10, 10-12" in lstm_linskip
+    assert "loses to the POL integrator at magnitude 8, winds × 5" in lstm_linskip
+    assert "**Limitations.** none found" in dense  # none claimed where the results show none
     assert "0.1953 arcsec" in dense  # the normalisation a user must apply
 
 
