@@ -29,14 +29,14 @@ from aocompanion.artefacts import paths
 from aocompanion.control.linear import LinearPredictor, system_phase_metric
 from aocompanion.control.noise_aware_linear import NoiseAwareLinearPredictor
 from aocompanion.data.samples import TrainingSamples
-from aocompanion.paper import experiments as E, headline_points as H
+from aocompanion.paper import decision_rule, experiments as E, headline_points as H
 from aocompanion.sim.config import preset as system_preset
 from aocompanion.sim.loop import AOSystem
 from aocompanion.train.checkpoint import predictor_from_checkpoint
 from aocompanion.train.open_loop import open_loop_error
 
 PRESET = "medium"
-REFERENCE = "linear_noise_aware"
+REFERENCE = decision_rule.REFERENCE  # the decision rule's, as 02_training and the claims table read it
 
 
 def run_folders(ap: argparse.ArgumentParser, folder: str, names: list[str]) -> dict[str, Path]:

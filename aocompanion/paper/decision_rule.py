@@ -27,7 +27,7 @@ import xarray as xr
 
 from aocompanion.artefacts import paths
 from aocompanion.paper import controllers as registry
-from aocompanion.paper.claims import PAPER_FAINT_GAIN, faint_gain_verdict
+from aocompanion.paper.claims import PAPER_FAINT_GAIN, faint_gain_verdict, paper_networks
 from aocompanion.paper.experiments import open_loop_comparison
 from aocompanion.paper.headline_points import point_gains
 
@@ -82,7 +82,7 @@ class RuleOutcome:
     def verdict(self) -> str:
         paper = [r for r in self.rows if r.paper]
         if not paper:
-            return (f"The open-loop table has none of the paper's networks ({', '.join(registry.names('network', paper=True))}): "
+            return (f"The open-loop table has none of the paper's networks ({', '.join(paper_networks())}): "
                     "the rule cannot be read on the paper's recipe.")
         beyond = self.beyond_paper
         if self.paper_passes:
@@ -107,8 +107,9 @@ def outcome(ol: xr.Dataset, reference: str = REFERENCE, bin: str = FAINT_BIN) ->
     if bin not in bins:
         raise ValueError(f"bin = {bin!r} is not among the open-loop table's magnitude bins {bins}")
     cmp = open_loop_comparison(ol, reference).sel(magnitude_bin=bin)
+    paper = paper_networks()
     rows = tuple(
-        RuleRow(n, bool(registry.entry(n) and registry.entry(n).paper),
+        RuleRow(n, n in paper,
                 float(ol.wfe_rms_nm.sel(predictor=n, magnitude_bin=bin)),
                 float(cmp.d_sigma2_nm2.sel(predictor=n)), float(cmp.d_sigma2_lo_nm2.sel(predictor=n)),
                 float(cmp.d_sigma2_hi_nm2.sel(predictor=n)))
