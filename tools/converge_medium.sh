@@ -28,7 +28,8 @@
 # that won in open loop) again with training seeds 1 and 2, as NAME_seed1 and NAME_seed2, for
 # the spread that training itself adds.
 # The closed-loop stage fine-tunes, in the loop, the open-loop runs named in CLOSED_LOOP_FROM
-# (default "dense_noprior_l1 dense_noprior_mse dense_l1"; name the arms that won in open loop) into
+# (default: the runs of the networks the preset fine-tunes, its closed_loop "models", e.g. dense
+# is the run dense_l1; name others to fine-tune other arms) into
 # RUNS/NAME_closed_loop, each only once its open-loop run has ended by a plateau or its passes
 # budget (PY, default python, reads that from the run's last.pt), with the preset's fine-tune
 # settings (aocompanion.paper.presets: medium's 50 epochs of 20 updates, validated on 32
@@ -41,7 +42,7 @@ JOBS=${JOBS:-2}
 AOC=${AOC:-aoc}
 LINEAR=${LINEAR:-weights/medium/linear.pt}
 CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-100}
-CLOSED_LOOP_FROM=${CLOSED_LOOP_FROM:-dense_noprior_l1 dense_noprior_mse dense_l1}
+CLOSED_LOOP_FROM=${CLOSED_LOOP_FROM:-}
 CLOSED_LOOP_LR=${CLOSED_LOOP_LR:-}
 SEED_ARM=${SEED_ARM:-dense_noprior_mse}
 PY=${PY:-python}
@@ -54,6 +55,15 @@ FINE_TUNE=$("$PY" -c 'import sys; from aocompanion.paper.presets import preset
 print(" ".join(preset(sys.argv[1]).fine_tune_options))' "$PRESET") \
   || { echo "converge_medium: cannot read the fine-tune settings of PRESET=$PRESET with PY=$PY" >&2; exit 2; }
 [ -z "$CLOSED_LOOP_LR" ] || FINE_TUNE=$(sed "s/--lr [^ ]*/--lr $CLOSED_LOOP_LR/" <<< "$FINE_TUNE")
+
+run_name() {  # the run that trains the figures' network $1: the inverse of shipped_name below
+  [[ $1 == *_mse* ]] && echo "$1" || sed 's/\(_seed[0-9]*\)\?$/_l1\1/' <<< "$1"
+}
+if [ -z "$CLOSED_LOOP_FROM" ]; then  # the preset's fine-tune list, the one declaration of it
+  CLOSED_LOOP_FROM=$("$PY" -c 'import sys; from aocompanion.paper.presets import preset
+print(" ".join(preset(sys.argv[1]).closed_loop["models"]))' "$PRESET")
+  CLOSED_LOOP_FROM=$(for m in $CLOSED_LOOP_FROM; do run_name "$m"; done | paste -sd' ' -)
+fi
 
 [ -d "$STORE" ] || { echo "converge_medium: no campaign at STORE=$STORE (aoc dataset --preset medium --out $STORE)" >&2; exit 2; }
 mkdir -p "$RUNS"

@@ -185,7 +185,11 @@ def test_the_convergence_script_fine_tunes_with_the_presets_settings(tmp_path):
 
     opts = " ".join(preset("medium").fine_tune_options)
     runs = listed("closed-loop")
-    assert list(runs) == ["dense_noprior_l1_closed_loop", "dense_noprior_mse_closed_loop", "dense_l1_closed_loop"]
+    # by default the networks the preset fine-tunes, under their runs' names (the L1 objective is
+    # the unnamed default of a shipped name)
+    assert preset("medium").closed_loop["models"] == ("dense", "dense_noprior", "dense_noprior_mse")
+    assert list(runs) == ["dense_l1_closed_loop", "dense_noprior_l1_closed_loop", "dense_noprior_mse_closed_loop"]
+    assert list(listed("closed-loop", CLOSED_LOOP_FROM="lstm_l1")) == ["lstm_l1_closed_loop"]
     assert runs["dense_l1_closed_loop"] == f"--closed-loop --init training/medium/dense_l1 {opts}"
     assert "--epochs 50 " in opts and "--val-sims 32 " in opts
     slower = listed("closed-loop", CLOSED_LOOP_LR="3e-5")["dense_l1_closed_loop"]
