@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
         if not out.is_file():
             raise FileNotFoundError(f"--table-only: {out} does not exist; run aoc headline-points --preset {args.preset}")
         ds = xr.load_dataset(out, engine="h5netcdf")
-        H.write_table(ds, out, args.preset)
+        print(H.write_table(ds, out, args.preset))
         return 0
     # every input checked before the first simulation
     if args.n_sims < 2:
@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     ds = H.run_points(ctrls, args.preset, args.n_sims, tuple(args.points), progress=args.progress)
     ds.attrs["cpu"] = cpu_model()
     E.save(ds, out)
-    H.write_table(ds, out, args.preset)
+    print(H.write_table(ds, out, args.preset))
     return 0
 
 

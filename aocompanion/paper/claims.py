@@ -27,7 +27,9 @@ arithmetic is :mod:`aocompanion.paper.statistics`'s.
   there counts as prediction only where it is also significantly above the optimised-gain
   integrator and persistence (those of them the results hold; ``HIGH_GAIN_BASELINES``).
 * a gain over a POL integrator that has lost lock (its mean K Strehl < ``LOCK_STREHL`` = 0.1)
-  says nothing about prediction; such points are named and left out where a rule says so.
+  says nothing about prediction; such points are named and left out where a rule says so. The
+  gain over ``integrator_paper``, which may lose lock in some of a point's simulations, is the
+  ratio of the mean Strehls there (``statistics.gain_over``), not the mean of the ratios.
 
 "The networks" are ``dense`` and ``lstm`` (both trained with the adversarial prior). A claim
 about *a network* is judged on the one fixed in advance for its magnitude (``judged_network``:
@@ -92,6 +94,7 @@ from aocompanion.paper.statistics import (
     NO_CI,
     Stat,
     best_linear,
+    gain_over,
     highest,
     holm_positive,
     paired_difference,
@@ -355,7 +358,8 @@ def claim_01_faint_gain(preset: str) -> Verdict:
     verdict = faint_gain_verdict(b)
     ceiling, share, ceiling_text = _ceiling(ds, nets, **at)
     # the paper's classical loop: the plain pseudo-inverse integrator, where the results have it
-    vs_paper = ({c: paired_gain(_strehl(ds, c, **at), _strehl(ds, "integrator_paper", **at)) for c in nets}
+    # (it may lose lock in some simulations: gain_over then takes the ratio of the means)
+    vs_paper = ({c: gain_over(_strehl(ds, c, **at), _strehl(ds, "integrator_paper", **at)) for c in nets}
                 if "integrator_paper" in _controllers(ds) else {})
     # where our integrator is as good as the paper's at magnitude 16 (42 % K Strehl)
     like_paper = _integrator_like_papers(ds, best)
@@ -377,17 +381,21 @@ def claim_01_faint_gain(preset: str) -> Verdict:
               f"{_ci_note(b.n)}.{reach}")
     paper_txt = ""
     if vs_paper:
-        s_paper = float(_strehl(ds, "integrator_paper", **at).mean())
+        s_paper = _strehl(ds, "integrator_paper", **at)
+        n_lost = int((s_paper < LOCK_STREHL).sum())
+        how = (f"; it lost lock in {n_lost} of {s_paper.size} simulations, so the gain is the ratio of the mean "
+               "Strehls" if vs_paper[best].kind == "ratio of means" else "")
         paper_txt = (f" Against the paper's kind of classical loop (integrator_paper, the plain pseudo-inverse: "
-                     f"{100 * s_paper:.1f} % K Strehl here against our integrator's {100 * lock:.1f} %), "
-                     f"{best} gains {vs_paper[best].text()}.")
+                     f"{100 * float(s_paper.mean()):.1f} % K Strehl here against our integrator's {100 * lock:.1f} %"
+                     f"{how}), {best} gains {vs_paper[best].text()}.")
     if like_paper:
         paper_txt += (f" Our integrator falls to the paper's {100 * PAPER_INTEGRATOR_FAINT_STREHL:.0f} % at magnitude "
                       f"≈ {like_paper['magnitude_interpolated']:.1f}; at {like_paper['magnitude']:g}, the nearest "
                       f"simulated, {best} gains {like_paper['gain'].text()} over it.")
     reason += paper_txt
     ours = _join([", ".join(f"{c} {g[c].text()}" for c in nets),
-                  ("vs integrator_paper: " + ", ".join(f"{c} {vs_paper[c].text()}" for c in nets)) if vs_paper else "",
+                  ("vs integrator_paper" + (" (ratio of the means)" if vs_paper[best].kind == "ratio of means" else "")
+                   + ": " + ", ".join(f"{c} {vs_paper[c].text()}" for c in nets)) if vs_paper else "",
                   ("vs integrator_opt: " + ", ".join(f"{c} {vs_opt[c].text()}" for c in nets)) if vs_opt else "",
                   (f"vs best linear ({best_lin}): " + ", ".join(f"{c} {vs_lin[c].text()}" for c in nets)) if vs_lin else ""])
     values = {"magnitude": FAINT_MAGNITUDE, "photons_per_subap": ph, "n_sims": b.n, "judged": best,

@@ -26,7 +26,7 @@ import xarray as xr
 
 from aocompanion.control.plain_reconstructor import PlainReconstructor
 from aocompanion.paper import controllers as registry, experiments as E
-from aocompanion.paper.statistics import LOCK_STREHL, Stat, best_linear, paired_gain
+from aocompanion.paper.statistics import LOCK_STREHL, Stat, best_linear, gain_over
 
 log = logging.getLogger(__name__)
 
@@ -155,7 +155,7 @@ def point_gains(ds: xr.Dataset, networks=None, point_refs: dict[str, PointRefere
         sub = ds.strehl_k.sel(point=p)
         for c in nets:
             s = sub.sel(controller=c).values
-            out.append(PointGain(p, c, s, {r: paired_gain(s, sub.sel(controller=r).values) for r in refs.columns},
+            out.append(PointGain(p, c, s, {r: gain_over(s, sub.sel(controller=r).values) for r in refs.columns},
                                  refs))
     return out
 
@@ -202,9 +202,9 @@ def seed_spread(gains: list[PointGain]) -> list[SeedSpread]:
 
 
 def _lost_note(refs: PointReferences, r: str) -> str:
-    """`` (lost lock in k of n simulations: read the mean Strehls, not the ratios)`` or ""."""
-    return (f" (lost lock in {refs.lost[r]} of {refs.n_sims} simulations: read the mean Strehls, not the ratios)"
-            if r in refs.lost else "")
+    """`` (lost lock in k of n simulations: gains over it are the ratio of the mean Strehls)`` or ""."""
+    return (f" (lost lock in {refs.lost[r]} of {refs.n_sims} simulations: gains over it are the ratio of the "
+            "mean Strehls)" if r in refs.lost else "")
 
 
 def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
@@ -248,10 +248,13 @@ def gains_table(ds: xr.Dataset) -> tuple[str, dict]:
     return "\n".join(lines), values
 
 
-def write_table(ds: xr.Dataset, out: Path, preset: str) -> None:
+def write_table(ds: xr.Dataset, out: Path, preset: str) -> str:
+    """Write the headline table of ``ds`` beside ``out`` (``.md``) and return the table."""
     table, _ = gains_table(ds)
     out.with_suffix(".md").write_text(
         f"# Paired K-Strehl gains at the headline points, preset `{preset}`\n\n"
         f"{WHAT}\n\nMean and 95 % Student-t CI over {ds.attrs['n_sims']} paired simulations "
-        f"(per simulation S_network / S_reference - 1). CPU: {ds.attrs['cpu']}.\n\n{table}\n")
-    print(table)
+        f"(per simulation S_network / S_reference - 1; over a reference that lost lock in a simulation, the "
+        f"ratio of the mean Strehls, S_network / S_reference - 1 of the means, with its linearised interval). "
+        f"CPU: {ds.attrs['cpu']}.\n\n{table}\n")
+    return table

@@ -332,6 +332,7 @@ def write_summary(preset: str, timings: dict[str, float] | None = None) -> Path:
               "", table, ""]
     if preset != "smoke":
         write_claims(preset, table_presets)
+        claims.save_claims(preset)  # claims.json, as 90_claims writes it: the same verdicts as claims.md
     if any(e["type"] == "network" for e in shipped.list_models(preset)):  # the cards quote these results
         model_cards.write_cards(preset)
     f = res / "11_strehl_vs_magnitude.nc"

@@ -7,6 +7,9 @@ quantity is formed per simulation first and only then averaged.
 * paired relative gain of a controller over a reference: per simulation ``g_i = S_i / R_i − 1``
   (``S``, ``R``: K-band Strehl ratios, fractions in [0, 1], one value per simulation);
 * paired difference: per simulation ``d_i = a_i − b_i`` (any unit: Strehl, gain, nm²);
+* over a reference that lost lock in some simulation (``R_i`` < :data:`LOCK_STREHL`), where
+  ``S_i / R_i`` is a ratio to almost nothing and one such simulation swamps the mean: the gain of
+  the means ``S̄ / R̄ − 1``, its interval from the linearised ratio estimator (:func:`ratio_gain`);
 * over the ``n`` simulations: the mean ``x̄`` and the Student-t confidence interval at
   :data:`CONFIDENCE`, ``x̄ ± t(0.5 + CONFIDENCE / 2, n − 1) · sd / √n`` with ``sd`` the sample
   standard deviation (``ddof=1``); with one simulation there is no interval (NaN);
@@ -66,6 +69,8 @@ class Stat:
     lo: float
     hi: float
     n: int
+    # "paired": the mean of per-simulation samples; "ratio of means": ratio_gain's estimator
+    kind: str = "paired"
 
     @classmethod
     def of(cls, samples) -> "Stat":
@@ -118,7 +123,7 @@ class Stat:
         return s + f" [{f.format(scale * self.lo)}, {f.format(scale * self.hi)}]"
 
     def as_dict(self) -> dict:
-        return {"mean": self.mean, "ci_low": self.lo, "ci_high": self.hi, "n": self.n}
+        return {"mean": self.mean, "ci_low": self.lo, "ci_high": self.hi, "n": self.n, "kind": self.kind}
 
 
 def holm_positive(family: Mapping, alpha: float = (1 - CONFIDENCE) / 2) -> dict:
@@ -164,6 +169,47 @@ def paired_gain(s_net, s_ref) -> Stat:
     s_net, s_ref : K Strehl (fractions) per simulation, arrays of the same shape.
     """
     return Stat.of(relative_gain(np.asarray(s_net, dtype=float), np.asarray(s_ref, dtype=float)))
+
+
+def ratio_gain(s_net, s_ref) -> Stat:
+    """Relative gain of the mean K Strehls, ``S̄ / R̄ − 1`` (a fraction), with the Student-t
+    interval of the linearised ratio estimator (the delta method, paired): per simulation
+    ``d_i = S_i − ρ·R_i`` with ``ρ = S̄ / R̄``, ``se(ρ) = sd(d) / (√n · R̄)``, and
+    ``ρ − 1 ± t(0.5 + CONFIDENCE / 2, n − 1) · se(ρ)`` (NaN with one simulation). ``kind`` is
+    "ratio of means".
+
+    The gain to quote over a reference that lost lock in some simulations (K Strehl ≪ 1 there):
+    the mean of ``S_i / R_i`` is then ruled by the ratios to almost nothing, and its interval
+    spans thousands of per cent; the ratio of the means weighs each simulation by its Strehl.
+
+    s_net, s_ref : K Strehl (fractions) per simulation, arrays of the same shape, taken as
+        float64; the reference's mean must be > 0.
+    """
+    a, b = _paired(np.asarray(s_net, dtype=float).ravel(), np.asarray(s_ref, dtype=float).ravel(), "Strehls")
+    if a.size == 0:
+        raise ValueError("no samples")
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        raise ValueError(f"non-finite Strehls {a}, {b}")
+    ref = float(b.mean())
+    if ref <= 0:
+        raise ValueError(f"the reference's mean K Strehl is {ref}: no ratio")
+    rho = float(a.mean()) / ref
+    if a.size == 1:
+        return Stat(rho - 1, math.nan, math.nan, 1, kind="ratio of means")
+    half = t_half_width(a - rho * b) / ref
+    return Stat(rho - 1, rho - 1 - half, rho - 1 + half, int(a.size), kind="ratio of means")
+
+
+def gain_over(s_net, s_ref) -> Stat:
+    """The gain of a controller over a reference as the tables quote it: :func:`paired_gain`
+    while the reference holds lock in every simulation (K Strehl ≥ :data:`LOCK_STREHL`),
+    :func:`ratio_gain` once it lost lock in any (``Stat.kind`` says which).
+
+    s_net, s_ref : K Strehl (fractions) per simulation, arrays of the same shape.
+    """
+    if (np.asarray(s_ref) < LOCK_STREHL).any():
+        return ratio_gain(s_net, s_ref)
+    return paired_gain(s_net, s_ref)
 
 
 def paired_difference(a, b) -> Stat:

@@ -66,8 +66,8 @@ def test_a_card_quotes_the_results_and_says_what_is_wrong(home):
 
 
 def test_a_card_and_the_headline_table_quote_one_computation(home):
-    """Each card row holds the headline table's numbers for that network and point; a ratio over a
-    reference that lost lock in some simulation is not quoted as a gain."""
+    """Each card row holds the headline table's numbers for that network and point; over a
+    reference that lost lock in some simulation, the gain is the ratio of the means, said so."""
     from aocompanion.paper.headline_points import gains_table
 
     cards = _sections(model_cards.write_cards("medium").read_text())
@@ -81,7 +81,10 @@ def test_a_card_and_the_headline_table_quote_one_computation(home):
     lost = int((hp.strehl_k.sel(point="mag16", controller="integrator_paper") < 0.1).sum())
     assert lost > 0  # the committed results have the paper's gain losing lock at magnitude 16
     mag16 = next(line for line in cards["medium/lstm"].splitlines() if line.startswith("| magnitude 16, Table-1 winds |"))
-    assert f"— (integrator_paper lost lock in {lost} of {hp.sizes['sim']})" in mag16
+    over_paper = values["mag16"]["lstm"]["gain_vs_integrator_paper"]
+    assert over_paper["kind"] == "ratio of means"
+    assert (f"{paired_gain_text(over_paper)} (ratio of the means: integrator_paper lost lock in {lost} of "
+            f"{hp.sizes['sim']})") in mag16
 
 
 def paired_gain_text(d: dict) -> str:

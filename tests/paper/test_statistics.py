@@ -91,7 +91,8 @@ def test_the_callers_use_this_module():
     # the names other code imports from claims are this module's objects
     assert claims.paired_gain is S.paired_gain and claims.Stat is S.Stat
     assert claims.CONFIDENCE == S.CONFIDENCE == 0.95 and claims.NO_CI is S.NO_CI
-    assert headline_points.paired_gain is S.paired_gain and headline_points.best_linear is S.best_linear
+    assert headline_points.gain_over is S.gain_over and headline_points.best_linear is S.best_linear
+    assert claims.gain_over is S.gain_over
 
 
 def test_holm_corrects_a_family_and_a_family_of_one_is_the_interval_rule():
@@ -108,3 +109,37 @@ def test_holm_corrects_a_family_and_a_family_of_one_is_the_interval_rule():
     assert out == {"a": False, "b": True, "c": False, "d": False}
     single = Stat.of([0.3])  # n = 1: no p-value, the sign rule
     assert holm_positive({"x": single, "a": marginal}) == {"x": True, "a": True}
+
+
+def test_ratio_gain_is_the_gain_of_the_means_and_ignores_a_lost_reference_simulation():
+    """A reference that lost lock in one of 25 simulations (K Strehl 0.1 %): the mean of the
+    per-simulation ratios is ruled by that one (+3 086 % here), the ratio of the means is not,
+    and gain_over picks it; with every reference simulation in lock gain_over is paired_gain."""
+    ref = np.r_[np.full(24, 0.70), 0.001]
+    net = np.full(25, 0.77)
+    assert S.paired_gain(net, ref).mean > 20  # > +2 000 %: the artefact
+    g = S.ratio_gain(net, ref)
+    assert g.kind == "ratio of means" and g.n == 25
+    assert g.mean == pytest.approx(net.mean() / ref.mean() - 1, rel=1e-12)  # +14.6 %
+    assert S.gain_over(net, ref) == g
+    held = np.full(25, 0.70) + np.linspace(-0.01, 0.01, 25)
+    assert S.gain_over(net, held) == S.paired_gain(net, held)
+    assert S.gain_over(net, held).kind == "paired"
+    assert math.isnan(S.ratio_gain([0.5], [0.4]).lo)
+    with pytest.raises(ValueError, match="no ratio"):
+        S.ratio_gain([0.5, 0.5], [0.0, 0.0])
+
+
+def test_ratio_gain_interval_covers_the_ratio_of_population_means_95_percent_of_the_time():
+    """Coverage of the delta-method interval against the known ratio of the population means,
+    on 4 000 draws of 25 paired simulations shaped like the faint end (references spread over
+    5-80 % K Strehl, the network ×1.2 with 3-point scatter). Tolerance: the binomial standard
+    error of a coverage over 4 000 draws is 0.0034; [0.93, 0.965] is the nominal 0.95 within
+    -6 / +4 of them, wider below for the linearisation's small-sample shortfall (measured 0.959
+    with this seed)."""
+    rng = np.random.default_rng(7)
+    ref = rng.uniform(0.05, 0.80, size=(4000, 25))
+    net = 1.2 * ref + rng.normal(0, 0.03, size=ref.shape)
+    true = 0.2  # E[net] / E[ref] − 1
+    hits = sum(g.lo <= true <= g.hi for g in (S.ratio_gain(a, b) for a, b in zip(net, ref)))
+    assert 0.93 <= hits / 4000 <= 0.965, hits / 4000
