@@ -144,13 +144,29 @@ def test_no_parameter_is_derived_from_another_in_the_parameters_cell():
                 assert not used, f"{f.name}: line {node.lineno} computes a parameter from {sorted(used)}"
 
 
-def test_committed_executed_notebooks_name_no_machine_path():
+def test_committed_executed_notebooks_show_each_figure_with_its_caption_and_name_no_machine_path():
+    """The headline preset's executed notebooks, as a reader browses them: every figure cell
+    holds its image (PNG) and, after each image, its caption (plots.show displays both), and no
+    output names a path of the machine they ran on."""
+    import json
+    import subprocess
+
     from aocompanion.paper.notebook_run import executed_problems
     from tests.helpers import REPO
 
-    for f in sorted(REPO.glob("results/**/notebooks/*.ipynb")):
-        paths_named = [p for p in executed_problems(f) if "machine path" in p]
-        assert paths_named == [], (f.name, paths_named)
+    # what git tracks: a run in progress writes (ignored) notebooks beside them
+    listed = subprocess.run(["git", "ls-files", "results/*/notebooks/*.ipynb"], cwd=REPO, capture_output=True,
+                            text=True, check=True).stdout.split()
+    files = [REPO / f for f in listed]
+    assert files, "no executed notebook committed under results/<preset>/notebooks"
+    for f in files:
+        assert executed_problems(f) == [], f.name
+        for i, cell in enumerate(json.loads(f.read_text())["cells"]):
+            if cell["cell_type"] != "code" or "plots.show(" not in "".join(cell["source"]):
+                continue
+            kinds = [k for o in cell["outputs"] for k in o.get("data", {}) if k in ("image/png", "text/markdown")]
+            assert kinds and kinds[::2] == ["image/png"] * (len(kinds) // 2 + len(kinds) % 2) \
+                and kinds[1::2] == ["text/markdown"] * (len(kinds) // 2) and len(kinds) % 2 == 0, (f.name, i, kinds)
 
 
 def test_plots_show_saves_and_displays_the_figure_with_its_caption(tmp_path, monkeypatch):
