@@ -30,6 +30,7 @@ from aocompanion.paper import controllers as registry
 from aocompanion.paper.claims import PAPER_FAINT_GAIN, faint_gain_verdict, paper_networks
 from aocompanion.paper.experiments import open_loop_comparison
 from aocompanion.paper.headline_points import point_gains
+from aocompanion.zoo import shipped
 
 REFERENCE = "linear_noise_aware"  # the strongest linear predictor of the open-loop table
 FAINT_BIN = "14-16"               # R magnitudes, the noise-dominated end the paper's headline is at
@@ -64,6 +65,9 @@ class RuleOutcome:
     reference_rms_nm: float
     n_sims: int
     rows: tuple[RuleRow, ...]
+    # the paper's networks that have not converged, each with how its training ended ("epoch
+    # cap", "not recorded", ...): the reading is then on those networks, not a converged result
+    unconverged: tuple[tuple[str, str], ...] = ()
 
     @property
     def passing(self) -> tuple[str, ...]:
@@ -79,6 +83,9 @@ class RuleOutcome:
         """Whether one of the paper's networks falls below the reference."""
         return any(r.paper and r.reading == "below" for r in self.rows)
 
+    def _how(self) -> str:
+        return ", ".join(f"{n}: {e}" for n, e in self.unconverged)
+
     def verdict(self) -> str:
         paper = [r for r in self.rows if r.paper]
         if not paper:
@@ -87,12 +94,19 @@ class RuleOutcome:
         beyond = self.beyond_paper
         if self.paper_passes:
             text = (f"The paper's {', '.join(r.network for r in paper if r.reading == 'below')} falls below "
-                    f"{self.reference} at magnitudes {self.bin}: the claims are read on converged networks that beat "
-                    "linear prediction in open loop.")
-        else:
+                    f"{self.reference} at magnitudes {self.bin}: the claims are read on "
+                    f"{'networks' if self.unconverged else 'converged networks'} that beat linear prediction in open "
+                    "loop" + (f", though not all of the paper's have converged ({self._how()})." if self.unconverged
+                              else "."))
+        elif not self.unconverged:
             text = (f"None of the paper's networks ({', '.join(r.network for r in paper)}) falls below {self.reference} "
                     f"at magnitudes {self.bin}: \"the paper's recipe does not beat linear prediction in this loop\" "
                     "stands, on converged networks.")
+        else:
+            text = (f"None of the paper's networks ({', '.join(r.network for r in paper)}) falls below {self.reference} "
+                    f"at magnitudes {self.bin}, but not all of them have converged ({self._how()}): this reads the rule on "
+                    "these networks, not on converged ones, and the verdict on the paper's recipe is left to a "
+                    "preset whose networks converged.")
         if beyond:
             text += (f" Beyond the paper's recipe, {', '.join(beyond)} {'does' if len(beyond) == 1 else 'do'} fall below it; "
                      "the claims stay judged on the paper's networks, and the claims table reads "
@@ -100,9 +114,12 @@ class RuleOutcome:
         return text
 
 
-def outcome(ol: xr.Dataset, reference: str = REFERENCE, bin: str = FAINT_BIN) -> RuleOutcome:
+def outcome(ol: xr.Dataset, reference: str = REFERENCE, bin: str = FAINT_BIN,
+            unconverged: dict[str, str] | None = None) -> RuleOutcome:
     """The rule on an open-loop table (``02_training_open_loop.nc``: ``wfe_rms_nm`` and the
-    per-simulation ``sigma2_nm2``); ValueError when it lacks ``reference`` or ``bin``."""
+    per-simulation ``sigma2_nm2``); ValueError when it lacks ``reference`` or ``bin``.
+    ``unconverged``: network → how its training ended, for those of the table that have not
+    converged (:func:`unconverged_networks`); only the paper's networks' count."""
     bins = [str(b) for b in ol.magnitude_bin.values]
     if bin not in bins:
         raise ValueError(f"bin = {bin!r} is not among the open-loop table's magnitude bins {bins}")
@@ -114,8 +131,24 @@ def outcome(ol: xr.Dataset, reference: str = REFERENCE, bin: str = FAINT_BIN) ->
                 float(cmp.d_sigma2_nm2.sel(predictor=n)), float(cmp.d_sigma2_lo_nm2.sel(predictor=n)),
                 float(cmp.d_sigma2_hi_nm2.sel(predictor=n)))
         for n in map(str, ol.predictor.values) if n != reference and registry.is_network(n))
+    late = tuple((r.network, (unconverged or {})[r.network]) for r in rows if r.paper and r.network in (unconverged or {}))
     return RuleOutcome(reference, bin, float(ol.wfe_rms_nm.sel(predictor=reference, magnitude_bin=bin)),
-                       int(cmp.n_sims), rows)
+                       int(cmp.n_sims), rows, late)
+
+
+def unconverged_networks(preset: str, networks) -> dict[str, str]:
+    """Of ``networks``, those of ``preset`` whose training has not converged, each with how it
+    ended (the training record of :func:`aocompanion.zoo.shipped.training_record`: the shipped
+    entry's, or the run trained in this checkout's): a fixed epoch cap, a stop from outside, or
+    no record at all."""
+    out = {}
+    for n in networks:
+        rec = shipped.training_record(preset, n)
+        if rec is None:
+            out[n] = "no training record"
+        elif not rec.get("converged"):
+            out[n] = shipped.ENDED_BY.get(rec.get("ended_by"), "stopped before converging")
+    return out
 
 
 def _fmt(x: float) -> str:
@@ -132,7 +165,9 @@ def markdown(preset: str) -> str:
     head = [f"## The decision rule (`{preset}`)", ""]
     with xr.open_dataset(res / OPEN_LOOP_FILE) as ol:
         try:
-            out = outcome(ol.load())
+            ol = ol.load()
+            nets = [n for n in map(str, ol.predictor.values) if n in paper_networks()]
+            out = outcome(ol, unconverged=unconverged_networks(preset, nets))
         except ValueError as e:  # a table of before the rule (no per-simulation errors, no reference)
             return "\n".join(head + [f"Not read on `{OPEN_LOOP_FILE}`: {e}."]) + "\n"
     lines = head + [
@@ -169,8 +204,8 @@ def _headline_reading(points: Path, networks: list[str]) -> str:
     def cell(g, r: str) -> str:
         if r not in g.vs:
             return "—"
-        lost = g.lost.get(r)  # a reference that lost lock: a ratio to almost nothing
-        return f"— ({r} lost lock in {lost} of {g.refs.n_sims})" if lost else g.vs[r].text()
+        lost = g.lost.get(r)  # a reference that lost lock: the ratio of the means (statistics.gain_over)
+        return f"{g.vs[r].text()} (ratio of the means: {r} lost lock in {lost} of {g.refs.n_sims})" if lost else g.vs[r].text()
 
     for g in gains:
         best = f"{cell(g, g.best_linear)} ({g.best_linear})" if g.best_linear else "—"

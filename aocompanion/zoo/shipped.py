@@ -580,6 +580,22 @@ def _training_record(best: Path, ck: dict) -> dict | None:
     }
 
 
+def training_record(preset: str, model: str) -> dict | None:
+    """How ``preset``'s network ``model`` was trained (the manifest's ``training`` record:
+    ``ended_by``, ``converged``, samples seen, ...): the shipped entry's when ``preset/model`` is
+    shipped, else the record of the run trained in this checkout
+    (``paths.data_dir(preset)/models/model``, as ``aoc reproduce`` trains it). None when neither
+    exists or the run predates the record."""
+    try:
+        return entry(f"{preset}/{model}").get("training")
+    except UnknownWeightsError:
+        pass
+    best = paths.data_dir(preset) / "models" / model / "best.pt"
+    if not best.is_file():
+        return None
+    return _training_record(best, load_checkpoint(best))
+
+
 def _best_l1(metrics: Path | None) -> float | None:
     """The lowest validation L1 of a training curve (None without one)."""
     if metrics is None:

@@ -108,7 +108,29 @@ def test_a_table_without_the_reference_is_named_not_read(home):
     assert "reference = 'linear_noise_aware' is not among" in md
 
 
-def test_a_reference_that_lost_lock_gets_no_ratio(home):
+def test_the_papers_networks_unconverged_read_the_rule_on_them_not_as_a_converged_result():
+    """A preset whose networks stopped at a fixed epoch cap (quick) reads the rule on them and
+    says so; the converged wording needs every one of the paper's networks converged."""
+    table = _table({"dense": +2000.0, "lstm": +4000.0, "dense_noprior": -1500.0})
+    late = rule.outcome(table, unconverged={"dense": "epoch cap", "lstm": "epoch cap", "dense_noprior": "epoch cap"})
+    assert late.unconverged == (("dense", "epoch cap"), ("lstm", "epoch cap"))  # only the paper's count
+    text = late.verdict()
+    assert "not all of them have converged (dense: epoch cap, lstm: epoch cap)" in text
+    assert "on converged networks" not in text and "stands" not in text
+    assert "stands, on converged networks" in rule.outcome(table).verdict()
+    passing = rule.outcome(_table({"dense": -1500.0, "lstm": +4000.0}), unconverged={"lstm": "no training record"})
+    assert "read on networks that beat" in passing.verdict() and "(lstm: no training record)" in passing.verdict()
+
+
+def test_unconverged_networks_reads_the_training_records(monkeypatch):
+    records = {"dense": {"ended_by": "plateau", "converged": True}, "lstm": {"ended_by": "epochs", "converged": False},
+               "dense_noprior": {"ended_by": None, "converged": False}}
+    monkeypatch.setattr(rule.shipped, "training_record", lambda preset, n: records.get(n))
+    assert rule.unconverged_networks("quick", ["dense", "lstm", "dense_noprior", "lstm_noprior"]) == {
+        "lstm": "epoch cap", "dense_noprior": "stopped before converging", "lstm_noprior": "no training record"}
+
+
+def test_a_reference_that_lost_lock_gives_the_ratio_of_the_means(home):
     _table({"dense": +2000.0, "dense_noprior_mse": -1500.0}).to_netcdf(home / rule.OPEN_LOOP_FILE, engine="h5netcdf")
     integ = np.array([0.60, 0.62, 0.64, 0.66])
     s = np.stack([integ, np.array([0.02, 0.3, 0.3, 0.3]), integ * 1.02, integ * 1.05])[None]  # point, controller, sim
@@ -116,5 +138,8 @@ def test_a_reference_that_lost_lock_gets_no_ratio(home):
                coords={"point": ["mag16"], "controller": ["integrator", "integrator_paper", "linear", "dense_noprior_mse"],
                        "sim": np.arange(4)}).to_netcdf(home / rule.POINTS_FILE, engine="h5netcdf")
     md = rule.markdown("medium")
-    assert "— (integrator_paper lost lock in 1 of 4)" in md
+    from aocompanion.paper.statistics import ratio_gain
+
+    ratio = ratio_gain(s[0, 3], s[0, 1])  # +187.6 %: dense_noprior_mse over integrator_paper, of the means
+    assert f"{ratio.text()} (ratio of the means: integrator_paper lost lock in 1 of 4)" in md
     assert "(linear) |" in md  # the best linear predictor of the point, named

@@ -534,3 +534,15 @@ def test_models_json_carries_each_networks_curve_as_strict_json(medium_copy, cap
     assert curve["epoch"] == [int(r["epoch"]) for r in rows]
     assert curve["val_l1"] == [float(r["val_l1"]) for r in rows]
     assert all(v is None for v in nets["medium/dense_noprior"]["curve"]["disc_loss"])  # NaN: no discriminator
+
+
+def test_training_record_reads_the_shipped_entry_else_the_run_trained_here(home, trained):
+    """What decision_rule asks of a network: the shipped entry's training record, else the one
+    of the run aoc reproduce trained under data/PRESET/models (a quick or smoke run), else None."""
+    assert shipped.training_record("smoke", "dense") is None  # neither shipped nor trained here
+    local = paths.data_dir("smoke") / "models" / "dense"
+    shutil.copytree(trained, local)
+    rec = shipped.training_record("smoke", "dense")
+    assert rec["ended_by"] == "epochs" and rec["converged"] is False  # its one-epoch cap
+    shipped.ship("smoke/dense", local)
+    assert shipped.training_record("smoke", "dense") == shipped.entry("smoke/dense")["training"]
