@@ -29,7 +29,7 @@ from aocompanion.artefacts import paths
 from aocompanion.paper import controllers as registry
 from aocompanion.paper.claims import PAPER_FAINT_GAIN, faint_gain_verdict, paper_networks
 from aocompanion.paper.experiments import open_loop_comparison
-from aocompanion.paper.headline_points import point_gains
+from aocompanion.paper.headline_points import gain_text, point_gains
 from aocompanion.zoo import shipped
 
 REFERENCE = "linear_noise_aware"  # the strongest linear predictor of the open-loop table
@@ -131,7 +131,8 @@ def outcome(ol: xr.Dataset, reference: str = REFERENCE, bin: str = FAINT_BIN,
                 float(cmp.d_sigma2_nm2.sel(predictor=n)), float(cmp.d_sigma2_lo_nm2.sel(predictor=n)),
                 float(cmp.d_sigma2_hi_nm2.sel(predictor=n)))
         for n in map(str, ol.predictor.values) if n != reference and registry.is_network(n))
-    late = tuple((r.network, (unconverged or {})[r.network]) for r in rows if r.paper and r.network in (unconverged or {}))
+    unconverged = unconverged or {}
+    late = tuple((r.network, unconverged[r.network]) for r in rows if r.paper and r.network in unconverged)
     return RuleOutcome(reference, bin, float(ol.wfe_rms_nm.sel(predictor=reference, magnitude_bin=bin)),
                        int(cmp.n_sims), rows, late)
 
@@ -202,10 +203,7 @@ def _headline_reading(points: Path, networks: list[str]) -> str:
              "|---|---|---|" + "---|" * (len(refs) + 1)]
 
     def cell(g, r: str) -> str:
-        if r not in g.vs:
-            return "—"
-        lost = g.lost.get(r)  # a reference that lost lock: the ratio of the means (statistics.gain_over)
-        return f"{g.vs[r].text()} (ratio of the means: {r} lost lock in {lost} of {g.refs.n_sims})" if lost else g.vs[r].text()
+        return gain_text(g, r) if r in g.vs else "—"
 
     for g in gains:
         best = f"{cell(g, g.best_linear)} ({g.best_linear})" if g.best_linear else "—"

@@ -201,6 +201,14 @@ def seed_spread(gains: list[PointGain]) -> list[SeedSpread]:
     return out
 
 
+def gain_text(g: PointGain, r: str) -> str:
+    """``g``'s gain over reference ``r`` as the model cards and the decision rule quote it: the
+    gain's text and, over a reference that lost lock in some simulation, that it is the ratio of
+    the means and in how many simulations the reference lost lock."""
+    text = g.vs[r].text()
+    return f"{text} (ratio of the means: {r} lost lock in {g.lost[r]} of {g.refs.n_sims})" if r in g.lost else text
+
+
 def _lost_note(refs: PointReferences, r: str) -> str:
     """`` (lost lock in k of n simulations: gains over it are the ratio of the mean Strehls)`` or ""."""
     return (f" (lost lock in {refs.lost[r]} of {refs.n_sims} simulations: gains over it are the ratio of the "

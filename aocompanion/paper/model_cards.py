@@ -140,8 +140,8 @@ def _closed_loop(name: str, hp: xr.Dataset | None) -> tuple[list[str], list[str]
     limits = []
     for g in headline_points.point_gains(hp, [name]):
         where = POINT_TEXT.get(g.point, g.point)
-        cells = [f"{g.vs[r].text()} (ratio of the means: {r} lost lock in {g.lost[r]} of {g.strehl_k.size})"
-                 if r in g.lost else g.vs[r].text() for r in refs] + [f"{g.vs[g.best_linear].text()} ({g.best_linear})" if g.best_linear else "—"]
+        cells = [headline_points.gain_text(g, r) for r in refs] + [
+            f"{headline_points.gain_text(g, g.best_linear)} ({g.best_linear})" if g.best_linear else "—"]
         lines.append(f"| {where} | {100 * float(np.mean(g.strehl_k)):.1f} % | " + " | ".join(cells) + " |")
         if "integrator" in g.vs and g.vs["integrator"].hi < 0:
             limits.append(f"loses to the POL integrator at {where} ({g.vs['integrator'].text()})")
