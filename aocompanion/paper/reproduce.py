@@ -198,6 +198,7 @@ def _reproduce(preset: str, only: list[str] | None, progress: bool, retrain: boo
     out_dir = paths.results_dir(preset) / "notebooks"
     out_dir.mkdir(parents=True, exist_ok=True)
     env_backend = os.environ.setdefault("MPLBACKEND", "Agg")
+    kernel_threads(jobs)
     nbs = notebook_order(only)
     lock = threading.Lock()
     bar = tqdm(total=len(nbs), desc=f"notebooks ({preset})", unit="nb", disable=not progress)
@@ -252,6 +253,18 @@ def _reproduce(preset: str, only: list[str] | None, progress: bool, retrain: boo
         _record_wall(preset, time.perf_counter() - t_all, jobs)
     log.info("MPLBACKEND=%s", env_backend)
     return write_summary(preset)
+
+
+def kernel_threads(jobs: int, cores: int | None = None) -> str | None:
+    """With ``jobs`` > 1 notebooks at once, give each kernel its share of the ``cores`` (default
+    ``os.cpu_count()``) as torch's intra-op threads: ``OMP_NUM_THREADS`` = cores // jobs, at
+    least 1, set for the kernels (they inherit the environment), as ``make reproduce`` sets 1.
+    Kernels that each take every core oversubscribe them. A value the user set is kept. Returns
+    the value the kernels get (None: torch's default)."""
+    if jobs > 1 and "OMP_NUM_THREADS" not in os.environ:
+        os.environ["OMP_NUM_THREADS"] = str(max(1, (cores or os.cpu_count() or 1) // jobs))
+        log.info("OMP_NUM_THREADS=%s for each of the %d kernels at once", os.environ["OMP_NUM_THREADS"], jobs)
+    return os.environ.get("OMP_NUM_THREADS")
 
 
 def _wait_all(futures: list, wait) -> None:

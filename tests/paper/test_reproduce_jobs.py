@@ -145,3 +145,17 @@ def test_a_text_progress_bar_is_committed_as_its_last_state(tmp_path):
     assert out[0]["text"] == ["['integrator', 'dense']\n"]
     assert out[1] == {"output_type": "stream", "name": "stderr", "text": ["PSD: 100%|\n"]}
     assert out[3]["text"] == ["a\n", "b\n"] and "outputs" not in cells[1]
+
+
+def test_notebooks_at_once_share_the_cores_unless_the_user_set_the_threads(monkeypatch):
+    """Two kernels of two torch threads each on 2 cores oversubscribe them: --jobs 2 gives each
+    kernel one thread, as make reproduce does; a user's OMP_NUM_THREADS stays."""
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert R.kernel_threads(1, cores=2) is None  # one notebook at a time: torch's default
+    assert R.kernel_threads(2, cores=2) == "1"
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    assert R.kernel_threads(2, cores=16) == "8" and R.kernel_threads(3, cores=2) == "8"  # set once, then kept
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    assert R.kernel_threads(3, cores=2) == "1"  # at least one
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    assert R.kernel_threads(2, cores=2) == "2"
