@@ -487,3 +487,23 @@ def test_claim_1_reads_the_papers_classical_loop_and_where_our_integrator_is_as_
     assert w["magnitude_interpolated"] == pytest.approx(12 + (0.50 - 0.42) / (0.50 - 0.30) * 4)
     assert w["magnitude"] == 12.0 and w["gain"]["mean"] == pytest.approx(0.1)
     assert "integrator_paper" in v.reason and "vs integrator_paper: dense +37.5 %" in v.ours
+    assert v.values["gain_vs_integrator_paper"]["dense"]["kind"] == "paired"
+
+
+def test_claim_1_over_a_paper_loop_that_lost_lock_takes_the_ratio_of_the_means(home):
+    """One of four simulations of integrator_paper at 0.5 % K Strehl: the paired mean of ratios
+    would read +3 000 %; the claim quotes the gain of the means and says why."""
+    ds = _mag_ds(np.full((2, 4), 1.1), np.ones((2, 4)))
+    paper = ds.strehl_k.sel(controller="integrator").copy() * 0.8
+    paper.loc[{"magnitude": 16.0, "sim": 0}] = 0.005
+    ds = xr.concat([ds, paper.expand_dims(controller=["integrator_paper"]).to_dataset(name="strehl_k")],
+                   dim="controller")
+    _save(home, "11_strehl_vs_magnitude", ds)
+    v = claims.claim_01_faint_gain("quick")
+    g = v.values["gain_vs_integrator_paper"]["dense"]
+    s_dense, s_paper = 1.1 * BASE, 0.8 * BASE
+    s_paper[0] = 0.005
+    assert g["kind"] == "ratio of means" and g["mean"] == pytest.approx(s_dense.mean() / s_paper.mean() - 1)
+    assert claims.paired_gain(s_dense, s_paper).mean > 30  # what the mean of the ratios would say
+    assert "vs integrator_paper (ratio of the means): dense" in v.ours
+    assert "it lost lock in 1 of 4 simulations, so the gain is the ratio of the mean Strehls" in v.reason
