@@ -32,3 +32,13 @@ def test_no_committed_output_names_a_machine_path():
     found = subprocess.run(["git", "-C", str(REPO), "grep", "-l", "-a", "-E", r"/(tmp|work|home/[a-z]+)/", "--",
                             "results", "weights", "figures"], capture_output=True, text=True).stdout.split()
     assert found == []
+
+
+def test_no_committed_output_names_an_issue():
+    # an issue number means something only inside this project's tracker, not to a reader of
+    # the results, the weights' cards or the executed notebooks
+    import subprocess
+
+    found = subprocess.run(["git", "-C", str(REPO), "grep", "-n", "-a", "-i", "-E", r"\bissues? #?[0-9]+", "--",
+                            "results", "weights", "figures"], capture_output=True, text=True).stdout.splitlines()
+    assert found == []
