@@ -17,6 +17,7 @@ figures take hours (see the README), these two points minutes.
 
 from __future__ import annotations
 
+import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -78,6 +79,43 @@ def run_points(controllers, preset: str = "medium", n_sims: int = 25, points=tup
     out["wind_multiplier"] = ("point", [POINTS[p]["wind_multiplier"] for p in points],
                               {"long_name": "factor on the base winds [5, 10, 25] m/s"})
     out.attrs.update({"preset": preset, "n_sims": int(n_sims), "what": WHAT})
+    return out
+
+
+def add_controllers(ds: xr.Dataset, controllers, check_factory, preset: str = "medium",
+                    check: str = "integrator", **kw) -> xr.Dataset:
+    """``ds`` (a :func:`run_points` result) with ``controllers`` run on its points and
+    simulations and added along ``controller`` (replacing those of the same name), so that a
+    network trained later joins the table without rerunning the others.
+
+    ``check`` (a controller of ``ds``, built by ``check_factory`` and run again beside them) must
+    come out bit for bit as ``ds`` holds it: the proof that the new runs are the same simulations, by the same code on
+    the same kind of CPU (results are bit-identical on one CPU model, not across models).
+    """
+    have = [str(c) for c in ds.controller.values]
+    if check not in have:
+        raise ValueError(f"check = {check!r} is not a controller of the results ({', '.join(have)})")
+    if check in controllers:
+        raise ValueError(f"check = {check!r} is among the controllers to add; it is run again only to check")
+    factories = dict(controllers)
+    if not factories:
+        raise ValueError("controllers is empty: nothing to add")
+    points = tuple(str(p) for p in ds.point.values)
+    new = run_points({check: check_factory, **factories}, preset, int(ds.attrs["n_sims"]), points, **kw)
+    again, before = new.strehl_k.sel(controller=check).values, ds.strehl_k.sel(controller=check).values
+    if not np.array_equal(again, before):
+        worst = float(np.nanmax(np.abs(again - before)))
+        raise ValueError(f"{check} run again differs from the results (by up to {worst:.3g} in K Strehl): they "
+                         f"were run by other code or on another CPU model ({ds.attrs.get('cpu', 'not recorded')}); "
+                         "rerun every controller instead")
+    new = new.drop_sel(controller=[check])
+    kept = ds.drop_sel(controller=[c for c in factories if c in have])
+    out = xr.concat([kept, new], dim="controller", data_vars="minimal", coords="minimal", compat="override",
+                    combine_attrs="override")
+    idents = json.loads(ds.attrs.get("controllers_json", "{}"))
+    idents.update({k: v for k, v in json.loads(new.attrs["controllers_json"]).items() if k != check})
+    out.attrs["controllers_json"] = json.dumps(idents)
+    log.info("added %s to the headline points (%s run again: the same bits)", ", ".join(factories), check)
     return out
 
 

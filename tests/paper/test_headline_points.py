@@ -3,13 +3,15 @@ table is the paired gains of claims.paired_gain."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from aocompanion.control.integrator import POLIntegrator
 from aocompanion.paper import experiments as E
 from aocompanion.paper.claims import paired_gain
-from aocompanion.paper.headline_points import gains_table, run_points
+from aocompanion.paper.headline_points import add_controllers, gains_table, run_points
 
 CTRLS = {"integrator": lambda p: POLIntegrator(0.35), "integrator_opt": lambda p: POLIntegrator(0.5),
          "linear": lambda p: POLIntegrator(0.2), "net": lambda p: POLIntegrator(0.45)}
@@ -121,3 +123,20 @@ def test_networks_trained_with_several_seeds_get_their_spread():
     table, values = gains_table(ds)
     assert "| mag16 | net | 3 | +6.0 % [+2.0, +10.0] |" in table
     assert values["mag8_winds5"]["net"]["seed_spread"]["gain_vs_integrator"]["per_seed"] == pytest.approx([0.1, 0.02, 0.06])
+
+
+def test_a_controller_added_later_gets_the_bits_of_a_full_run(points):
+    # "net" run on its own, the integrator run again as the check, into the results without it
+    added = add_controllers(points.drop_sel(controller=["net"]), {"net": CTRLS["net"]}, CTRLS["integrator"], "smoke",
+                            progress=False)
+    assert list(added.controller.values) == list(points.controller.values)
+    np.testing.assert_array_equal(added.strehl_k.values, points.strehl_k.values)
+    assert json.loads(added.attrs["controllers_json"]).keys() == json.loads(points.attrs["controllers_json"]).keys()
+
+
+def test_adding_to_results_it_cannot_reproduce_is_refused(points):
+    # the integrator's numbers moved by one part in a million: other code, or another CPU model
+    moved = points.copy(deep=True)
+    moved["strehl_k"].loc[{"controller": "integrator"}] = moved.strehl_k.sel(controller="integrator") + 1e-6
+    with pytest.raises(ValueError, match="differs from the results"):
+        add_controllers(moved, {"net": CTRLS["net"]}, CTRLS["integrator"], "smoke", progress=False)
