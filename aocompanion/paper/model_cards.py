@@ -11,8 +11,8 @@ persistence and the linear predictors (``02_training_open_loop``); its closed-lo
 K-Strehl gains at the headline points against the registry's gain references (the integrators
 and the linear predictor) and the best linear predictor, computed by
 ``headline_points.point_gains`` as the headline table is; and its intended use and limitations, the
-data-driven ones computed (not converged; worse than persistence in a bin; losing to the
-integrator at a headline point).
+data-driven ones computed (not converged; worse than persistence in a bin, paired as the
+decision rule reads; losing to the integrator at a headline point).
 
 Written by ``aoc models --cards`` and by ``aoc reproduce`` with the summaries; the
 networks are read from the manifest, so a newly shipped network gets a card at the next run.
@@ -28,7 +28,7 @@ import xarray as xr
 
 from aocompanion.artefacts import paths
 from aocompanion.models.weights import load_checkpoint
-from aocompanion.paper import controllers as registry, headline_points
+from aocompanion.paper import controllers as registry, experiments, headline_points
 from aocompanion.train.closed_loop import CONVERGED_UPDATES, CONVERGED_VAL_SIMS, fine_tune_converged
 from aocompanion.train.trainer import CONVERGED_PASSES
 from aocompanion.zoo import shipped
@@ -121,11 +121,24 @@ def _open_loop(name: str, ol: xr.Dataset | None) -> tuple[list[str], list[str]]:
     for p in rows:
         v = ol.wfe_rms_nm.sel(predictor=p).values
         lines.append(f"| {'**' + p + '**' if p == name else p} | " + " | ".join(f"{x:.1f}" for x in v) + " |")
-    worse = [b for b in bins if float(ol.wfe_rms_nm.sel(predictor=name, magnitude_bin=b))
-             > float(ol.wfe_rms_nm.sel(predictor="persistence", magnitude_bin=b))] if "persistence" in rows else []
-    limits = [f"worse than persistence (copying the newest frame) in open loop at magnitudes {', '.join(worse)}"] \
-        if worse else []
-    return lines, limits
+    return lines, _worse_than_persistence(name, ol) if "persistence" in rows else []
+
+
+def _worse_than_persistence(name: str, ol: xr.Dataset) -> list[str]:
+    """The limitation "worse than persistence" at the bins where it holds: read paired per
+    simulation as the decision rule reads (``experiments.open_loop_comparison``: the interval of
+    the mean difference of the mirror phase variance wholly above zero), or, on results measured
+    before the per-simulation errors were kept, on the pooled RMS, and said so."""
+    if "sigma2_nm2" in ol:
+        cmp = experiments.open_loop_comparison(ol, "persistence").sel(predictor=name)
+        worse = [str(b) for b, w in zip(cmp.magnitude_bin.values, cmp.worse.values) if bool(w)]
+        how = "paired over the held-out simulations, 95 % interval above zero"
+    else:
+        worse = [str(b) for b in ol.magnitude_bin.values if float(ol.wfe_rms_nm.sel(predictor=name, magnitude_bin=b))
+                 > float(ol.wfe_rms_nm.sel(predictor="persistence", magnitude_bin=b))]
+        how = "pooled RMS, no interval: these results predate the per-simulation errors"
+    return [f"worse than persistence (copying the newest frame) in open loop at magnitudes {', '.join(worse)} "
+            f"({how})"] if worse else []
 
 
 def _closed_loop(name: str, hp: xr.Dataset | None) -> tuple[list[str], list[str]]:

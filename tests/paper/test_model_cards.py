@@ -59,7 +59,11 @@ def test_a_card_quotes_the_results_and_says_what_is_wrong(home):
     # what is wrong is said where the results show it: the linear-skip ConvLSTM is above
     # persistence at the bright end and below the integrator in the fast wind
     lstm_linskip = cards["medium/lstm_linskip"]
-    assert "worse than persistence (copying the newest frame) in open loop at magnitudes 8-10, 10-12" in lstm_linskip
+    assert "worse than persistence (copying the newest frame) in open loop at magnitudes 8-10, 10-12 (paired" \
+        in lstm_linskip
+    # read paired, as the decision rule reads: dense_mse's pooled RMS is 0.1 nm above persistence's
+    # at 8-10, its paired difference +12 nm² [-50, +73], level; the pooled reading called it worse
+    assert "worse than persistence" not in cards["medium/dense_mse"]
     assert "loses to the POL integrator at magnitude 8, winds × 5" in lstm_linskip
     assert "**Limitations.** none found" in dense  # none claimed where the results show none
     assert "0.1953 arcsec" in dense  # the normalisation a user must apply
@@ -108,3 +112,11 @@ def test_the_committed_cards_are_what_the_generator_writes(home):
 def test_a_preset_without_networks_is_refused(home):
     with pytest.raises(ValueError, match="preset = 'quick' ships no network"):
         model_cards.write_cards("quick")
+
+
+def test_results_without_per_simulation_errors_read_the_pooled_rms_and_say_so():
+    ol = xr.load_dataset(REPO / "results" / "medium" / "02_training_open_loop.nc", engine="h5netcdf")
+    pooled = ol.drop_vars("sigma2_nm2")
+    (limit,) = model_cards._worse_than_persistence("dense_mse", pooled)
+    assert "at magnitudes 8-10 (pooled RMS, no interval" in limit
+    assert model_cards._worse_than_persistence("dense_mse", ol) == []
