@@ -24,25 +24,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--spatiotemporal", type=int, default=None, metavar="RADIUS",
                         help="fit the spatio-temporal predictor instead: one filter over each subaperture's "
                              "(2R+1)x(2R+1) neighbourhood history, shared by all subapertures")
+    parser.add_argument("--reconstructor", choices=("regularised", "plain"), default="regularised",
+                        help="the command matrix whose modes are predicted: the loop's regularised one "
+                             "(default), or the plain pseudo-inverse of D, for the paper's kind of loop "
+                             "(aoc headline-points runs it as linear@plain)")
     parser.add_argument("--noise-aware", type=float, nargs="+", default=None, metavar="MAG",
                         help="fit one modal predictor per guide-star magnitude bin between these edges "
                              "(e.g. 8 11 14 16): the noise-aware predictor")
 
 
 def run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from aocompanion.artefacts.outputs import check_output
     from aocompanion.control.linear import fit_from_samples, system_phase_metric
     from aocompanion.data.samples import TrainingSamples
+    from aocompanion.sim.calibration import plain_command_matrix
     from aocompanion.sim.config import preset
     from aocompanion.sim.loop import AOSystem
 
     out = check_output(args.out, option="--out", suffixes=(".pt",), overwrite=args.overwrite)
     if not Path(args.data).exists():
         raise FileNotFoundError(f"--data {args.data}: no campaign store there (make one with aoc dataset)")
-    system = AOSystem.cached(preset(args.system))
-    train, val = TrainingSamples(args.data, split="train"), TrainingSamples(args.data, split="val")
     if args.spatiotemporal is not None and args.noise_aware is not None:
         raise ValueError("--spatiotemporal and --noise-aware exclude each other")
+    if args.reconstructor == "plain" and (args.spatiotemporal is not None or args.noise_aware is not None):
+        raise ValueError("--reconstructor plain fits the pooled modal predictor; drop --spatiotemporal and --noise-aware")
+    system = AOSystem.cached(preset(args.system))
+    train, val = TrainingSamples(args.data, split="train"), TrainingSamples(args.data, split="val")
     if args.spatiotemporal is not None:
         from aocompanion.control.spatiotemporal_linear import fit_spatiotemporal
 
@@ -65,10 +74,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"noise-aware linear MMSE predictor ({len(na.predictors)} magnitude bins {na.edges}, K={na.n_modes}, "
               f"H={na.history}, ridges {[p.ridge for p in na.predictors]}) -> {out}")
         return 0
-    predictor = fit_from_samples(train, val, system.context, phase=system_phase_metric(system),
-                                 structure=args.structure)
+    context = system.context
+    if args.reconstructor == "plain":
+        context = replace(context, command_matrix=plain_command_matrix(context.interaction_matrix))
+    predictor = fit_from_samples(train, val, context, phase=system_phase_metric(system), structure=args.structure)
     out.parent.mkdir(parents=True, exist_ok=True)
     predictor.save(out)
     print(f"linear MMSE predictor ({predictor.structure}, K={predictor.n_modes}, H={predictor.history}, "
-          f"ridge {predictor.ridge:g}) -> {out}")
+          f"ridge {predictor.ridge:g}, {args.reconstructor} command matrix) -> {out}")
     return 0

@@ -24,7 +24,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--table-only", action="store_true", help="rewrite the .md from an existing .nc (no simulation)")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing --out (.nc and the .md beside it)")
     ap.add_argument("--add", nargs="+", metavar="NAME", default=None,
-                    help="run only these controllers (a network with its @plain twin) on the existing --out's "
+                    help="run only these controllers (a network with its @plain twin; linear@plain) on the existing --out's "
                          "points and simulations and add them to it; the integrator is run again to check "
                          "that its numbers come out the same")
 
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     if not [c for c in ctrls if registry.is_network(c)]:
         raise FileNotFoundError(f"--preset {args.preset}: no trained network in {paths.data_dir(args.preset) / 'models'} "
                                 f"(aoc reproduce --preset {args.preset} --only 02_training installs or trains them)")
-    ctrls = H.with_plain_reconstructor(ctrls)
+    ctrls = H.with_plain_reconstructor(ctrls, paths.data_dir(args.preset) / "models")
     ds = H.run_points(ctrls, args.preset, args.n_sims, tuple(args.points), progress=args.progress)
     ds.attrs["cpu"] = cpu_model()
     E.save(ds, out)
@@ -92,7 +92,7 @@ def _add(args: argparse.Namespace, out: Path) -> int:
     known += registry.seed_replicas(known, models)
     nets = [n for n in args.add if registry.is_network(n.removesuffix(H.PLAIN_SUFFIX))]
     ctrls = H.with_plain_reconstructor(E.preset_controllers(args.preset, [n.removesuffix(H.PLAIN_SUFFIX) for n in nets],
-                                                            missing="skip"))
+                                                            missing="skip"), models)
     unknown = [n for n in args.add if n not in ctrls or n == "integrator"]
     if unknown:
         raise ValueError(f"--add {' '.join(unknown)}: not a controller the headline points can add (the integrator "

@@ -257,10 +257,15 @@ def seed_groups(networks) -> dict[str, list[str]]:
     return {base: [n for _, n in sorted(members)] for base, members in groups.items()}
 
 
+# a controller driven through the plain pseudo-inverse of D (the paper's reconstructor) instead of
+# the regularised command matrix: "<name>@plain" (``headline_points.with_plain_reconstructor``)
+PLAIN_SUFFIX = "@plain"
+
+
 def is_network(name: str) -> bool:
     """A trained network: registered as one, or any name the registry does not know (a
-    network trained under a name of its own)."""
-    e = REGISTRY.get(name)
+    network trained under a name of its own); a ``<name>@plain`` twin is what ``<name>`` is."""
+    e = REGISTRY.get(name.removesuffix(PLAIN_SUFFIX))
     return e is None or e.family == "network"
 
 
@@ -299,5 +304,5 @@ def baseline_factories(model_dir: Callable[[str], Path], missing: Callable[[str,
     return out
 
 
-__all__ = ["ControllerEntry", "FAMILIES", "REGISTRY", "SEED_NAME", "baseline_factories", "entry", "is_network",
+__all__ = ["ControllerEntry", "FAMILIES", "PLAIN_SUFFIX", "REGISTRY", "SEED_NAME", "baseline_factories", "entry", "is_network",
            "label", "names", "register", "seed_groups", "seed_replicas", "style", "unregister"]

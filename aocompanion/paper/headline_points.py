@@ -1,7 +1,8 @@
 """The two headline operating points: magnitude 16 (Table-1 winds) and magnitude 8 with the
 winds × 5; each network's paired K-Strehl gain over the POL integrator, the optimised-gain
 integrator, the paper's classical loop (integrator_paper) and the linear predictors, mean and
-95 % CI over simulations; each network also through the plain pseudo-inverse (``@plain``).
+95 % CI over simulations; each network, and a linear predictor fitted for it, also through the plain
+pseudo-inverse (``@plain``).
 
 The points are those of the figures, on the same simulations: magnitude 16 is
 ``11_strehl_vs_magnitude``'s (``experiments.strehl_vs_magnitude`` restricted to one magnitude:
@@ -25,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
+from aocompanion.control.linear import LinearPredictiveController, LinearPredictor
 from aocompanion.control.plain_reconstructor import PlainReconstructor
 from aocompanion.paper import controllers as registry, experiments as E
 from aocompanion.paper.statistics import LOCK_STREHL, Stat, best_linear, gain_over
@@ -37,19 +39,36 @@ POINTS = {"mag16": {"magnitude": 16.0, "wind_multiplier": 1.0},
           "mag8_winds5": {"magnitude": 8.0, "wind_multiplier": 5.0}}
 
 
-# the suffix of a network driven through the plain pseudo-inverse of D (the paper's reconstructor)
-PLAIN_SUFFIX = "@plain"
+PLAIN_SUFFIX = registry.PLAIN_SUFFIX
+
+# the pooled linear predictor fitted in the row space of the plain pseudo-inverse
+# (``aoc fit-linear --reconstructor plain``), relative to a preset's models directory
+PLAIN_LINEAR = "linear/linear_plain.pt"
 
 
-def with_plain_reconstructor(controllers: dict) -> dict:
+def with_plain_reconstructor(controllers: dict, models_dir: Path | None = None) -> dict:
     """``controllers`` plus, for each network, the same network through the plain pseudo-inverse
     of D (``<name>@plain``), to be read against ``integrator_paper``: the paper's kind of gain,
-    over an unregularised reconstructor. The modal linear predictors predict only the modes of
-    the regularised command matrix and are not run through it."""
+    over an unregularised reconstructor.
+
+    The linear predictors predict only the modes of the command matrix they were fitted for
+    (the regularised one's row space), so they cannot drive D+ as fitted. With ``models_dir``
+    holding :data:`PLAIN_LINEAR`, the pooled linear predictor fitted in D+'s row space joins as
+    ``linear@plain``; without it, a line in the log says how to fit it.
+    """
     out = dict(controllers)
     for name, factory in controllers.items():
         if registry.is_network(name):
             out[name + PLAIN_SUFFIX] = lambda p, f=factory, n=name: PlainReconstructor(f(p), name=n + PLAIN_SUFFIX)
+    if models_dir is not None and "linear" in controllers:
+        path = Path(models_dir) / PLAIN_LINEAR
+        if path.is_file():
+            pred = LinearPredictor.load(path)
+            out["linear" + PLAIN_SUFFIX] = lambda p, q=pred: PlainReconstructor(
+                LinearPredictiveController(q, name="linear" + PLAIN_SUFFIX), name="linear" + PLAIN_SUFFIX)
+        else:
+            log.warning("no linear@plain: %s does not exist (aoc fit-linear --reconstructor plain --out %s)",
+                        path, path)
     return out
 
 
@@ -183,11 +202,13 @@ def point_references(ds: xr.Dataset) -> dict[str, PointReferences]:
 
 def point_gains(ds: xr.Dataset, networks=None, point_refs: dict[str, PointReferences] | None = None
                 ) -> list[PointGain]:
-    """Paired K-Strehl gains of ``networks`` (default: every network in ``ds``) at each point of
+    """Paired K-Strehl gains of ``networks`` (default: every network in ``ds`` and every
+    controller through the plain pseudo-inverse) at each point of
     ``ds`` against the point's references (``point_refs``, by default :func:`point_references`
     of ``ds``). The one computation behind the headline table and the model cards."""
     ctrls = [str(c) for c in ds.controller.values]
-    nets = [c for c in ctrls if registry.is_network(c)] if networks is None else list(networks)
+    nets = [c for c in ctrls if registry.is_network(c) or c.endswith(PLAIN_SUFFIX)] if networks is None \
+        else list(networks)
     out = []
     for p, refs in (point_references(ds) if point_refs is None else point_refs).items():
         sub = ds.strehl_k.sel(point=p)

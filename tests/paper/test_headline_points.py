@@ -140,3 +140,40 @@ def test_adding_to_results_it_cannot_reproduce_is_refused(points):
     moved["strehl_k"].loc[{"controller": "integrator"}] = moved.strehl_k.sel(controller="integrator") + 1e-6
     with pytest.raises(ValueError, match="differs from the results"):
         add_controllers(moved, {"net": CTRLS["net"]}, CTRLS["integrator"], "smoke", progress=False)
+
+
+def test_a_linear_predictor_fitted_for_the_plain_pseudo_inverse_joins_as_linear_at_plain(tmp_path):
+    """The loop's linear predictor predicts the regularised matrix's modes only and cannot drive
+    D+ (its basis check refuses); ``fit-linear --reconstructor plain`` fits one in D+'s row space,
+    and with it in the models directory the headline points run ``linear@plain``."""
+    from aocompanion.cli import main
+    from aocompanion.control.linear import LinearPredictiveController, LinearPredictor
+    from aocompanion.control.plain_reconstructor import PlainReconstructor
+    from aocompanion.data.campaign import Campaign
+    from aocompanion.data.generate import RandomWalkSimulator, generate
+    from aocompanion.paper.headline_points import PLAIN_LINEAR, with_plain_reconstructor
+    from aocompanion.sim.config import preset
+    from aocompanion.sim.loop import AOSystem
+
+    store = tmp_path / "c.zarr"
+    generate(store, Campaign(n_sims=20, seed=3, sims_per_chunk=10), preset("gemini"),
+             simulator=RandomWalkSimulator(), workers=0, progress=False)
+    models = tmp_path / "models"
+    regular, plain = models / "linear" / "linear.pt", models / PLAIN_LINEAR
+    assert main(["fit-linear", "--data", str(store), "--out", str(regular)]) == 0
+    assert main(["fit-linear", "--data", str(store), "--out", str(plain), "--reconstructor", "plain"]) == 0
+    lin, lin_plain = LinearPredictor.load(regular), LinearPredictor.load(plain)
+    # D+ frees the slaved actuators and keeps waffle: more modes than the regularised matrix
+    assert lin_plain.n_modes > lin.n_modes
+    context = AOSystem.cached(preset("gemini")).context
+    with pytest.raises(ValueError, match="misses"):
+        PlainReconstructor(LinearPredictiveController(lin)).reset(context, 1)
+    PlainReconstructor(LinearPredictiveController(lin_plain)).reset(context, 1)
+
+    base = {"integrator": CTRLS["integrator"], "linear": lambda p: LinearPredictiveController(lin, name="linear")}
+    assert "linear@plain" not in with_plain_reconstructor(base, tmp_path / "elsewhere")
+    ctrls = with_plain_reconstructor(base, models)
+    assert list(ctrls) == ["integrator", "linear", "linear@plain"]
+    ds = run_points(ctrls, "smoke", n_sims=2, points=("mag16",), progress=False)
+    table, _ = gains_table(ds)
+    assert "| mag16 | linear@plain |" in table and "| mag16 | linear |" not in table
