@@ -777,6 +777,11 @@ def ship(name: str, source: str | os.PathLike, *, campaign_store: str | os.PathL
         _copy_atomic(metrics, weights_dir() / e["metrics_file"])
         e["metrics_sha256"] = sha256_file(weights_dir() / e["metrics_file"])
     old = models.get(name)
+    if old is not None and _same_shipment(old, e):
+        # the same bits and record shipped again (e.g. a whole set re-shipped when one network
+        # joins it): the entry keeps the date and code commit of when it was shipped
+        log.info("%s: the same file and record as shipped on %s; its entry is kept", name, old.get("shipped_at"))
+        return copy.deepcopy(old)
     models[name] = e
     _write_manifest(models)
     for key in ("file", "metrics_file"):  # files of the replaced entry the new one does not use
@@ -785,6 +790,17 @@ def ship(name: str, source: str | os.PathLike, *, campaign_store: str | os.PathL
             _shipped_file(name, stale).unlink(missing_ok=True)
     log.info("shipped %s (%s) as %s, %d bytes, sha256 %s", name, kind, out, e["bytes"], e["sha256"])
     return copy.deepcopy(e)
+
+
+# what a shipment of the same bits changes by itself: when and from which checkout it was made
+RESHIPPED_FIELDS = ("shipped_at", "code_commit")
+
+
+def _same_shipment(old: dict, new: dict) -> bool:
+    """Whether manifest entry ``new`` ships what ``old`` did: every field equal (the file's and
+    the curve's checksums among them) but :data:`RESHIPPED_FIELDS`."""
+    return ({k: v for k, v in old.items() if k not in RESHIPPED_FIELDS}
+            == {k: v for k, v in new.items() if k not in RESHIPPED_FIELDS})
 
 
 # --- installing -------------------------------------------------------------------------

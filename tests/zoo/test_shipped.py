@@ -253,6 +253,18 @@ def test_reshipping_replaces_the_entry_and_drops_its_stale_files(home, trained, 
     assert shipped.verify("smoke/dense") == home / "weights" / "smoke" / "dense.pt"
 
 
+def test_shipping_the_same_bits_again_keeps_the_entry(home, trained):
+    first = shipped.ship("smoke/dense", trained, code_commit="ABCDEF1")
+    manifest = shipped.weights_dir() / "manifest.json"
+    # as if shipped on another day from another checkout
+    raw = json.loads(manifest.read_text())
+    raw["models"]["smoke/dense"]["shipped_at"] = "2026-01-01"
+    manifest.write_text(json.dumps(raw))
+    again = shipped.ship("smoke/dense", trained, code_commit="1234567")
+    assert again["shipped_at"] == "2026-01-01" and again["code_commit"] == first["code_commit"]
+    assert json.loads(manifest.read_text())["models"]["smoke/dense"] == again
+
+
 @pytest.mark.parametrize("budget, converged", [(3.0, False), (8.0, True)])
 def test_a_passes_budget_counts_as_converged_only_from_eight_passes(home, trained, tmp_path, capsys, budget,
                                                                      converged):
