@@ -83,6 +83,21 @@ class RuleOutcome:
         """Whether one of the paper's networks falls below the reference."""
         return any(r.paper and r.reading == "below" for r in self.rows)
 
+    def _grouped(self, names) -> list[str]:
+        """``names`` with a network trained with several seeds named once, with how many of its
+        seeds are among them."""
+        groups = registry.seed_groups([r.network for r in self.rows])
+        out, done = [], set()
+        for n in names:
+            base = next((b for b, members in groups.items() if n in members), None)
+            if base is None:
+                out.append(n)
+            elif base not in done:
+                done.add(base)
+                k, total = sum(m in names for m in groups[base]), len(groups[base])
+                out.append(f"{base} ({'each' if k == total else k} of its {total} training seeds)")
+        return out
+
     def _how(self) -> str:
         return ", ".join(f"{n}: {e}" for n, e in self.unconverged)
 
@@ -91,7 +106,7 @@ class RuleOutcome:
         if not paper:
             return (f"The open-loop table has none of the paper's networks ({', '.join(paper_networks())}): "
                     "the rule cannot be read on the paper's recipe.")
-        beyond = self.beyond_paper
+        beyond = self._grouped(self.beyond_paper)
         if self.paper_passes:
             text = (f"The paper's {', '.join(r.network for r in paper if r.reading == 'below')} falls below "
                     f"{self.reference} at magnitudes {self.bin}: the claims are read on "
@@ -183,7 +198,12 @@ def markdown(preset: str) -> str:
               f"[{_fmt(r.lo_nm2)}, {_fmt(r.hi_nm2)}] | {r.reading} |" for r in out.rows]
     lines += ["", out.verdict()]
     if out.beyond_paper:
-        lines += ["", _headline_reading(res / POINTS_FILE, list(out.beyond_paper))]
+        # with every training seed of a passing network, those that did not pass too
+        read = set(out.beyond_paper)
+        for members in registry.seed_groups([r.network for r in out.rows]).values():
+            if read & set(members):
+                read |= set(members)
+        lines += ["", _headline_reading(res / POINTS_FILE, [r.network for r in out.rows if r.network in read])]
     return "\n".join(lines) + "\n"
 
 
@@ -209,10 +229,22 @@ def _headline_reading(points: Path, networks: list[str]) -> str:
         best = f"{cell(g, g.best_linear)} ({g.best_linear})" if g.best_linear else "—"
         lines.append(f"| {g.point} | {g.network} | {100 * float(np.mean(g.strehl_k)):.1f} % | "
                      + " | ".join(cell(g, r) for r in refs) + f" | {best} |")
-    faint = [g for g in gains if g.point == "mag16" and "integrator" in g.vs]
+    faint = {g.network: g.vs["integrator"] for g in gains if g.point == "mag16" and "integrator" in g.vs}
+    # a network trained with several seeds is read once, with its seeds' spread
+    groups = registry.seed_groups(faint)
+    replicas = {m for base, members in groups.items() for m in members if m != base}
     notes = []
-    for g in faint:
-        s = g.vs["integrator"]
-        notes.append(f"On {g.network}, claim 1's rule (gain over the integrator at magnitude 16, the paper's "
-                     f"> {100 * PAPER_FAINT_GAIN:.0f} %) reads **{faint_gain_verdict(s)}** ({s.text()})")
-    return ("\n".join(lines) + ("\n\n" + "; ".join(notes) + "." if notes else ""))
+    for name, s in faint.items():
+        if name in replicas:
+            continue
+        note = (f"On {name}, claim 1's rule (gain over the integrator at magnitude 16, the paper's "
+                f"> {100 * PAPER_FAINT_GAIN:.0f} %) reads **{faint_gain_verdict(s)}** ({s.text()})")
+        if name in groups:
+            seeds = [faint[m] for m in groups[name]]
+            verdicts = sorted({faint_gain_verdict(v) for v in seeds})
+            note += (f"; over its {len(seeds)} training seeds the mean gain runs from "
+                     f"{100 * min(v.mean for v in seeds):+.1f} to {100 * max(v.mean for v in seeds):+.1f} %, "
+                     + ("every seed reading the same" if len(verdicts) == 1 else
+                        f"the seeds reading {' and '.join(f'**{v}**' for v in verdicts)}"))
+        notes.append(note)
+    return ("\n".join(lines) + ("\n\n" + ". ".join(notes) + "." if notes else ""))

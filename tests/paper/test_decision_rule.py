@@ -96,6 +96,24 @@ def test_the_markdown_reads_a_passing_network_at_the_headline_points(home):
     assert "claim 1's rule (gain over the integrator at magnitude 16, the paper's > 55 %) reads **partly**" in md
 
 
+def test_a_network_trained_with_several_seeds_is_read_once_with_its_seeds(home):
+    _table({"dense": +2000.0, "lstm": +4000.0, "net": -1500.0, "net_seed1": -1400.0, "net_seed2": +300.0}).to_netcdf(
+        home / rule.OPEN_LOOP_FILE, engine="h5netcdf")
+    integ = np.array([0.60, 0.62, 0.64, 0.66])
+    s = np.stack([np.stack([integ, integ * 1.05, integ * 1.04, integ])])  # net +5 %, seed 1 +4 %, seed 2 +0 %
+    xr.Dataset({"strehl_k": (("point", "controller", "sim"), s)},
+               coords={"point": ["mag16"], "controller": ["integrator", "net", "net_seed1", "net_seed2"],
+                       "sim": np.arange(4)}).to_netcdf(home / rule.POINTS_FILE, engine="h5netcdf")
+    md = rule.markdown("medium")
+    # two of the three seeds pass in open loop: named once, with the count
+    assert "Beyond the paper's recipe, net (2 of its 3 training seeds) does fall below it" in md
+    # one sentence for the network at magnitude 16, with its seeds' spread and their verdicts
+    assert md.count("claim 1's rule") == 1
+    assert ("On net, claim 1's rule (gain over the integrator at magnitude 16, the paper's > 55 %) reads **partly** "
+            "(+5.0 % [+5.0, +5.0]); over its 3 training seeds the mean gain runs from +0.0 to +5.0 %, the seeds "
+            "reading **does not hold** and **partly**.") in md
+
+
 def test_no_open_loop_table_no_section(home):
     assert rule.markdown("medium") == ""
 
