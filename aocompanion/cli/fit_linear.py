@@ -27,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reconstructor", choices=("regularised", "plain"), default="regularised",
                         help="the command matrix whose modes are predicted: the loop's regularised one "
                              "(default), or the plain pseudo-inverse of D, for the paper's kind of loop "
-                             "(aoc headline-points runs it as linear@plain)")
+                             "(aoc headline-points runs the pooled one as linear@plain and adaptive@plain, "
+                             "the noise-aware one as linear_noise_aware@plain)")
     parser.add_argument("--noise-aware", type=float, nargs="+", default=None, metavar="MAG",
                         help="fit one modal predictor per guide-star magnitude bin between these edges "
                              "(e.g. 8 11 14 16): the noise-aware predictor")
@@ -48,9 +49,13 @@ def run(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"--data {args.data}: no campaign store there (make one with aoc dataset)")
     if args.spatiotemporal is not None and args.noise_aware is not None:
         raise ValueError("--spatiotemporal and --noise-aware exclude each other")
-    if args.reconstructor == "plain" and (args.spatiotemporal is not None or args.noise_aware is not None):
-        raise ValueError("--reconstructor plain fits the pooled modal predictor; drop --spatiotemporal and --noise-aware")
+    if args.reconstructor == "plain" and args.spatiotemporal is not None:
+        raise ValueError("--reconstructor plain: the spatio-temporal predictor predicts slopes, not the command "
+                         "matrix's modes, and serves either reconstructor as fitted; drop --reconstructor")
     system = AOSystem.cached(preset(args.system))
+    context = system.context
+    if args.reconstructor == "plain":
+        context = replace(context, command_matrix=plain_command_matrix(context.interaction_matrix))
     train, val = TrainingSamples(args.data, split="train"), TrainingSamples(args.data, split="val")
     if args.spatiotemporal is not None:
         from aocompanion.control.spatiotemporal_linear import fit_spatiotemporal
@@ -68,15 +73,13 @@ def run(args: argparse.Namespace) -> int:
 
         if args.structure != "modal":
             raise ValueError("--noise-aware fits per-mode ('modal') filters; drop --structure full")
-        na = fit_noise_aware(train, val, system.context, phase=system_phase_metric(system), edges=args.noise_aware)
+        na = fit_noise_aware(train, val, context, phase=system_phase_metric(system), edges=args.noise_aware)
         out.parent.mkdir(parents=True, exist_ok=True)
         na.save(out)
         print(f"noise-aware linear MMSE predictor ({len(na.predictors)} magnitude bins {na.edges}, K={na.n_modes}, "
-              f"H={na.history}, ridges {[p.ridge for p in na.predictors]}) -> {out}")
+              f"H={na.history}, ridges {[p.ridge for p in na.predictors]}, {args.reconstructor} command matrix) "
+              f"-> {out}")
         return 0
-    context = system.context
-    if args.reconstructor == "plain":
-        context = replace(context, command_matrix=plain_command_matrix(context.interaction_matrix))
     predictor = fit_from_samples(train, val, context, phase=system_phase_metric(system), structure=args.structure)
     out.parent.mkdir(parents=True, exist_ok=True)
     predictor.save(out)

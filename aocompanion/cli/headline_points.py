@@ -24,7 +24,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--table-only", action="store_true", help="rewrite the .md from an existing .nc (no simulation)")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing --out (.nc and the .md beside it)")
     ap.add_argument("--add", nargs="+", metavar="NAME", default=None,
-                    help="run only these controllers (a network with its @plain twin; linear@plain) on the existing --out's "
+                    help="run only these controllers (each with its @plain twin, or a twin alone: linear@plain) on the existing --out's "
                          "points and simulations and add them to it; the integrator is run again to check "
                          "that its numbers come out the same")
 
@@ -62,14 +62,12 @@ def run(args: argparse.Namespace) -> int:
     if not [c for c in ctrls if registry.is_network(c)]:
         raise FileNotFoundError(f"--preset {args.preset}: no trained network in {paths.data_dir(args.preset) / 'models'} "
                                 f"(aoc reproduce --preset {args.preset} --only 02_training installs or trains them)")
-    ctrls = H.with_plain_reconstructor(ctrls, paths.data_dir(args.preset) / "models")
+    ctrls = H.with_plain_reconstructor(ctrls, paths.data_dir(args.preset) / "models", args.preset)
     ds = H.run_points(ctrls, args.preset, args.n_sims, tuple(args.points), progress=args.progress)
     ds.attrs["cpu"] = cpu_model()
     E.save(ds, out)
     print(H.write_table(ds, out, args.preset))
     return 0
-
-
 
 
 def _add(args: argparse.Namespace, out: Path) -> int:
@@ -90,14 +88,13 @@ def _add(args: argparse.Namespace, out: Path) -> int:
     models = paths.data_dir(args.preset) / "models"
     known = registry.names("network")
     known += registry.seed_replicas(known, models)
-    nets = [n for n in args.add if registry.is_network(n.removesuffix(H.PLAIN_SUFFIX))]
-    ctrls = H.with_plain_reconstructor(E.preset_controllers(args.preset, [n.removesuffix(H.PLAIN_SUFFIX) for n in nets],
-                                                            missing="skip"), models)
+    nets = [n.removesuffix(H.PLAIN_SUFFIX) for n in args.add if registry.is_network(n)]
+    ctrls = H.with_plain_reconstructor(E.preset_controllers(args.preset, nets, missing="skip"), models, args.preset)
     unknown = [n for n in args.add if n not in ctrls or n == "integrator"]
     if unknown:
         raise ValueError(f"--add {' '.join(unknown)}: not a controller the headline points can add (the integrator "
                          f"is the check; networks trained under {models}: {', '.join(n for n in known if (models / n).is_dir())})")
-    # a network comes with its @plain twin, as in a full run
+    # a controller comes with its @plain twin, as in a full run
     add = [c for c in ctrls if c in args.add or c.removesuffix(H.PLAIN_SUFFIX) in args.add]
     ds = H.add_controllers(ds, {c: ctrls[c] for c in add}, ctrls["integrator"], args.preset, progress=args.progress)
     E.save(ds, out)

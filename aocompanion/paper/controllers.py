@@ -39,7 +39,7 @@ from aocompanion.control.adaptive_linear import AdaptiveLinearController, adapt_
 from aocompanion.control.gain_scan import OptimisedIntegrator, best_gains
 from aocompanion.control.integrator import Persistence, POLIntegrator
 from aocompanion.control.linear import LinearPredictiveController, LinearPredictor
-from aocompanion.control.noise_aware_linear import NoiseAwareController, NoiseAwareLinearPredictor
+from aocompanion.control.noise_aware_linear import DEFAULT_EDGES, NoiseAwareController, NoiseAwareLinearPredictor
 from aocompanion.control.plain_reconstructor import PlainReconstructor
 from aocompanion.control.reference import DMBestFit, Oracle
 from aocompanion.control.spatiotemporal_linear import SpatioTemporalController, SpatioTemporalPredictor
@@ -76,6 +76,12 @@ class ControllerEntry:
     paper : one of the paper's two networks (claims).
     from_start : runs from frame 0 (no switch from the POL integrator).
     gain_reference : the networks' gains are quoted against it (headline points).
+    plain_artefact : a linear predictor's artefact for the plain pseudo-inverse of D (its
+        ``<name>@plain`` twin, :data:`PLAIN_SUFFIX`): a modal predictor predicts the modes of the
+        command matrix it was fitted for, so its twin needs a fit in D+'s row space
+        (``plain_fit``, the command that makes it); a predictor of slopes alone needs none
+        (``artefact`` itself). None: no twin.
+    plain_fit : the command that fits ``plain_artefact`` (for the message when it is missing).
     """
 
     name: str
@@ -89,6 +95,8 @@ class ControllerEntry:
     from_start: bool = False
     gain_reference: bool = False
     needs: str = ""
+    plain_artefact: str | None = None
+    plain_fit: str = ""
 
     def __post_init__(self) -> None:
         if self.family not in FAMILIES:
@@ -153,6 +161,10 @@ def _dm_best_fit(path, ctx):
 
 
 # --- the registry -------------------------------------------------------------------------
+# the pooled modal predictor fitted in the plain pseudo-inverse's row space (linear@plain, adaptive@plain)
+_PLAIN_POOLED = "linear/linear_plain.pt"
+_FIT_PLAIN = "aoc fit-linear --reconstructor plain"
+
 _ENTRIES = [
     ControllerEntry("integrator", "classical", "POL integrator (g=0.35)", "#444444", build=_integrator,
                     from_start=True, gain_reference=True),
@@ -164,15 +176,20 @@ _ENTRIES = [
     ControllerEntry("persistence", "classical", "persistence ŝ(t+2)=s(t) (integrator g=1)", "#c49c94",
                     linestyle=":", build=_persistence),
     ControllerEntry("linear", "linear", "linear MMSE predictor", "#17becf", linestyle="-.",
-                    artefact="linear/linear.pt", build=_linear, gain_reference=True, needs="linear predictor"),
+                    artefact="linear/linear.pt", build=_linear, gain_reference=True, needs="linear predictor",
+                    plain_artefact=_PLAIN_POOLED, plain_fit=_FIT_PLAIN),
     ControllerEntry("adaptive", "linear", "adaptive linear (RLS)", "#e377c2", linestyle="-.",
                     artefact="linear/linear.pt",
-                    build=_adaptive, needs="linear predictor (adaptive)"),
+                    build=_adaptive, needs="linear predictor (adaptive)",
+                    plain_artefact=_PLAIN_POOLED, plain_fit=_FIT_PLAIN),
     ControllerEntry("linear_noise_aware", "linear", "noise-aware linear", "#bcbd22", linestyle="-.",
-                    artefact="linear/noise_aware.pt", build=_noise_aware, needs="noise-aware linear predictor"),
+                    artefact="linear/noise_aware.pt", build=_noise_aware, needs="noise-aware linear predictor",
+                    plain_artefact="linear/noise_aware_plain.pt",
+                    plain_fit=_FIT_PLAIN + " --noise-aware " + " ".join(f"{m:g}" for m in DEFAULT_EDGES)),
+    # it predicts slopes, not the command matrix's modes: the same predictor serves D+
     ControllerEntry("linear_spatiotemporal", "linear", "spatio-temporal linear", "#9edae5", linestyle="-.",
                     artefact="linear/spatiotemporal.pt", build=_spatiotemporal,
-                    needs="spatio-temporal linear predictor"),
+                    needs="spatio-temporal linear predictor", plain_artefact="linear/spatiotemporal.pt"),
     ControllerEntry("dense", "network", "dense CNN", "#1f77b4", artefact="dense", paper=True),
     ControllerEntry("lstm", "network", "ConvLSTM", "#d62728", artefact="lstm", paper=True),
     ControllerEntry("dense_noprior", "network", "dense CNN, no prior", "#aec7e8", artefact="dense_noprior"),

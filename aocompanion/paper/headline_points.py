@@ -1,8 +1,8 @@
 """The two headline operating points: magnitude 16 (Table-1 winds) and magnitude 8 with the
 winds × 5; each network's paired K-Strehl gain over the POL integrator, the optimised-gain
 integrator, the paper's classical loop (integrator_paper) and the linear predictors, mean and
-95 % CI over simulations; each network, and a linear predictor fitted for it, also through the plain
-pseudo-inverse (``@plain``).
+95 % CI over simulations; each network and each linear predictor (refitted for it where it
+predicts the command matrix's modes) also through the plain pseudo-inverse (``@plain``).
 
 The points are those of the figures, on the same simulations: magnitude 16 is
 ``11_strehl_vs_magnitude``'s (``experiments.strehl_vs_magnitude`` restricted to one magnitude:
@@ -26,7 +26,6 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from aocompanion.control.linear import LinearPredictiveController, LinearPredictor
 from aocompanion.control.plain_reconstructor import PlainReconstructor
 from aocompanion.paper import controllers as registry, experiments as E
 from aocompanion.paper.statistics import LOCK_STREHL, Stat, best_linear, gain_over
@@ -41,34 +40,33 @@ POINTS = {"mag16": {"magnitude": 16.0, "wind_multiplier": 1.0},
 
 PLAIN_SUFFIX = registry.PLAIN_SUFFIX
 
-# the pooled linear predictor fitted in the row space of the plain pseudo-inverse
-# (``aoc fit-linear --reconstructor plain``), relative to a preset's models directory
-PLAIN_LINEAR = "linear/linear_plain.pt"
 
-
-def with_plain_reconstructor(controllers: dict, models_dir: Path | None = None) -> dict:
+def with_plain_reconstructor(controllers: dict, models_dir: Path | None = None, preset: str | None = None) -> dict:
     """``controllers`` plus, for each network, the same network through the plain pseudo-inverse
     of D (``<name>@plain``), to be read against ``integrator_paper``: the paper's kind of gain,
     over an unregularised reconstructor.
 
-    The linear predictors predict only the modes of the command matrix they were fitted for
-    (the regularised one's row space), so they cannot drive D+ as fitted. With ``models_dir``
-    holding :data:`PLAIN_LINEAR`, the pooled linear predictor fitted in D+'s row space joins as
-    ``linear@plain``; without it, a line in the log says how to fit it.
+    A linear predictor of ``controllers`` joins the same way when ``models_dir`` holds the
+    artefact its registry entry names for D+ (``plain_artefact``): a modal predictor predicts
+    only the modes of the command matrix it was fitted for, so it needs a fit in D+'s row space
+    (``aoc fit-linear --reconstructor plain``); the spatio-temporal one predicts slopes and
+    serves D+ as fitted. Without the artefact, a line in the log says how to fit it.
     """
     out = dict(controllers)
     for name, factory in controllers.items():
+        twin = name + PLAIN_SUFFIX
         if registry.is_network(name):
-            out[name + PLAIN_SUFFIX] = lambda p, f=factory, n=name: PlainReconstructor(f(p), name=n + PLAIN_SUFFIX)
-    if models_dir is not None and "linear" in controllers:
-        path = Path(models_dir) / PLAIN_LINEAR
+            out[twin] = lambda p, f=factory, n=twin: PlainReconstructor(f(p), name=n)
+            continue
+        e = registry.entry(name)
+        if models_dir is None or e is None or e.plain_artefact is None:
+            continue
+        path = Path(models_dir) / e.plain_artefact
         if path.is_file():
-            pred = LinearPredictor.load(path)
-            out["linear" + PLAIN_SUFFIX] = lambda p, q=pred: PlainReconstructor(
-                LinearPredictiveController(q, name="linear" + PLAIN_SUFFIX), name="linear" + PLAIN_SUFFIX)
+            inner = e.build(path, {"preset": preset})
+            out[twin] = lambda p, f=inner, n=twin: PlainReconstructor(f(p), name=n)
         else:
-            log.warning("no linear@plain: %s does not exist (aoc fit-linear --reconstructor plain --out %s)",
-                        path, path)
+            log.warning("no %s: %s does not exist (%s --out %s)", twin, path, e.plain_fit, path)
     return out
 
 
@@ -134,6 +132,7 @@ def add_controllers(ds: xr.Dataset, controllers, check_factory, preset: str = "m
     idents = json.loads(ds.attrs.get("controllers_json", "{}"))
     idents.update({k: v for k, v in json.loads(new.attrs["controllers_json"]).items() if k != check})
     out.attrs["controllers_json"] = json.dumps(idents)
+    out.attrs["what"] = WHAT  # what the table now holds, as a full run would say it
     log.info("added %s to the headline points (%s run again: the same bits)", ", ".join(factories), check)
     return out
 

@@ -71,8 +71,8 @@ CASES = [
     ("fit-linear-missing", ["fit-linear", "--data", "{w}/nowhere.zarr", "--out", "{w}/new.pt"], "nowhere.zarr"),
     ("fit-linear-damaged", ["fit-linear", "--data", "{w}/damaged.zarr", "--out", "{w}/new.pt"], "damaged.zarr"),
     ("fit-linear-bad-value", ["fit-linear", "--data", "{w}/good.zarr", "--out", "{w}/new.pt", "--structure", "cubic"], "--structure"),
-    ("fit-linear-plain-noise-aware", ["fit-linear", "--data", "{w}/good.zarr", "--out", "{w}/new.pt", "--reconstructor",
-                                      "plain", "--noise-aware", "8", "12", "16"], "--reconstructor plain"),
+    ("fit-linear-plain-spatiotemporal", ["fit-linear", "--data", "{w}/good.zarr", "--out", "{w}/new.pt", "--reconstructor",
+                                         "plain", "--spatiotemporal", "1"], "--reconstructor plain"),
     ("fit-linear-existing-out", ["fit-linear", "--data", "{w}/good.zarr", "--out", "{w}/linear.pt"], "--overwrite"),
     # train
     ("train-missing", [*TRAIN, "--data", "{w}/nowhere.zarr", "--out", "{w}/new", "--paper-skip"], "nowhere.zarr"),

@@ -127,11 +127,13 @@ def test_networks_trained_with_several_seeds_get_their_spread():
 
 def test_a_controller_added_later_gets_the_bits_of_a_full_run(points):
     # "net" run on its own, the integrator run again as the check, into the results without it
-    added = add_controllers(points.drop_sel(controller=["net"]), {"net": CTRLS["net"]}, CTRLS["integrator"], "smoke",
-                            progress=False)
+    # (which an older version described otherwise: the description is the current one's)
+    older = points.drop_sel(controller=["net"]).assign_attrs(what="an older table")
+    added = add_controllers(older, {"net": CTRLS["net"]}, CTRLS["integrator"], "smoke", progress=False)
     assert list(added.controller.values) == list(points.controller.values)
     np.testing.assert_array_equal(added.strehl_k.values, points.strehl_k.values)
     assert json.loads(added.attrs["controllers_json"]).keys() == json.loads(points.attrs["controllers_json"]).keys()
+    assert added.attrs["what"] == points.attrs["what"]
 
 
 def test_adding_to_results_it_cannot_reproduce_is_refused(points):
@@ -142,16 +144,20 @@ def test_adding_to_results_it_cannot_reproduce_is_refused(points):
         add_controllers(moved, {"net": CTRLS["net"]}, CTRLS["integrator"], "smoke", progress=False)
 
 
-def test_a_linear_predictor_fitted_for_the_plain_pseudo_inverse_joins_as_linear_at_plain(tmp_path):
-    """The loop's linear predictor predicts the regularised matrix's modes only and cannot drive
-    D+ (its basis check refuses); ``fit-linear --reconstructor plain`` fits one in D+'s row space,
-    and with it in the models directory the headline points run ``linear@plain``."""
+def test_the_linear_predictors_fitted_for_the_plain_pseudo_inverse_join_as_their_at_plain_twins(tmp_path):
+    """The loop's modal linear predictors predict the regularised matrix's modes only and cannot
+    drive D+ (their basis check refuses); ``fit-linear --reconstructor plain`` fits the pooled and
+    the noise-aware ones in D+'s row space, and with them in the models directory the headline
+    points run ``linear@plain``, ``adaptive@plain`` (from the pooled fit) and
+    ``linear_noise_aware@plain``; the spatio-temporal predictor, of slopes, needs no refit."""
     from aocompanion.cli import main
     from aocompanion.control.linear import LinearPredictiveController, LinearPredictor
+    from aocompanion.control.noise_aware_linear import NoiseAwareController, NoiseAwareLinearPredictor
     from aocompanion.control.plain_reconstructor import PlainReconstructor
     from aocompanion.data.campaign import Campaign
     from aocompanion.data.generate import RandomWalkSimulator, generate
-    from aocompanion.paper.headline_points import PLAIN_LINEAR, with_plain_reconstructor
+    from aocompanion.paper import controllers as registry
+    from aocompanion.paper.headline_points import with_plain_reconstructor
     from aocompanion.sim.config import preset
     from aocompanion.sim.loop import AOSystem
 
@@ -159,21 +165,35 @@ def test_a_linear_predictor_fitted_for_the_plain_pseudo_inverse_joins_as_linear_
     generate(store, Campaign(n_sims=20, seed=3, sims_per_chunk=10), preset("gemini"),
              simulator=RandomWalkSimulator(), workers=0, progress=False)
     models = tmp_path / "models"
-    regular, plain = models / "linear" / "linear.pt", models / PLAIN_LINEAR
-    assert main(["fit-linear", "--data", str(store), "--out", str(regular)]) == 0
-    assert main(["fit-linear", "--data", str(store), "--out", str(plain), "--reconstructor", "plain"]) == 0
-    lin, lin_plain = LinearPredictor.load(regular), LinearPredictor.load(plain)
+    art = {n: registry.entry(n).artefact for n in ("linear", "linear_noise_aware", "linear_spatiotemporal")}
+    plain = {n: registry.entry(n).plain_artefact for n in ("linear", "linear_noise_aware")}
+    edges = ["8", "16"]  # one bin: the default split leaves a narrower bin of 20 simulations no validation samples
+    for args in ([art["linear"]], [plain["linear"], "--reconstructor", "plain"],
+                 [art["linear_noise_aware"], "--noise-aware", *edges],
+                 [plain["linear_noise_aware"], "--reconstructor", "plain", "--noise-aware", *edges],
+                 [art["linear_spatiotemporal"], "--spatiotemporal", "1"]):
+        assert main(["fit-linear", "--data", str(store), "--out", str(models / args[0]), *args[1:]]) == 0
+    lin, lin_plain = (LinearPredictor.load(models / p) for p in (art["linear"], plain["linear"]))
+    na, na_plain = (NoiseAwareLinearPredictor.load(models / p)
+                    for p in (art["linear_noise_aware"], plain["linear_noise_aware"]))
     # D+ frees the slaved actuators and keeps waffle: more modes than the regularised matrix
-    assert lin_plain.n_modes > lin.n_modes
+    assert lin_plain.n_modes > lin.n_modes and na_plain.n_modes == lin_plain.n_modes > na.n_modes
     context = AOSystem.cached(preset("gemini")).context
-    with pytest.raises(ValueError, match="misses"):
-        PlainReconstructor(LinearPredictiveController(lin)).reset(context, 1)
-    PlainReconstructor(LinearPredictiveController(lin_plain)).reset(context, 1)
+    for regular, fitted in ((LinearPredictiveController(lin), LinearPredictiveController(lin_plain)),
+                            (NoiseAwareController(na, [16.0]), NoiseAwareController(na_plain, [16.0]))):
+        with pytest.raises(ValueError, match="misses"):
+            PlainReconstructor(regular).reset(context, 1)
+        PlainReconstructor(fitted).reset(context, 1)
 
-    base = {"integrator": CTRLS["integrator"], "linear": lambda p: LinearPredictiveController(lin, name="linear")}
-    assert "linear@plain" not in with_plain_reconstructor(base, tmp_path / "elsewhere")
-    ctrls = with_plain_reconstructor(base, models)
-    assert list(ctrls) == ["integrator", "linear", "linear@plain"]
+    base = {"integrator": CTRLS["integrator"]}
+    base.update({n: registry.entry(n).build(models / registry.entry(n).artefact, {"preset": "smoke"})
+                 for n in ("linear", "adaptive", "linear_noise_aware", "linear_spatiotemporal")})
+    twins = ["linear@plain", "adaptive@plain", "linear_noise_aware@plain", "linear_spatiotemporal@plain"]
+    assert list(with_plain_reconstructor(base, tmp_path / "elsewhere", "smoke")) == list(base)
+    ctrls = with_plain_reconstructor(base, models, "smoke")
+    assert list(ctrls) == [*base, *twins]
     ds = run_points(ctrls, "smoke", n_sims=2, points=("mag16",), progress=False)
     table, _ = gains_table(ds)
-    assert "| mag16 | linear@plain |" in table and "| mag16 | linear |" not in table
+    for twin in twins:
+        assert f"| mag16 | {twin} |" in table
+    assert "| mag16 | linear |" not in table
