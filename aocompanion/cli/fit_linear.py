@@ -74,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
         if args.structure != "modal":
             raise ValueError("--noise-aware fits per-mode ('modal') filters; drop --structure full")
         na = fit_noise_aware(train, val, context, phase=system_phase_metric(system), edges=args.noise_aware)
+        for p in na.predictors:  # the command matrix it predicts the modes of, in the file
+            p.fit_report["command_matrix"] = args.reconstructor
         out.parent.mkdir(parents=True, exist_ok=True)
         na.save(out)
         print(f"noise-aware linear MMSE predictor ({len(na.predictors)} magnitude bins {na.edges}, K={na.n_modes}, "
@@ -81,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
               f"-> {out}")
         return 0
     predictor = fit_from_samples(train, val, context, phase=system_phase_metric(system), structure=args.structure)
+    predictor.fit_report["command_matrix"] = args.reconstructor
     out.parent.mkdir(parents=True, exist_ok=True)
     predictor.save(out)
     print(f"linear MMSE predictor ({predictor.structure}, K={predictor.n_modes}, H={predictor.history}, "

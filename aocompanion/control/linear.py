@@ -148,8 +148,16 @@ class PredictorFile:
     WHAT: str
     KIND: str
     FILE: str
+    #: the file name of a fit for the plain pseudo-inverse of D (:meth:`fitted_for` 'plain'),
+    #: beside ``FILE``; None for a predictor of slopes, which serves either command matrix
+    PLAIN_FILE: str | None = None
     #: format name -> class, filled as the subclasses are defined
     formats: dict[str, type["PredictorFile"]] = {}
+
+    def fitted_for(self) -> str:
+        """The command matrix whose modes the predictor predicts: ``"regularised"`` (the loop's
+        M) or ``"plain"`` (D+, ``aoc fit-linear --reconstructor plain``)."""
+        return "regularised"
 
     def __init_subclass__(cls, **kw) -> None:
         super().__init_subclass__(**kw)
@@ -255,6 +263,11 @@ class LinearPredictor(PredictorFile):
 
     # ------------------------------------------------------------------ persistence
     FORMAT, WHAT, KIND, FILE = "aocompanion.linear_predictor/1", "linear predictor", "linear", "linear.pt"
+    PLAIN_FILE = "linear_plain.pt"
+
+    def fitted_for(self) -> str:
+        # recorded by aoc fit-linear; files fitted before it was are the loop's
+        return str(self.fit_report.get("command_matrix", "regularised"))
 
     def state(self) -> dict:
         return {"basis": self.basis.cpu(), "weights": self.weights.cpu(), "history": self.history, "lead": self.lead,

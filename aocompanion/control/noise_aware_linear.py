@@ -69,8 +69,9 @@ class NoiseAwareLinearPredictor(PredictorFile):
         first = predictors[0]
         for p in predictors:
             if p.structure != "modal" or p.history != first.history or p.lead != first.lead or \
-                    not torch.equal(p.basis, first.basis):
-                raise ValueError("the bins' predictors must be 'modal' and share history, lead and basis")
+                    not torch.equal(p.basis, first.basis) or p.fitted_for() != first.fitted_for():
+                raise ValueError("the bins' predictors must be 'modal' and share history, lead, basis and "
+                                 "command matrix")
         self.edges, self.predictors = edges, list(predictors)
         self.basis, self.history, self.lead = first.basis, first.history, first.lead
         self.weights = torch.stack([p.weights for p in predictors])  # [n_bins, K, H]
@@ -90,6 +91,10 @@ class NoiseAwareLinearPredictor(PredictorFile):
 
     # ---------------------------------------------------------------- persistence
     FORMAT, WHAT, KIND, FILE = FORMAT, "noise-aware linear predictor", "noise_aware", "noise_aware.pt"
+    PLAIN_FILE = "noise_aware_plain.pt"
+
+    def fitted_for(self) -> str:
+        return self.predictors[0].fitted_for()
 
     def state(self) -> dict:
         return {"edges": list(self.edges), "predictors": [p.state_dict() for p in self.predictors]}

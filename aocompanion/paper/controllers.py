@@ -162,7 +162,7 @@ def _dm_best_fit(path, ctx):
 
 # --- the registry -------------------------------------------------------------------------
 # the pooled modal predictor fitted in the plain pseudo-inverse's row space (linear@plain, adaptive@plain)
-_PLAIN_POOLED = "linear/linear_plain.pt"
+_PLAIN_POOLED = f"linear/{LinearPredictor.PLAIN_FILE}"
 _FIT_PLAIN = "aoc fit-linear --reconstructor plain"
 
 _ENTRIES = [
@@ -184,7 +184,7 @@ _ENTRIES = [
                     plain_artefact=_PLAIN_POOLED, plain_fit=_FIT_PLAIN),
     ControllerEntry("linear_noise_aware", "linear", "noise-aware linear", "#bcbd22", linestyle="-.",
                     artefact="linear/noise_aware.pt", build=_noise_aware, needs="noise-aware linear predictor",
-                    plain_artefact="linear/noise_aware_plain.pt",
+                    plain_artefact=f"linear/{NoiseAwareLinearPredictor.PLAIN_FILE}",
                     plain_fit=_FIT_PLAIN + " --noise-aware " + " ".join(f"{m:g}" for m in DEFAULT_EDGES)),
     # it predicts slopes, not the command matrix's modes: the same predictor serves D+
     ControllerEntry("linear_spatiotemporal", "linear", "spatio-temporal linear", "#9edae5", linestyle="-.",

@@ -31,7 +31,9 @@ A ``name`` is ``"<preset>/<model>"``: ``preset`` one of :data:`aocompanion.artef
   fine-tune also ``fine_tune`` (its starting network, configuration and validation K Strehl
   per epoch, epoch 0 the start), ``stopped_by`` "epoch budget" and no ``best_val_l1``;
 - linear predictors: ``kind`` ('linear' | 'noise_aware' | 'spatiotemporal'), ``history``,
-  ``lead``, ``parameters`` (filter taps);
+  ``lead``, ``parameters`` (filter taps), ``command_matrix`` ('regularised', the loop's, or
+  'plain', a fit for D+ that installs beside it under the kind's ``PLAIN_FILE``; absent in
+  entries shipped before it was recorded: 'regularised');
 - gain scans: ``scan`` (n_sims, first_seed, steps of the scan's own simulations).
 
 Why a digest of the bytes beside the files' own content checksums: it is checked before any
@@ -64,6 +66,7 @@ from aocompanion.control import noise_aware_linear, spatiotemporal_linear  # noq
 from aocompanion.control.gain_scan import best_gains
 from aocompanion.control import learned
 from aocompanion.control.linear import LinearPredictiveController, LinearPredictor, PredictorFile
+from aocompanion.control.plain_reconstructor import PlainReconstructor
 from aocompanion.data.presets import PRESETS
 from aocompanion.data.store import campaign_id, open_store
 from aocompanion.models.weights import (
@@ -86,7 +89,8 @@ COMPLETE_SETS = {"medium": ("dense", "lstm", "dense_noprior", "lstm_noprior", "d
                             "dense_mse", "dense_noprior_mse",  # the modal-MSE objective's arm (headline points)
                             "dense_closed_loop", "dense_noprior_closed_loop",  # 20_closed_loop_training
                             "dense_noprior_mse_closed_loop",
-                            "linear", "noise_aware", "spatiotemporal", "gain_scan")}
+                            "linear", "noise_aware", "spatiotemporal", "gain_scan",
+                            "linear_plain", "noise_aware_plain")}  # the headline points' @plain twins
 FORMAT = "aocompanion-weights-manifest"
 CARD = "MODEL_CARD.md"  # <preset>/MODEL_CARD.md: the model cards, generated (paper.model_cards), no entry
 VERSION = 1
@@ -414,7 +418,10 @@ def load_controller(name: str, **runtime):
     if e["type"] == "linear" and e.get("kind") == "linear":
         if runtime:
             raise ValueError(f"runtime options {sorted(runtime)} apply to networks; {name!r} is a linear predictor")
-        return LinearPredictiveController(LinearPredictor.load(path), name=model)
+        pred = LinearPredictor.load(path)
+        ctrl = LinearPredictiveController(pred, name=model)
+        # a fit for D+ predicts D+'s modes: it drives the loop through D+, as at the headline points
+        return PlainReconstructor(ctrl, name=model) if pred.fitted_for() == "plain" else ctrl
     raise ValueError(f"name = {name!r} is a {e['type']}{' (' + e['kind'] + ')' if e.get('kind') else ''}, which "
                      f"needs more than its file to run (the magnitude, the system); load_controller builds the "
                      f"networks and {preset}/linear; use load_predictor({name!r}) and the figures' registry")
@@ -676,8 +683,11 @@ def _prepare_linear(path: Path, fmt: str) -> dict:
     bad = _non_finite(torch.load(path, map_location="cpu", weights_only=True))
     if bad:
         raise ValueError(f"source = {path} holds {bad} non-finite filter values (nan or inf); it cannot be shipped")
+    matrix = pred.fitted_for()
+    if matrix == "plain":  # beside the loop's fit of the same kind (the figures' registry reads both)
+        file_name = ref.PLAIN_FILE
     return {"kind": kind, "history": int(pred.history), "lead": int(pred.lead),
-            "parameters": int(pred.weights.numel()), "install_as": f"linear/{file_name}"}
+            "parameters": int(pred.weights.numel()), "command_matrix": matrix, "install_as": f"linear/{file_name}"}
 
 
 def _prepare_gain_scan(path: Path) -> dict:
@@ -812,7 +822,7 @@ def install(preset: str, models_dir: str | os.PathLike | None = None, *, overwri
 
     Networks go to ``<models>/<model>/best.pt`` and ``last.pt`` (the notebooks check both),
     with their metrics.csv; linear predictors to ``<models>/linear/<linear.pt | noise_aware.pt
-    | spatiotemporal.pt>``; gain scans to ``<models>/gain_scan/gain_scan.nc``. ``<models>`` is
+    | spatiotemporal.pt>`` (their fits for D+ to ``linear_plain.pt``, ``noise_aware_plain.pt``); gain scans to ``<models>/gain_scan/gain_scan.nc``. ``<models>`` is
     ``models_dir``, default ``paths.data_dir(preset) / "models"``.
 
     Every shipped file is verified before anything is copied, and a destination holding the

@@ -181,6 +181,33 @@ def test_linear_predictors_ship_byte_for_byte_and_load_as_their_class(home, tmp_
     assert type(back) is type(lin) and torch.equal(back.weights, lin.weights)
 
 
+@pytest.mark.parametrize("kind", ["linear", "noise_aware"])
+def test_a_fit_for_the_plain_pseudo_inverse_installs_beside_the_loops(home, tmp_path, kind):
+    """A modal predictor fitted for D+ (``fit-linear --reconstructor plain`` records it) ships
+    beside the loop's fit of the same kind and installs under the kind's PLAIN_FILE, where the
+    figures' registry looks for the @plain twin; the pooled one loads as a D+ controller."""
+    from aocompanion.control.plain_reconstructor import PlainReconstructor
+    from aocompanion.paper import controllers as registry
+
+    regular, plain = tmp_path / f"{kind}.pt", tmp_path / f"{kind}_plain.pt"
+    _linear(kind, regular)
+    lin = _linear(kind, plain)
+    for p in getattr(lin, "predictors", [lin]):
+        p.fit_report["command_matrix"] = "plain"
+    lin.save(plain)
+    assert shipped.ship(f"quick/{kind}", regular, code_commit="0" * 40)["command_matrix"] == "regularised"
+    e = shipped.ship(f"quick/{kind}_plain", plain, code_commit="0" * 40)
+    assert (e["command_matrix"], e["install_as"]) == ("plain", f"linear/{kind}_plain.pt")
+    entry = registry.entry({"linear": "linear", "noise_aware": "linear_noise_aware"}[kind])
+    assert e["install_as"] == entry.plain_artefact
+    installed = shipped.install("quick")
+    assert installed[f"quick/{kind}_plain"].read_bytes() == plain.read_bytes()
+    assert installed[f"quick/{kind}"].read_bytes() == regular.read_bytes()
+    if kind == "linear":
+        assert isinstance(shipped.load_controller("quick/linear_plain"), PlainReconstructor)
+        assert not isinstance(shipped.load_controller("quick/linear"), PlainReconstructor)
+
+
 def test_gain_scan_ships_and_loads(home, tmp_path):
     scan = xr.Dataset({"strehl_k": (("gain", "magnitude", "r0_m"), np.random.default_rng(0).random((3, 2, 1)))},
                       coords={"gain": [0.2, 0.35, 0.5], "magnitude": [8.0, 16.0], "r0_m": [0.15]},
