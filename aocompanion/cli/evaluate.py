@@ -54,8 +54,11 @@ def _predictors(preset: str, models: list[str] | None, checkpoints=()) -> tuple[
 
     entries = {e["name"].split("/", 1)[1]: e for e in shipped.list_models(preset)}
     if models is None:
+        # the loop's linear predictors, not their fits for the plain pseudo-inverse (the headline
+        # points' @plain twins): the open-loop error is read on the loop's command matrix
         models = [m for m, e in entries.items()
-                  if (e["type"] == "network" and "fine_tune" not in e) or e["type"] == "linear"]
+                  if (e["type"] == "network" and "fine_tune" not in e)
+                  or (e["type"] == "linear" and e.get("command_matrix", "regularised") == "regularised")]
         models.sort(key=lambda m: (entries[m]["type"] != "linear", m != "linear"))  # the linear ones first
     unknown = [m for m in models if m not in entries]
     if unknown:

@@ -51,7 +51,8 @@ def test_notebooks_install_the_shipped_weights_instead_of_training(tmp_path, mon
     for name in ("dense", "lstm", "lstm_noprior", "dense_noprior"):
         shipped.ship(f"smoke/{name}", models / name, campaign_store=store)
     for name, f in (("linear", "linear/linear.pt"), ("noise_aware", "linear/noise_aware.pt"),
-                    ("spatiotemporal", "linear/spatiotemporal.pt"), ("gain_scan", "gain_scan/gain_scan.nc")):
+                    ("spatiotemporal", "linear/spatiotemporal.pt"), ("gain_scan", "gain_scan/gain_scan.nc"),
+                    ("linear_plain", "linear/linear_plain.pt"), ("noise_aware_plain", "linear/noise_aware_plain.pt")):
         shipped.ship(f"smoke/{name}", models / f)
     assert main(["models", "--preset", "smoke", "--verify"]) == 0
     trained = {n: shipped.sha256_file(shipped.weights_dir() / shipped.entry(f"smoke/{n}")["file"])
