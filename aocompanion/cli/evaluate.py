@@ -49,6 +49,7 @@ def _predictors(preset: str, models: list[str] | None, checkpoints=()) -> tuple[
     """(name -> predictor, the networks' common normalisation in arcsec, None without networks):
     persistence, the shipped ``models`` of ``preset`` and the networks of ``checkpoints``."""
     # imported when the command runs, not when aoc builds its parsers (start-up time)
+    from aocompanion.control.linear import REGULARISED
     from aocompanion.models.weights import predictor_from_checkpoint
     from aocompanion.zoo import shipped
 
@@ -58,7 +59,7 @@ def _predictors(preset: str, models: list[str] | None, checkpoints=()) -> tuple[
         # points' @plain twins): the open-loop error is read on the loop's command matrix
         models = [m for m, e in entries.items()
                   if (e["type"] == "network" and "fine_tune" not in e)
-                  or (e["type"] == "linear" and e.get("command_matrix", "regularised") == "regularised")]
+                  or (e["type"] == "linear" and e.get("command_matrix", REGULARISED) == REGULARISED)]
         models.sort(key=lambda m: (entries[m]["type"] != "linear", m != "linear"))  # the linear ones first
     unknown = [m for m in models if m not in entries]
     if unknown:

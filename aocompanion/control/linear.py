@@ -133,6 +133,11 @@ def modal_prediction(p, history: torch.Tensor) -> torch.Tensor:
     return matmul_right(a.reshape(a.shape[0], 1, -1), p.weights).squeeze(1)
 
 
+# the command matrix a predictor file fitted for the loop's own M records (the default of every
+# file and manifest entry fitted before the matrix was recorded)
+REGULARISED = "regularised"
+
+
 class PredictorFile:
     """What the fitted linear predictors share: a file of tensors and plain values with a
     format name and a content checksum, written atomically and checked on load.
@@ -155,9 +160,9 @@ class PredictorFile:
     formats: dict[str, type["PredictorFile"]] = {}
 
     def fitted_for(self) -> str:
-        """The command matrix whose modes the predictor predicts: ``"regularised"`` (the loop's
+        """The command matrix whose modes the predictor predicts: :data:`REGULARISED` (the loop's
         M) or ``"plain"`` (D+, ``aoc fit-linear --reconstructor plain``)."""
-        return "regularised"
+        return REGULARISED
 
     def __init_subclass__(cls, **kw) -> None:
         super().__init_subclass__(**kw)
@@ -267,7 +272,7 @@ class LinearPredictor(PredictorFile):
 
     def fitted_for(self) -> str:
         # recorded by aoc fit-linear; files fitted before it was are the loop's
-        return str(self.fit_report.get("command_matrix", "regularised"))
+        return str(self.fit_report.get("command_matrix", REGULARISED))
 
     def state(self) -> dict:
         return {"basis": self.basis.cpu(), "weights": self.weights.cpu(), "history": self.history, "lead": self.lead,
